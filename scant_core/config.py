@@ -1,0 +1,509 @@
+"""Typed, versioned scan configuration in physical units.
+
+A scan configuration is one YAML file (``scan.yaml``). Everything is in
+physical units (degrees, millimetres, microseconds, milliamps); the hardware
+section holds the calibration that turns those units into Tic microsteps, so
+that a preset is portable between scanners that differ only in gearing.
+
+Presets are just configuration files. ``load_config`` reports every problem as
+one line naming the file, the key and the allowed range.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+SCHEMA_VERSION = 1
+
+# Tic step-mode codes accept 1, 2, 4, 8 (T500) up to 1/256 on other models.
+MICROSTEP_MODES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; one line per problem."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = lines
+        super().__init__("\n".join(lines))
+
+
+class _Model(BaseModel):
+    # Unknown keys are errors: a misspelt key silently ignored is a lost setting.
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# --------------------------------------------------------------------------- hardware
+
+
+class AxisKind(str, Enum):
+    rotary = "rotary"
+    linear = "linear"
+
+
+class HomeDirection(str, Enum):
+    reverse = "reverse"
+    forward = "forward"
+
+
+class AxisCalibration(_Model):
+    """One stepper axis: how microsteps map to degrees or millimetres."""
+
+    serial_number: str | None = Field(None, description="Tic serial number (None: the only Tic of this axis role).")
+    kind: AxisKind
+    full_steps_per_rev: Annotated[int, Field(gt=0, le=10000)] = 200
+    microsteps: int = Field(8, description="Microsteps per full step (Tic step mode 1/N).")
+    gear_ratio: Annotated[float, Field(gt=0, le=1000)] = Field(
+        1.0, description="Motor revolutions per output revolution."
+    )
+    lead_mm: Annotated[float, Field(gt=0, le=100)] | None = Field(
+        None, description="Linear axes: millimetres of travel per output revolution (lead screw lead)."
+    )
+    soft_min: float | None = Field(None, description="Lowest allowed position (deg or mm); None: unlimited.")
+    soft_max: float | None = Field(None, description="Highest allowed position (deg or mm); None: unlimited.")
+    has_limit_switch: bool = False
+    home_direction: HomeDirection | None = Field(None, description="Direction towards the limit switch.")
+    home_position: float = Field(0.0, description="Axis position (deg or mm) assigned at the switch.")
+    max_speed: Annotated[float, Field(gt=0, le=1e5)] = Field(20.0, description="deg/s or mm/s")
+    acceleration: Annotated[float, Field(gt=0, le=1e6)] = Field(40.0, description="deg/s² or mm/s²")
+    current_ma: Annotated[int, Field(gt=0, le=3500)] = 174
+
+    @field_validator("microsteps")
+    @classmethod
+    def _microsteps(cls, v: int) -> int:
+        if v not in MICROSTEP_MODES:
+            raise ValueError(f"must be one of {', '.join(map(str, MICROSTEP_MODES))}")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "AxisCalibration":
+        if self.kind is AxisKind.linear and self.lead_mm is None:
+            raise ValueError("lead_mm is required for a linear axis")
+        if self.soft_min is not None and self.soft_max is not None and self.soft_min >= self.soft_max:
+            raise ValueError(f"soft_min ({self.soft_min}) must be below soft_max ({self.soft_max})")
+        if self.has_limit_switch and self.home_direction is None:
+            raise ValueError("home_direction is required when has_limit_switch is true")
+        return self
+
+    @property
+    def unit(self) -> str:
+        return "deg" if self.kind is AxisKind.rotary else "mm"
+
+    @property
+    def microsteps_per_unit(self) -> float:
+        """Microsteps per degree (rotary) or per millimetre (linear)."""
+        per_motor_rev = self.full_steps_per_rev * self.microsteps
+        per_output_rev = per_motor_rev * self.gear_ratio
+        if self.kind is AxisKind.rotary:
+            return per_output_rev / 360.0
+        return per_output_rev / float(self.lead_mm)
+
+    def to_microsteps(self, position: float) -> int:
+        """Tic target for an axis position, measured from the home switch."""
+        return int(round((position - self.home_position) * self.microsteps_per_unit))
+
+    def from_microsteps(self, steps: int) -> float:
+        return self.home_position + steps / self.microsteps_per_unit
+
+    def allows(self, position: float) -> bool:
+        eps = 0.5 / self.microsteps_per_unit
+        if self.soft_min is not None and position < self.soft_min - eps:
+            return False
+        if self.soft_max is not None and position > self.soft_max + eps:
+            return False
+        return True
+
+    def range_text(self) -> str:
+        lo = "-inf" if self.soft_min is None else f"{self.soft_min:g}"
+        hi = "+inf" if self.soft_max is None else f"{self.soft_max:g}"
+        return f"[{lo}, {hi}] {self.unit}"
+
+
+class PupilDistance(_Model):
+    """Distance from the camera's entrance pupil to the rotation centre, linear in Z.
+
+    distance(z) = at_z0_mm + per_z_mm * z
+    """
+
+    # Defaults: the rotation centre is in focus at z = -50 mm (mid travel of
+    # the synthetic scanner) and moving Z up brings the camera closer.
+    at_z0_mm: Annotated[float, Field(gt=0, le=2000)] = 72.5
+    per_z_mm: Annotated[float, Field(ge=-10, le=10)] = -1.0
+
+    def at(self, z_mm: float) -> float:
+        return self.at_z0_mm + self.per_z_mm * z_mm
+
+
+class ScannerGeometry(_Model):
+    pupil_distance: PupilDistance = PupilDistance()
+    x_angle_at_home_deg: Annotated[float, Field(ge=-180, le=180)] = Field(
+        -42.75, description="Gimbal pitch angle at the X limit switch (0 deg = arm level)."
+    )
+    calibrated: bool = Field(
+        True, description="False when the geometry is a default guess (e.g. after import-reference)."
+    )
+
+
+def _default_x() -> AxisCalibration:
+    return AxisCalibration(
+        kind=AxisKind.rotary, soft_min=-42.75, soft_max=58.5, has_limit_switch=True,
+        home_direction=HomeDirection.reverse, home_position=-42.75, current_ma=174,
+    )
+
+
+def _default_y() -> AxisCalibration:
+    return AxisCalibration(kind=AxisKind.rotary, soft_min=None, soft_max=None, current_ma=174)
+
+
+def _default_z() -> AxisCalibration:
+    return AxisCalibration(
+        kind=AxisKind.linear, lead_mm=4.0, soft_min=-112.5, soft_max=0.0, has_limit_switch=True,
+        home_direction=HomeDirection.forward, home_position=0.0, max_speed=5.0, acceleration=20.0,
+        current_ma=343,
+    )
+
+
+class HardwareConfig(_Model):
+    x: AxisCalibration = Field(default_factory=_default_x)
+    y: AxisCalibration = Field(default_factory=_default_y)
+    z: AxisCalibration = Field(default_factory=_default_z)
+    geometry: ScannerGeometry = ScannerGeometry()
+
+    @model_validator(mode="after")
+    def _kinds(self) -> "HardwareConfig":
+        for name, want in (("x", AxisKind.rotary), ("y", AxisKind.rotary), ("z", AxisKind.linear)):
+            if getattr(self, name).kind is not want:
+                raise ValueError(f"axis {name} must be {want.value}")
+        return self
+
+
+# --------------------------------------------------------------------------- camera
+
+
+class CameraBackend(str, Enum):
+    simulated = "simulated"
+    gphoto2 = "gphoto2"
+    opencv = "opencv"
+    spinnaker = "spinnaker"
+
+
+class WhiteBalance(_Model):
+    red: Annotated[float, Field(gt=0, le=8)] = 1.0
+    blue: Annotated[float, Field(gt=0, le=8)] = 1.0
+    auto: bool = False
+
+
+class CameraConfig(_Model):
+    backend: CameraBackend = CameraBackend.simulated
+    make: str = "scant"
+    model: str = "Synthetic Camera"
+    serial: str = "SIM-0001"
+    width_px: Annotated[int, Field(ge=16, le=20000)] = 1024
+    height_px: Annotated[int, Field(ge=16, le=20000)] = 768
+    sensor_width_mm: Annotated[float, Field(gt=0, le=100)] = 13.1
+    sensor_height_mm: Annotated[float, Field(gt=0, le=100)] = 9.825
+    pixel_size_um: Annotated[float, Field(gt=0, le=100)] | None = Field(
+        None, description="Derived from sensor width / width_px when omitted."
+    )
+    lens_make: str = "scant"
+    lens_model: str = "Synthetic 35 mm macro"
+    focal_length_mm: Annotated[float, Field(gt=0, le=2000)] = 35.0
+    aperture_f: Annotated[float, Field(ge=0.5, le=128)] = 8.0
+    focus_distance_mm: Annotated[float, Field(gt=0, le=10000)] = Field(
+        122.5, description="Object distance from the entrance pupil at which the lens is focused."
+    )
+    exposure_us: Annotated[float, Field(gt=0, le=60e6)] = 20000.0
+    exposure_auto: bool = False
+    gain_db: Annotated[float, Field(ge=0, le=48)] = 0.0
+    gain_auto: bool = False
+    gamma: Annotated[float, Field(gt=0, le=4)] = 1.0
+    white_balance: WhiteBalance = WhiteBalance()
+    bit_depth: Literal[8, 16] = 8
+    # DSLR settings kept as the camera spells them (gphoto2 choice strings).
+    dslr: dict[str, str] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _optics(self) -> "CameraConfig":
+        if self.focus_distance_mm <= self.focal_length_mm:
+            raise ValueError(
+                f"focus_distance_mm ({self.focus_distance_mm:g}) must exceed focal_length_mm "
+                f"({self.focal_length_mm:g}): nothing would be in focus"
+            )
+        if self.pixel_size_um is not None:
+            derived = self.sensor_width_mm * 1000.0 / self.width_px
+            if abs(derived - self.pixel_size_um) > 0.05 * derived:
+                raise ValueError(
+                    f"pixel_size_um ({self.pixel_size_um:g}) disagrees with sensor_width_mm/width_px "
+                    f"({derived:.3f} um): allowed within 5 %"
+                )
+        return self
+
+    @property
+    def pixel_mm(self) -> float:
+        if self.pixel_size_um is not None:
+            return self.pixel_size_um / 1000.0
+        return self.sensor_width_mm / self.width_px
+
+    @property
+    def image_distance_mm(self) -> float:
+        """Lens-to-sensor distance for the set focus (thin lens)."""
+        f, u = self.focal_length_mm, self.focus_distance_mm
+        return f * u / (u - f)
+
+    @property
+    def magnification(self) -> float:
+        """Magnification of the in-focus plane."""
+        return self.focal_length_mm / (self.focus_distance_mm - self.focal_length_mm)
+
+    @property
+    def focal_length_35mm(self) -> int:
+        # As EXIF writers do: floor(36 * f / sensor width).
+        return int(math.floor(36.0 * self.focal_length_mm / self.sensor_width_mm))
+
+
+# --------------------------------------------------------------------------- scan ranges
+
+
+class AngleRange(_Model):
+    min_deg: Annotated[float, Field(ge=-3600, le=3600)]
+    max_deg: Annotated[float, Field(ge=-3600, le=3600)]
+    step_deg: Annotated[float, Field(gt=0, le=360)]
+
+    @model_validator(mode="after")
+    def _order(self) -> "AngleRange":
+        if self.min_deg > self.max_deg:
+            raise ValueError(f"min_deg ({self.min_deg:g}) must not exceed max_deg ({self.max_deg:g})")
+        return self
+
+    def values(self, wrap_full_turn: bool = False) -> list[float]:
+        return _range_values(self.min_deg, self.max_deg, self.step_deg, 360.0 if wrap_full_turn else None)
+
+
+class LinearRange(_Model):
+    min_mm: Annotated[float, Field(ge=-10000, le=10000)]
+    max_mm: Annotated[float, Field(ge=-10000, le=10000)]
+    step_mm: Annotated[float, Field(gt=0, le=10000)]
+
+    @model_validator(mode="after")
+    def _order(self) -> "LinearRange":
+        if self.min_mm > self.max_mm:
+            raise ValueError(f"min_mm ({self.min_mm:g}) must not exceed max_mm ({self.max_mm:g})")
+        return self
+
+    def values(self) -> list[float]:
+        return _range_values(self.min_mm, self.max_mm, self.step_mm, None)
+
+
+def _range_values(lo: float, hi: float, step: float, period: float | None) -> list[float]:
+    n = int(math.floor((hi - lo) / step + 1e-9)) + 1
+    vals = [round(lo + i * step, 6) for i in range(n)]
+    # A full turn of yaw would photograph the first view twice.
+    if period is not None and len(vals) > 1 and abs((vals[-1] - vals[0]) - period) < 1e-6:
+        vals = vals[:-1]
+    return vals
+
+
+class ScanRanges(_Model):
+    x: AngleRange = AngleRange(min_deg=-30.0, max_deg=30.0, step_deg=30.0)
+    y: AngleRange = AngleRange(min_deg=0.0, max_deg=360.0, step_deg=45.0)
+    z: LinearRange = LinearRange(min_mm=-64.0, max_mm=-36.0, step_mm=2.8)
+
+
+# --------------------------------------------------------------------------- processing options
+
+
+class StackingOptions(_Model):
+    enabled: bool = True
+    drop_blurred_slices: bool = True
+    # "auto": derived from the stack's own sharpness statistics.
+    sharpness_threshold: float | Literal["auto"] = "auto"
+    additional_sharpening: bool = False
+
+
+class MaskingOptions(_Model):
+    enabled: bool = True
+    threshold_min: Annotated[int, Field(ge=0, le=255)] = 175
+    threshold_max: Annotated[int, Field(ge=0, le=255)] = 215
+    min_artifact_black_px: Annotated[int, Field(ge=0)] = 1000
+    min_artifact_white_px: Annotated[int, Field(ge=0)] = 2000
+
+    @model_validator(mode="after")
+    def _order(self) -> "MaskingOptions":
+        if self.threshold_min > self.threshold_max:
+            raise ValueError(
+                f"threshold_min ({self.threshold_min}) must not exceed threshold_max ({self.threshold_max})"
+            )
+        return self
+
+
+class MetadataOptions(_Model):
+    write_exif: bool = True
+    extra: dict[str, str] = Field(default_factory=dict, description="Further EXIF tags, written as given.")
+
+
+class SimulationOptions(_Model):
+    """What the synthetic scanner puts in front of the simulated camera."""
+
+    scene: Literal["arthropod", "gauge_blocks"] = "arthropod"
+    seed: int = 0
+    length_mm: Annotated[float, Field(gt=1, le=80)] = 20.0
+    wings: bool = True
+    full_well_e: Annotated[float, Field(gt=10, le=1e6)] = 12000.0
+    read_noise_e: Annotated[float, Field(ge=0, le=1000)] = 4.0
+    # Exposure (us) at which a white surface reaches the full well at 0 dB.
+    exposure_for_full_well_us: Annotated[float, Field(gt=0)] = 40000.0
+
+
+class ScanConfig(_Model):
+    schema_version: int = SCHEMA_VERSION
+    project_name: str = "specimen"
+    hardware: HardwareConfig = Field(default_factory=HardwareConfig)
+    camera: CameraConfig = CameraConfig()
+    scan: ScanRanges = ScanRanges()
+    stacking: StackingOptions = StackingOptions()
+    masking: MaskingOptions = MaskingOptions()
+    metadata: MetadataOptions = MetadataOptions()
+    simulation: SimulationOptions = SimulationOptions()
+
+    @model_validator(mode="after")
+    def _ranges_within_limits(self) -> "ScanConfig":
+        problems = []
+        for axis, rng, lo_key, hi_key in (
+            ("x", self.scan.x, "min_deg", "max_deg"),
+            ("y", self.scan.y, "min_deg", "max_deg"),
+            ("z", self.scan.z, "min_mm", "max_mm"),
+        ):
+            cal: AxisCalibration = getattr(self.hardware, axis)
+            for key in (lo_key, hi_key):
+                v = getattr(rng, key)
+                if not cal.allows(v):
+                    problems.append(
+                        f"scan.{axis}.{key}: {v:g} is outside hardware.{axis} soft limits "
+                        f"(allowed range {cal.range_text()})"
+                    )
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    # Views in scan order: X outer, Y inner; Y keeps its sign and unit in names.
+    def views(self) -> list[tuple[float, float]]:
+        return [(x, y) for x in self.scan.x.values() for y in self.scan.y.values(wrap_full_turn=True)]
+
+    def slices(self) -> list[float]:
+        return self.scan.z.values()
+
+
+# --------------------------------------------------------------------------- YAML I/O
+
+# schema_version -> function upgrading a raw dict to version + 1.
+MIGRATIONS: dict[int, Any] = {}
+
+
+def _upgrade(raw: dict, source: str) -> dict:
+    version = raw.get("schema_version", SCHEMA_VERSION)
+    if not isinstance(version, int):
+        raise ConfigError([f"{source}: schema_version: must be an integer (got {version!r})"])
+    if version > SCHEMA_VERSION:
+        raise ConfigError(
+            [f"{source}: schema_version: {version} is newer than this scant understands "
+             f"(allowed range 1..{SCHEMA_VERSION}); upgrade scant"]
+        )
+    while version < SCHEMA_VERSION:
+        if version not in MIGRATIONS:
+            raise ConfigError([f"{source}: schema_version: {version} is not supported (allowed range 1..{SCHEMA_VERSION})"])
+        raw = MIGRATIONS[version](raw)
+        version += 1
+        raw["schema_version"] = version
+    return raw
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The model class that holds the field at ``loc[:-1]`` (for key suggestions)."""
+    model: Any = ScanConfig
+    for part in loc[:-1]:
+        field = model.model_fields.get(part) if isinstance(part, str) else None
+        if field is None:
+            return None
+        ann = field.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            model = ann
+        else:
+            return None
+    return model
+
+
+def _format_error(err: dict, source: str) -> str:
+    loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+    key = ".".join(str(p) for p in loc) or "(top level)"
+    msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        model = _model_at(loc)
+        hint = ""
+        if model is not None:
+            close = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1)
+            hint = f" (did you mean {close[0]}?)" if close else f" (allowed keys: {', '.join(model.model_fields)})"
+        return f"{source}: {key}: unknown key{hint}"
+    got = err.get("input")
+    got_text = "" if err["type"] == "missing" or isinstance(got, dict) else f" (got {got!r})"
+    return f"{source}: {key}: {msg}{got_text}"
+
+
+def validate_config(raw: Any, source: str = "<config>") -> ScanConfig:
+    """Validate a parsed mapping; errors become one line each naming source and key."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError([f"{source}: top level must be a mapping of sections (got {type(raw).__name__})"])
+    raw = _upgrade(dict(raw), source)
+    try:
+        return ScanConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError([_format_error(e, source) for e in exc.errors()]) from None
+
+
+def load_config(path: str | Path) -> ScanConfig:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file; create one with 'scant config init -o {path}'"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: cannot be read ({exc})"]) from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError([f"{path}{where}: not valid YAML: {problem}"]) from None
+    return validate_config(raw, str(path))
+
+
+def config_to_dict(config: ScanConfig) -> dict:
+    return config.model_dump(mode="json")
+
+
+def dump_config(config: ScanConfig) -> str:
+    return yaml.safe_dump(config_to_dict(config), sort_keys=False, allow_unicode=True)
+
+
+def save_config(config: ScanConfig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(dump_config(config), encoding="utf-8")
+    tmp.replace(path)  # atomic: a crash never leaves half a config
+    return path

@@ -1,0 +1,128 @@
+"""Scanner geometry: gimbal angles and slider position to pinhole cameras.
+
+Frames
+------
+*Specimen frame* (the world frame of every camera file): the mounting pin runs
+along +Z (the yaw axis), the rotation centre is the origin, millimetres.
+
+*Lab frame*: the camera sits at (0, -D, 0) looking along +Y, image right is
+lab +X, image down is lab -Z. Gimbal pitch X rotates about lab X (positive
+tips the specimen's top towards the camera), yaw Y about the pin:
+``R_lab_from_specimen = Rx(x) @ Rz(y)``.
+
+Cameras follow the OpenCV / COLMAP convention: x right, y down, z forward;
+``p_cam = R @ p_world + t``; pixel centres at integer + 0.5, so the principal
+point of a W x H image is (W/2, H/2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import CameraConfig, ScanConfig
+
+# Rows are the camera axes expressed in the lab frame.
+R_CAM_FROM_LAB = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def rot_x(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A pinhole camera at the entrance pupil, world = specimen frame (mm)."""
+
+    K: np.ndarray  # 3x3 intrinsics in pixels
+    R: np.ndarray  # 3x3 world -> camera
+    t: np.ndarray  # 3, world -> camera translation (mm)
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) and camera depth (N,) of world points (N, 3)."""
+        pc = points @ self.R.T + self.t
+        z = pc[:, 2]
+        uv = pc[:, :2] / z[:, None] * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
+        return uv, z
+
+    def pixel_rays(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Unit world-frame ray directions through pixel centres."""
+        d = np.stack(
+            [
+                (cols + 0.5 - self.K[0, 2]) / self.K[0, 0],
+                (rows + 0.5 - self.K[1, 2]) / self.K[1, 1],
+                np.ones(np.shape(rows)),
+            ],
+            axis=-1,
+        )
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return d @ self.R  # camera -> world is R^T; row vectors: d @ R
+
+    def to_dict(self) -> dict:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "center": self.center.tolist(),
+        }
+
+
+def intrinsics(camera: CameraConfig) -> np.ndarray:
+    """Pinhole intrinsics equivalent to the thin lens at its set focus.
+
+    The sensor sits at the image distance v of the focused lens, so an object
+    at distance s from the pupil is imaged at magnification v / s.
+    """
+    f_px = camera.image_distance_mm / camera.pixel_mm
+    return np.array(
+        [[f_px, 0.0, camera.width_px / 2.0], [0.0, f_px, camera.height_px / 2.0], [0.0, 0.0, 1.0]]
+    )
+
+
+def specimen_to_lab(x_deg: float, y_deg: float) -> np.ndarray:
+    return rot_x(x_deg) @ rot_z(y_deg)
+
+
+def gimbal_camera(config: ScanConfig, x_deg: float, y_deg: float, z_mm: float) -> PinholeCamera:
+    """The camera, in the specimen frame, for gimbal angles and slider position."""
+    distance = config.hardware.geometry.pupil_distance.at(z_mm)
+    if distance <= 0:
+        raise ValueError(f"pupil distance at z={z_mm:g} mm is {distance:g} mm: check hardware.geometry")
+    R = R_CAM_FROM_LAB @ specimen_to_lab(x_deg, y_deg)
+    t = np.array([0.0, 0.0, distance])
+    cam = config.camera
+    return PinholeCamera(K=intrinsics(cam), R=R, t=t, width=cam.width_px, height=cam.height_px)
+
+
+def circle_of_confusion_px(camera: CameraConfig, depth_mm: np.ndarray) -> np.ndarray:
+    """Signed blur-circle diameter on the sensor, in pixels, for camera depths.
+
+    Thin lens: c = A * v * (1/u_f - 1/s) with aperture diameter A = f/N,
+    image distance v and focus distance u_f; positive behind the focus plane.
+    """
+    aperture = camera.focal_length_mm / camera.aperture_f
+    c_mm = aperture * camera.image_distance_mm * (1.0 / camera.focus_distance_mm - 1.0 / depth_mm)
+    return c_mm / camera.pixel_mm
+
+
+def focus_plane_offset(config: ScanConfig, z_mm: float) -> float:
+    """How far the in-focus plane lies behind the rotation centre (mm, along the view)."""
+    return config.camera.focus_distance_mm - config.hardware.geometry.pupil_distance.at(z_mm)

@@ -1,0 +1,181 @@
+"""The project folder: the contract between every stage.
+
+::
+
+    <project>/
+      scan.yaml                  the configuration used
+      manifest.jsonl             one line per capture
+      raw/<view>/<slice>.tif     captures
+      ground_truth/              synthetic scans only
+
+View names keep sign and unit: ``x+045.0_y+090.0`` (degrees); slice names
+the Z position in millimetres: ``z-050.000``. Files are written to a
+temporary name and renamed, so an interrupted write never leaves a
+truncated image under its real name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+VIEW_RE = re.compile(r"^x(?P<x>[+-]\d{3}\.\d)_y(?P<y>[+-]\d{3}\.\d)$")
+SLICE_RE = re.compile(r"^z(?P<z>[+-]\d{3}\.\d{3})$")
+
+
+def view_name(x_deg: float, y_deg: float) -> str:
+    return f"x{x_deg:+06.1f}_y{y_deg:+06.1f}"
+
+
+def slice_name(z_mm: float) -> str:
+    return f"z{z_mm:+08.3f}"
+
+
+def parse_view_name(name: str) -> tuple[float, float]:
+    m = VIEW_RE.match(name)
+    if not m:
+        raise ValueError(f"{name!r} is not a view name like x+045.0_y+090.0")
+    return float(m["x"]), float(m["y"])
+
+
+def parse_slice_name(name: str) -> float:
+    m = SLICE_RE.match(Path(name).stem)
+    if not m:
+        raise ValueError(f"{name!r} is not a slice name like z-050.000.tif")
+    return float(m["z"])
+
+
+class ProjectError(RuntimeError):
+    """A project-folder problem, worded as one line naming the path."""
+
+
+@dataclass(frozen=True)
+class ProjectPaths:
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / "scan.yaml"
+
+    @property
+    def manifest(self) -> Path:
+        return self.root / "manifest.jsonl"
+
+    @property
+    def raw(self) -> Path:
+        return self.root / "raw"
+
+    def raw_image(self, view: str, slice_: str) -> Path:
+        return self.raw / view / f"{slice_}.tif"
+
+    @property
+    def ground_truth(self) -> Path:
+        return self.root / "ground_truth"
+
+    def gt_edof(self, view: str) -> Path:
+        return self.ground_truth / "edof" / f"{view}.png"
+
+    def gt_mask(self, view: str) -> Path:
+        return self.ground_truth / "masks" / f"{view}.png"
+
+    def gt_depth(self, view: str) -> Path:
+        return self.ground_truth / "depth" / f"{view}.npy"
+
+    @property
+    def gt_mesh(self) -> Path:
+        return self.ground_truth / "specimen.ply"
+
+    @property
+    def gt_cameras(self) -> Path:
+        return self.ground_truth / "cameras.json"
+
+
+def _tmp_for(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+def write_image(path: Path, rgb: np.ndarray) -> Path:
+    """Write an RGB (or single-channel) image atomically; a clear error when it fails."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    data = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    try:
+        ok = cv2.imwrite(str(tmp), data)
+    except cv2.error as exc:  # pragma: no cover - codec errors are rare
+        ok = False
+        detail = str(exc).strip().splitlines()[-1]
+    else:
+        detail = ""
+    if not ok:
+        tmp.unlink(missing_ok=True)
+        free = _free_bytes(path.parent)
+        hint = "the disk is full: free space and resume" if free is not None and free < 64 * 2**20 else \
+            "check that the folder is writable"
+        raise ProjectError(f"{path}: could not write image ({detail or hint})")
+    os.replace(tmp, path)
+    return path
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read an image as RGB; a truncated or unreadable file is a one-line error."""
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None:
+        if not Path(path).exists():
+            raise ProjectError(f"{path}: no such image")
+        raise ProjectError(f"{path}: not a readable image (truncated or corrupt); re-capture or remove it")
+    if data.ndim == 3:
+        data = cv2.cvtColor(data, cv2.COLOR_BGR2RGB if data.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+    return data
+
+
+def write_json(path: Path, obj) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    tmp.write_text(json.dumps(obj, indent=1), encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def _free_bytes(folder: Path) -> int | None:
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+class Manifest:
+    """``manifest.jsonl``: one JSON line per capture, appended and synced as it happens."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def append(self, record: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(record, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def read(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        records = []
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        for lineno, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                # A crash can cut the last line short; anything else is damage.
+                if lineno == len(lines):
+                    break
+                raise ProjectError(f"{self.path}:{lineno}: not a JSON line; repair or remove it") from None
+        return records

@@ -1,0 +1,242 @@
+"""The synthetic camera: Embree ray casting, thin-lens depth of field, a linear sensor.
+
+Rendering one capture
+---------------------
+1. Cast one ray per pixel from the entrance pupil of the camera at this slider
+   position (Embree through embreex, the engine trimesh uses). Only the
+   projected bounding box of the specimen is traced; the rest is dome.
+2. Shade: solid-texture albedo times a soft dome term on interpolated normals.
+3. Depth of field: the signed circle of confusion of every pixel follows the
+   thin lens, c = A v (1/u_f - 1/s). Pixels are split into layers of similar
+   blur, each layer is blurred with a Gaussian of the same second moment as
+   its blur disk (sigma = c/4) and composited far to near, so a blurred
+   foreground spreads over whatever lies behind it (occlusion edges).
+   Each layer also covers the neighbouring nearer layer where they touch, so
+   a continuous surface shows no seams between layers.
+4. Sensor: exposure and gain scale photo-electrons; shot and read noise;
+   clipping at full well; digital white balance and gamma; 8 or 16 bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from embreex import rtcore_scene as rtcs
+from embreex.mesh_construction import TriangleMesh
+
+from ..config import ScanConfig
+from ..geometry import PinholeCamera, circle_of_confusion_px, gimbal_camera
+from .specimen import Specimen, make_scene
+
+DOME_RADIANCE = 0.8  # grey dome relative to a white Lambertian surface
+VIGNETTING = 0.22  # fall-off at the image corner
+
+
+@dataclass
+class Trace:
+    """Pinhole render of one camera: what every pixel sees, before blur and noise."""
+
+    camera: PinholeCamera
+    mask: np.ndarray  # (H, W) bool, specimen hit
+    depth: np.ndarray  # (H, W) float32, camera z in mm; NaN on background
+    radiance: np.ndarray  # (H, W, 3) float32, linear, specimen only (0 elsewhere)
+    label: np.ndarray  # (H, W) int16, segment label; -1 on background
+
+
+@dataclass
+class Capture:
+    image: np.ndarray  # (H, W, 3) uint8 or uint16, RGB
+    trace: Trace
+    z_mm: float
+
+
+class SyntheticCamera:
+    """Renders a specimen as the scanner's camera sees it at (X, Y, Z)."""
+
+    def __init__(self, config: ScanConfig, specimen: Specimen | None = None):
+        self.config = config
+        sim = config.simulation
+        self.specimen = specimen or make_scene(sim.scene, sim.length_mm, sim.seed, sim.wings)
+        sp = self.specimen
+        self._scene = rtcs.EmbreeScene()
+        TriangleMesh(self._scene, sp.vertices.astype(np.float32), sp.faces.astype(np.int32))
+        self._vnormals = sp.vertex_normals().astype(np.float32)
+        self._background = self._dome_background()
+        self._vignette = self._vignetting()
+
+    # ------------------------------------------------------------------ geometry
+
+    def camera(self, x_deg: float, y_deg: float, z_mm: float) -> PinholeCamera:
+        return gimbal_camera(self.config, x_deg, y_deg, z_mm)
+
+    def trace(self, cam: PinholeCamera) -> Trace:
+        H, W = cam.height, cam.width
+        mask = np.zeros((H, W), bool)
+        depth = np.full((H, W), np.nan, np.float32)
+        radiance = np.zeros((H, W, 3), np.float32)
+        label = np.full((H, W), -1, np.int16)
+        uv, z = cam.project(self.specimen.vertices)
+        if not np.any(z > 0):
+            return Trace(cam, mask, depth, radiance, label)
+        uv = uv[z > 0]
+        c0, r0 = np.floor(uv.min(axis=0)).astype(int) - 2
+        c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + 2
+        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, W), min(r1, H)
+        if c0 >= c1 or r0 >= r1:
+            return Trace(cam, mask, depth, radiance, label)
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+        dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
+        origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
+        hit = self._scene.run(origins, dirs, output=1)
+        prim = hit["primID"]
+        ok = prim >= 0
+        if not ok.any():
+            return Trace(cam, mask, depth, radiance, label)
+        prim = prim[ok]
+        d = dirs[ok]
+        tfar = hit["tfar"][ok]
+        u, v = hit["u"][ok], hit["v"][ok]
+        sp = self.specimen
+        points = cam.center[None, :] + d.astype(np.float64) * tfar[:, None]
+        tri = sp.faces[prim]
+        n = ((1 - u - v)[:, None] * self._vnormals[tri[:, 0]] + u[:, None] * self._vnormals[tri[:, 1]]
+             + v[:, None] * self._vnormals[tri[:, 2]])
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        cosv = np.abs(np.einsum("ij,ij->i", n, d))  # two-sided: wings and thin slabs
+        labels = sp.labels[prim]
+        albedo = sp.albedo(points, labels)
+        spec = np.array([m.specular for m in sp.materials], np.float32)[labels]
+        # The dome lights from every direction around the camera: soft, mostly frontal.
+        shade = 0.35 + 0.65 * cosv + spec * cosv**24
+        rad = albedo * shade[:, None]
+        zc = (points @ cam.R.T + cam.t)[:, 2]
+
+        flat = np.zeros((r1 - r0) * (c1 - c0), bool)
+        flat[ok] = True
+        sub = flat.reshape(r1 - r0, c1 - c0)
+        mask[r0:r1, c0:c1] = sub
+        dview = depth[r0:r1, c0:c1]
+        dview[sub] = zc
+        rview = radiance[r0:r1, c0:c1]
+        rview[sub] = rad
+        lview = label[r0:r1, c0:c1]
+        lview[sub] = labels
+        return Trace(cam, mask, depth, radiance, label)
+
+    # ------------------------------------------------------------------ optics
+
+    def _dome_background(self) -> np.ndarray:
+        cam = self.config.camera
+        rows = np.linspace(-1.0, 1.0, cam.height_px, dtype=np.float32)[:, None]
+        grad = DOME_RADIANCE * (1.0 + 0.04 * -rows)  # a little brighter towards the top
+        return np.repeat(np.broadcast_to(grad, (cam.height_px, cam.width_px))[:, :, None], 3, axis=2).copy()
+
+    def _vignetting(self) -> np.ndarray:
+        cam = self.config.camera
+        yy, xx = np.mgrid[0:cam.height_px, 0:cam.width_px].astype(np.float32)
+        cx, cy = cam.width_px / 2.0, cam.height_px / 2.0
+        r2 = ((xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2) / (cx**2 + cy**2)
+        return (1.0 - VIGNETTING * r2)[:, :, None]
+
+    def defocus(self, tr: Trace) -> np.ndarray:
+        """Linear radiance with thin-lens depth of field, over the dome."""
+        out = self._background.copy()
+        if not tr.mask.any():
+            return out
+        coc_all = circle_of_confusion_px(self.config.camera, tr.depth[tr.mask])
+        edges = _blur_bin_edges(float(coc_all.min()), float(coc_all.max()))
+        # Work inside the specimen's box, grown by the widest blur it can spread.
+        reach = int(np.ceil(3 * np.abs(edges).max() / 4.0)) + 3
+        R0, R1, C0, C1 = _bbox(tr.mask, reach)
+        mask = tr.mask[R0:R1, C0:C1]
+        radiance = tr.radiance[R0:R1, C0:C1]
+        canvas = out[R0:R1, C0:C1]
+        bins = np.full(mask.shape, -1, np.int32)
+        bins[mask] = np.clip(np.searchsorted(edges, coc_all) - 1, 0, len(edges) - 2)
+        present = np.unique(bins[mask])
+        # Far to near: the circle of confusion grows with depth behind the focus.
+        for b in present[::-1]:
+            centre = 0.5 * (edges[b] + edges[b + 1])
+            sigma = abs(centre) / 4.0  # Gaussian with the blur disk's second moment
+            layer = bins == b
+            if sigma < 0.3:
+                canvas[layer] = radiance[layer]
+                continue
+            r0, r1, c0, c1 = _bbox(layer, int(np.ceil(3 * sigma)) + 2)
+            lay = layer[r0:r1, c0:c1]
+            nearer = bins[r0:r1, c0:c1] == b - 1
+            if nearer.any():
+                k = 2 * int(np.ceil(2 * sigma)) + 1
+                grown = cv2.dilate(lay.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+                cover = lay | (nearer & grown.astype(bool))
+            else:
+                cover = lay
+            rgba = np.concatenate([radiance[r0:r1, c0:c1] * cover[:, :, None], cover[:, :, None]], axis=2)
+            rgba = _gaussian(rgba.astype(np.float32), sigma)
+            region = canvas[r0:r1, c0:c1]
+            region *= 1.0 - rgba[:, :, 3:4]
+            region += rgba[:, :, :3]
+        return out
+
+    # ------------------------------------------------------------------ sensor
+
+    def expose(self, radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Linear sensor: electrons, noise, full-well clipping, gain, WB, gamma, quantisation."""
+        cam, sim = self.config.camera, self.config.simulation
+        frac = radiance * self._vignette * (cam.exposure_us / sim.exposure_for_full_well_us)
+        electrons = np.minimum(frac * sim.full_well_e, sim.full_well_e)
+        if rng is not None:
+            noise = rng.standard_normal(electrons.shape, dtype=np.float32)
+            electrons = electrons + noise * np.sqrt(np.maximum(electrons, 0) + sim.read_noise_e**2)
+        signal = electrons / sim.full_well_e * (10.0 ** (cam.gain_db / 20.0))
+        wb = np.array([cam.white_balance.red, 1.0, cam.white_balance.blue], np.float32)
+        signal = np.clip(signal * wb, 0.0, 1.0) ** cam.gamma
+        top = 255 if cam.bit_depth == 8 else 65535
+        dtype = np.uint8 if cam.bit_depth == 8 else np.uint16
+        return np.round(signal * top).astype(dtype)
+
+    # ------------------------------------------------------------------ public
+
+    def capture(self, x_deg: float, y_deg: float, z_mm: float, rng: np.random.Generator | None = None) -> Capture:
+        """A raw capture: defocused, noisy (when ``rng`` is given), quantised RGB."""
+        tr = self.trace(self.camera(x_deg, y_deg, z_mm))
+        return Capture(self.expose(self.defocus(tr), rng), tr, z_mm)
+
+    def all_in_focus(self, x_deg: float, y_deg: float, z_mm: float) -> Capture:
+        """Ground truth: the same view with everything in focus and no noise."""
+        tr = self.trace(self.camera(x_deg, y_deg, z_mm))
+        lin = self._background.copy()
+        lin[tr.mask] = tr.radiance[tr.mask]
+        return Capture(self.expose(lin, None), tr, z_mm)
+
+
+def _blur_bin_edges(lo: float, hi: float) -> np.ndarray:
+    """Layer edges in signed blur diameter (px): 1 px wide near focus, 25 % wider beyond."""
+    pos = [0.5]
+    while pos[-1] < hi:
+        pos.append(pos[-1] + max(1.0, 0.25 * pos[-1]))
+    neg = [-0.5]
+    while neg[-1] > lo:
+        neg.append(neg[-1] - max(1.0, 0.25 * -neg[-1]))
+    return np.array(sorted(neg) + pos, dtype=np.float32)
+
+
+def _bbox(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    H, W = mask.shape
+    return max(rows[0] - pad, 0), min(rows[-1] + pad + 1, H), max(cols[0] - pad, 0), min(cols[-1] + pad + 1, W)
+
+
+def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur; wide kernels run on a downsampled copy (same result, far cheaper)."""
+    if sigma <= 3.0:
+        return cv2.GaussianBlur(img, (0, 0), sigma)
+    f = int(2 ** np.floor(np.log2(sigma / 1.5)))
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (max(w // f, 1), max(h // f, 1)), interpolation=cv2.INTER_AREA)
+    # Box downsampling and linear upsampling add about (f/2)^2 of variance.
+    small = cv2.GaussianBlur(small, (0, 0), np.sqrt(sigma**2 - (f / 2.0) ** 2) / f)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
