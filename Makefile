@@ -12,7 +12,7 @@ SYSTEM_PACKAGES := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 l
 .PHONY: demo demo-quick test test-all benchmarks system-packages clean
 
 demo: $(STAMP)
-	$(BIN)/scant demo --out $(DEMO_OUT) --overwrite
+	$(BIN)/scant demo --out $(DEMO_OUT) --overwrite $(DEMO_FLAGS)
 
 demo-quick: $(STAMP)
 	$(BIN)/scant demo --quick --out $(DEMO_OUT) --overwrite

@@ -63,6 +63,8 @@ class SyntheticCamera:
         self._scene = rtcs.EmbreeScene()
         TriangleMesh(self._scene, sp.vertices.astype(np.float32), sp.faces.astype(np.int32))
         self._vnormals = sp.vertex_normals().astype(np.float32)
+        self._fnormals = np.asarray(sp.mesh.face_normals, np.float32)
+        self._smooth = np.array([m.smooth for m in sp.materials], bool)
         self._background = self._dome_background()
         self._vignette = self._vignetting()
 
@@ -71,25 +73,66 @@ class SyntheticCamera:
     def camera(self, x_deg: float, y_deg: float, z_mm: float) -> PinholeCamera:
         return gimbal_camera(self.config, x_deg, y_deg, z_mm)
 
+    def _footprint(self, cam: PinholeCamera) -> tuple[int, int, int, int] | None:
+        """Pixel box (r0, r1, c0, c1) that holds the projected specimen, or None."""
+        uv, z = cam.project(self.specimen.vertices)
+        if not np.any(z > 0):
+            return None
+        uv = uv[z > 0]
+        c0, r0 = np.floor(uv.min(axis=0)).astype(int) - 2
+        c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + 2
+        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, cam.width), min(r1, cam.height)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return r0, r1, c0, c1
+
+    def _cast(self, cam: PinholeCamera, rows: np.ndarray, cols: np.ndarray):
+        """Embree first hits for rays through (fractional) pixel positions."""
+        dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
+        origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
+        return dirs, self._scene.run(origins, dirs, output=1)
+
+    def coverage(self, cam: PinholeCamera, samples: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth silhouette: pixels any part of which the specimen covers.
+
+        ``samples`` x ``samples`` rays per pixel, so legs thinner than a pixel
+        are still in the mask. Returns the mask and the nearest depth (NaN off it).
+        """
+        mask = np.zeros((cam.height, cam.width), bool)
+        depth = np.full((cam.height, cam.width), np.nan, np.float32)
+        box = self._footprint(cam)
+        if box is None:
+            return mask, depth
+        r0, r1, c0, c1 = box
+        rows, cols = np.mgrid[r0:r1, c0:c1]
+        best = np.full(rows.shape, np.inf, np.float32)
+        for i in range(samples):
+            for j in range(samples):
+                off_r, off_c = (i + 0.5) / samples - 0.5, (j + 0.5) / samples - 0.5
+                dirs, hit = self._cast(cam, rows + off_r, cols + off_c)
+                ok = hit["primID"] >= 0
+                zc = np.full(ok.shape, np.inf, np.float32)
+                # Camera depth = ray length times the ray's forward component.
+                zc[ok] = hit["tfar"][ok] * (dirs[ok] @ cam.R[2].astype(np.float32))
+                best = np.minimum(best, zc.reshape(rows.shape))
+        found = np.isfinite(best)
+        mask[r0:r1, c0:c1] = found
+        depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
+        return mask, depth
+
     def trace(self, cam: PinholeCamera) -> Trace:
+        """One ray per pixel centre: what the camera's pixels see."""
         H, W = cam.height, cam.width
         mask = np.zeros((H, W), bool)
         depth = np.full((H, W), np.nan, np.float32)
         radiance = np.zeros((H, W, 3), np.float32)
         label = np.full((H, W), -1, np.int16)
-        uv, z = cam.project(self.specimen.vertices)
-        if not np.any(z > 0):
+        box = self._footprint(cam)
+        if box is None:
             return Trace(cam, mask, depth, radiance, label)
-        uv = uv[z > 0]
-        c0, r0 = np.floor(uv.min(axis=0)).astype(int) - 2
-        c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + 2
-        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, W), min(r1, H)
-        if c0 >= c1 or r0 >= r1:
-            return Trace(cam, mask, depth, radiance, label)
+        r0, r1, c0, c1 = box
         rows, cols = np.mgrid[r0:r1, c0:c1]
-        dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
-        origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
-        hit = self._scene.run(origins, dirs, output=1)
+        dirs, hit = self._cast(cam, rows, cols)
         prim = hit["primID"]
         ok = prim >= 0
         if not ok.any():
@@ -104,6 +147,8 @@ class SyntheticCamera:
         n = ((1 - u - v)[:, None] * self._vnormals[tri[:, 0]] + u[:, None] * self._vnormals[tri[:, 1]]
              + v[:, None] * self._vnormals[tri[:, 2]])
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        faceted = ~self._smooth[sp.labels[prim]]
+        n[faceted] = self._fnormals[prim[faceted]]
         cosv = np.abs(np.einsum("ij,ij->i", n, d))  # two-sided: wings and thin slabs
         labels = sp.labels[prim]
         albedo = sp.albedo(points, labels)

@@ -76,9 +76,11 @@ def _render_view(root: str, index: int, x: float, y: float) -> tuple[int, list[d
     z_ref = reference_slice(config)
     gt = sc.all_in_focus(x, y, z_ref)
     write_image(paths.gt_edof(view), gt.image)
-    write_image(paths.gt_mask(view), (gt.trace.mask * 255).astype(np.uint8))
+    # Masks count every pixel the specimen touches, so sub-pixel tarsi are in them.
+    mask, depth = sc.coverage(gt.trace.camera, samples=2)
+    write_image(paths.gt_mask(view), (mask * 255).astype(np.uint8))
     paths.gt_depth(view).parent.mkdir(parents=True, exist_ok=True)
-    np.save(paths.gt_depth(view), gt.trace.depth)
+    np.save(paths.gt_depth(view), depth)
     cam = gt.trace.camera
     entry = {
         "view": view, "x_deg": x, "y_deg": y, "reference_z_mm": z_ref,
@@ -147,7 +149,9 @@ def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progr
         "units": "mm",
         "frame": "specimen: pin along +Z through the rotation centre (origin)",
         "convention": "OpenCV/COLMAP: x right, y down, z forward; p_cam = R p_world + t; pixel centres at +0.5",
-        "depth": "ground_truth/depth/<view>.npy: camera z (mm) per pixel at the reference slice, NaN on background",
+        "depth": "ground_truth/depth/<view>.npy: nearest camera z (mm) in each pixel at the reference slice, "
+                 "NaN on background",
+        "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers any part of the pixel (2x2 rays)",
         "sensor": {"width_mm": config.camera.sensor_width_mm, "height_mm": config.camera.sensor_height_mm,
                    "focal_length_mm": config.camera.focal_length_mm,
                    "focus_distance_mm": config.camera.focus_distance_mm,

@@ -21,7 +21,9 @@ class Material:
     contrast: float = 0.45  # texture modulation depth
     frequency: float = 0.6  # base texture frequency (1/mm)
     veins: float = 0.0  # dark vein lines (wings)
+    micro: float = 0.35  # microsculpture: fine granules about 0.1 mm across
     specular: float = 0.0
+    smooth: bool = True  # interpolate vertex normals (curved parts); False: flat faces (slabs, blocks)
 
 
 @dataclass
@@ -54,6 +56,10 @@ class Specimen:
             # Spots at a coarser scale give distinct, matchable features.
             spots = fractal_noise(p, mat.frequency * 0.7, 2, self.seed * 7919 + int(li) * 31 + 5000)
             shade = 1.0 + mat.contrast * (2.0 * n - 1.0)
+            if mat.micro > 0:
+                # Cuticle microsculpture: detail at a few pixels, what focus and matching need.
+                m = fractal_noise(p, 7.0, 2, self.seed * 7919 + int(li) * 31 + 9000, gain=0.6)
+                shade = shade * (1.0 + mat.micro * (2.0 * m - 1.0) * 2.0)
             if mat.specular == 0:
                 shade *= np.where(spots > 0.62, 0.55, 1.0)
             if mat.veins > 0:
@@ -263,9 +269,9 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
     for name in labels:
         key = name.split("_")[0]
         if key == "wing":
-            materials.append(Material(base[key], contrast=0.15, frequency=1.2, veins=0.7))
+            materials.append(Material(base[key], contrast=0.15, frequency=1.2, veins=0.7, micro=0.15, smooth=False))
         elif key == "pin":
-            materials.append(Material(base[key], contrast=0.05, frequency=2.0, specular=0.5))
+            materials.append(Material(base[key], contrast=0.05, frequency=2.0, specular=0.5, micro=0.0))
         else:
             materials.append(Material(base[key], contrast=0.65, frequency=1.0 if key in ("leg", "antenna") else 0.7))
     return Specimen(verts, faces, lab, labels, materials, seed=seed,
@@ -306,7 +312,7 @@ def make_gauge_blocks(seed: int = 0, steps_mm: tuple[float, ...] = GAUGE_STEPS_M
     verts, faces, lab = _assemble(parts, names)
     verts = verts - np.array([0.0, 0.0, 1.5])  # centre the blocks' height on the origin
     speckle = (0.6, 0.58, 0.55)
-    materials = [Material(speckle, contrast=0.7, frequency=1.5) for _ in names[:-1]] + [
+    materials = [Material(speckle, contrast=0.7, frequency=1.5, smooth=False) for _ in names[:-1]] + [
         Material((0.55, 0.55, 0.58), contrast=0.05, frequency=2.0)
     ]
     return Specimen(verts, faces, lab, names, materials, seed=seed,

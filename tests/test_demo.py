@@ -1,0 +1,106 @@
+"""`make demo` writes the project-folder layout, and its ground truth agrees with itself."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from scant_core.cli import demo_config
+from scant_core.config import load_config
+from scant_core.meshio import read_labelled_ply
+from scant_core.project import Manifest, ProjectPaths, parse_slice_name, parse_view_name, read_image, view_name
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "project"
+    # The README's command, through the Makefile; -o: the environment is already set up.
+    run = subprocess.run(
+        ["make", "-o", ".venv/.scant-installed", "demo", f"DEMO_OUT={out}", "DEMO_FLAGS=--quick"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    return out, run.stdout + run.stderr
+
+
+def test_demo_writes_the_project_layout(project):
+    out, log = project
+    paths = ProjectPaths(out)
+    cfg = load_config(paths.config)
+    assert cfg == demo_config(quick=True, seed=0, scene="arthropod")
+    views = [view_name(x, y) for x, y in cfg.views()]
+    slices = cfg.slices()
+    assert sorted(p.name for p in paths.raw.iterdir()) == sorted(views)
+    records = Manifest(paths.manifest).read()
+    assert len(records) == len(views) * len(slices)
+    for rec in records:
+        f = out / rec["file"]
+        assert f.is_file() and f.parent.name == rec["view"]
+        assert parse_view_name(rec["view"]) == (rec["x_deg"], rec["y_deg"])
+        assert parse_slice_name(f.name) == pytest.approx(rec["z_mm"])
+        assert rec["z_steps"] == cfg.hardware.z.to_microsteps(rec["z_mm"])
+    img = read_image(out / records[0]["file"])
+    assert img.shape == (cfg.camera.height_px, cfg.camera.width_px, 3) and img.dtype == np.uint8
+    # Scan order: X outer, Y inner, Z innermost.
+    assert [r["view"] for r in records[:: len(slices)]] == views
+    gt = paths.ground_truth
+    for v in views:
+        assert paths.gt_edof(v).is_file() and paths.gt_mask(v).is_file() and paths.gt_depth(v).is_file()
+    assert paths.gt_mesh.is_file() and paths.gt_cameras.is_file()
+    cams = json.loads(paths.gt_cameras.read_text())
+    assert [c["view"] for c in cams["views"]] == views
+    assert "wrote" in log and str(out) in log.replace("\n", "")
+    assert (gt / "edof").is_dir()
+
+
+def test_ground_truth_files_agree(project):
+    out, _ = project
+    paths = ProjectPaths(out)
+    cams = json.loads(paths.gt_cameras.read_text())
+    for entry in cams["views"]:
+        v = entry["view"]
+        mask = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_UNCHANGED)
+        depth = np.load(paths.gt_depth(v))
+        assert set(np.unique(mask)) <= {0, 255}
+        assert np.array_equal(mask == 255, np.isfinite(depth))
+        assert np.nanmin(depth) > 0
+        edof = read_image(paths.gt_edof(v))
+        assert edof.shape[:2] == mask.shape
+
+
+def test_mesh_vertices_project_inside_the_mask(project):
+    out, _ = project
+    paths = ProjectPaths(out)
+    verts, faces, labels, names = read_labelled_ply(paths.gt_mesh)
+    assert "pin" in names and len(labels) == len(faces)
+    tm = trimesh.load(paths.gt_mesh, process=False)  # any PLY reader gets the geometry
+    np.testing.assert_allclose(np.asarray(tm.vertices), verts, atol=1e-5)
+    body = np.unique(faces[labels != names.index("pin")])
+    cams = json.loads(paths.gt_cameras.read_text())
+    for entry in cams["views"]:
+        c = entry["camera"]
+        K, R, t = np.array(c["K"]), np.array(c["R"]), np.array(c["t"])
+        mask = cv2.imread(str(paths.gt_mask(entry["view"])), cv2.IMREAD_UNCHANGED) > 0
+        # A vertex on the silhouette may sit just outside the pixel centres.
+        grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        pc = verts @ R.T + t
+        uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        ij = np.floor(uv).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < c["width"]) & (ij[:, 1] >= 0) & (ij[:, 1] < c["height"])
+        assert inside[body].all(), f"{entry['view']}: the specimen leaves the frame"
+        hits = grown[ij[inside, 1], ij[inside, 0]]
+        assert hits.all(), f"{entry['view']}: {np.sum(~hits)} vertices project outside the mask"
+
+
+def test_demo_refuses_to_overwrite_a_scan(project):
+    out, _ = project
+    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "demo", "--quick", "--out", str(out)],
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert f"{out}: already holds a scan" in " ".join(run.stderr.split())
