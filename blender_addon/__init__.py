@@ -1,0 +1,24 @@
+"""scant for Blender: a thin UI over scant_core (scanning, processing) plus mesh post-processing.
+
+Layers, as in MolecularNodes: ``properties`` (the one PointerProperty on the
+scene), ``operators/`` (thin: read properties, call one scant_core function,
+report), ``panels/`` (layout only).
+"""
+
+import bpy
+
+from . import operators, panels, properties
+
+CLASSES = [*properties.CLASSES, *operators.CLASSES, *panels.CLASSES]
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.scant = bpy.props.PointerProperty(type=properties.SCANT_PG_settings)
+
+
+def unregister():
+    del bpy.types.Scene.scant
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
