@@ -52,7 +52,7 @@ def test_extension_manifest_validates():
     import sys
     from pathlib import Path
 
-    tool = Path(bpy.__file__).parent / "5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py"
+    tool = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core/bl_pkg/cli/blender_ext.py"
     addon_dir = Path(__file__).resolve().parents[1] / "blender_addon"
     run = subprocess.run([sys.executable, str(tool), "validate", str(addon_dir)], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
