@@ -67,6 +67,7 @@ class SyntheticCamera:
         self._smooth = np.array([m.smooth for m in sp.materials], bool)
         self._background = self._dome_background()
         self._vignette = self._vignetting()
+        self._rays_cam: dict = {}
 
     # ------------------------------------------------------------------ geometry
 
@@ -86,9 +87,23 @@ class SyntheticCamera:
             return None
         return r0, r1, c0, c1
 
-    def _cast(self, cam: PinholeCamera, rows: np.ndarray, cols: np.ndarray):
-        """Embree first hits for rays through (fractional) pixel positions."""
-        dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
+    def _pixel_rays_cam(self, cam: PinholeCamera) -> np.ndarray:
+        """Unit camera-frame rays through every pixel centre (same K for every capture)."""
+        key = (cam.width, cam.height, tuple(cam.K.ravel()))
+        if key not in self._rays_cam:
+            rows, cols = np.mgrid[0:cam.height, 0:cam.width]
+            d = np.stack([(cols + 0.5 - cam.K[0, 2]) / cam.K[0, 0], (rows + 0.5 - cam.K[1, 2]) / cam.K[1, 1],
+                          np.ones(rows.shape)], axis=-1)
+            self._rays_cam = {key: (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)}
+        return self._rays_cam[key]
+
+    def _cast(self, cam: PinholeCamera, rows: np.ndarray, cols: np.ndarray, box=None):
+        """Embree first hits for rays through (fractional) pixel positions, or a whole pixel box."""
+        if box is not None:
+            r0, r1, c0, c1 = box
+            dirs = self._pixel_rays_cam(cam)[r0:r1, c0:c1].reshape(-1, 3) @ cam.R.astype(np.float32)
+        else:
+            dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
         origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
         return dirs, self._scene.run(origins, dirs, output=1)
 
@@ -131,8 +146,7 @@ class SyntheticCamera:
         if box is None:
             return Trace(cam, mask, depth, radiance, label)
         r0, r1, c0, c1 = box
-        rows, cols = np.mgrid[r0:r1, c0:c1]
-        dirs, hit = self._cast(cam, rows, cols)
+        dirs, hit = self._cast(cam, None, None, box)
         prim = hit["primID"]
         ok = prim >= 0
         if not ok.any():
@@ -192,6 +206,7 @@ class SyntheticCamera:
             return out
         coc_all = circle_of_confusion_px(self.config.camera, tr.depth[tr.mask])
         edges = _blur_bin_edges(float(coc_all.min()), float(coc_all.max()))
+        del coc_all
         # Work inside the specimen's box, grown by the widest blur it can spread.
         reach = int(np.ceil(3 * np.abs(edges).max() / 4.0)) + 3
         R0, R1, C0, C1 = _bbox(tr.mask, reach)
@@ -199,27 +214,39 @@ class SyntheticCamera:
         radiance = tr.radiance[R0:R1, C0:C1]
         canvas = out[R0:R1, C0:C1]
         bins = np.full(mask.shape, -1, np.int32)
-        bins[mask] = np.clip(np.searchsorted(edges, coc_all) - 1, 0, len(edges) - 2)
-        present = np.unique(bins[mask])
+        rr, cc = np.nonzero(mask)
+        pix_bin = np.clip(np.searchsorted(edges, circle_of_confusion_px(
+            self.config.camera, tr.depth[R0:R1, C0:C1][rr, cc])) - 1, 0, len(edges) - 2)
+        bins[rr, cc] = pix_bin
+        order = np.argsort(pix_bin, kind="stable")
+        present, starts = np.unique(pix_bin[order], return_index=True)
+        ends = np.r_[starts[1:], len(order)]
+        H, W = mask.shape
         # Far to near: the circle of confusion grows with depth behind the focus.
-        for b in present[::-1]:
+        for b, i0, i1 in zip(present[::-1], starts[::-1], ends[::-1]):
+            idx = order[i0:i1]
+            lr, lc = rr[idx], cc[idx]
             centre = 0.5 * (edges[b] + edges[b + 1])
             sigma = abs(centre) / 4.0  # Gaussian with the blur disk's second moment
-            layer = bins == b
             if sigma < 0.3:
-                canvas[layer] = radiance[layer]
+                canvas[lr, lc] = radiance[lr, lc]
                 continue
-            r0, r1, c0, c1 = _bbox(layer, int(np.ceil(3 * sigma)) + 2)
-            lay = layer[r0:r1, c0:c1]
+            pad = int(np.ceil(3 * sigma)) + 2
+            r0, r1 = max(lr.min() - pad, 0), min(lr.max() + pad + 1, H)
+            c0, c1 = max(lc.min() - pad, 0), min(lc.max() + pad + 1, W)
+            lay = np.zeros((r1 - r0, c1 - c0), np.uint8)
+            lay[lr - r0, lc - c0] = 1
             nearer = bins[r0:r1, c0:c1] == b - 1
             if nearer.any():
                 k = 2 * int(np.ceil(2 * sigma)) + 1
-                grown = cv2.dilate(lay.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-                cover = lay | (nearer & grown.astype(bool))
+                grown = cv2.dilate(lay, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+                cover = (lay | (nearer & grown.astype(bool))).astype(np.float32)
             else:
-                cover = lay
-            rgba = np.concatenate([radiance[r0:r1, c0:c1] * cover[:, :, None], cover[:, :, None]], axis=2)
-            rgba = _gaussian(rgba.astype(np.float32), sigma)
+                cover = lay.astype(np.float32)
+            rgba = np.empty((r1 - r0, c1 - c0, 4), np.float32)
+            rgba[:, :, :3] = radiance[r0:r1, c0:c1] * cover[:, :, None]
+            rgba[:, :, 3] = cover
+            rgba = _gaussian(rgba, sigma)
             region = canvas[r0:r1, c0:c1]
             region *= 1.0 - rgba[:, :, 3:4]
             region += rgba[:, :, :3]
@@ -233,14 +260,40 @@ class SyntheticCamera:
         frac = radiance * self._vignette * (cam.exposure_us / sim.exposure_for_full_well_us)
         electrons = np.minimum(frac * sim.full_well_e, sim.full_well_e)
         if rng is not None:
-            noise = rng.standard_normal(electrons.shape, dtype=np.float32)
+            noise = self._noise(rng, electrons.shape)
             electrons = electrons + noise * np.sqrt(np.maximum(electrons, 0) + sim.read_noise_e**2)
         signal = electrons / sim.full_well_e * (10.0 ** (cam.gain_db / 20.0))
         wb = np.array([cam.white_balance.red, 1.0, cam.white_balance.blue], np.float32)
-        signal = np.clip(signal * wb, 0.0, 1.0) ** cam.gamma
-        top = 255 if cam.bit_depth == 8 else 65535
-        dtype = np.uint8 if cam.bit_depth == 8 else np.uint16
-        return np.round(signal * top).astype(dtype)
+        # Gamma through a 16-bit lookup table: exact to the output's precision, far cheaper than pow.
+        code = np.empty(signal.shape, np.uint16)
+        np.multiply(np.clip(signal * wb, 0.0, 1.0), 65535.0, out=signal)
+        np.rint(signal, out=signal)
+        code[...] = signal
+        return self._gamma_lut(cam.gamma, cam.bit_depth)[code]
+
+    _NOISE_BANK = 1 << 23
+
+    def _noise(self, rng: np.random.Generator, shape: tuple) -> np.ndarray:
+        """Unit Gaussian noise: a random window into a bank drawn once (i.i.d. within a frame).
+
+        Drawing 2.4 M normals costs 20 ms a frame; a window into an 8 M bank costs 2 ms,
+        and frames start at independent random offsets.
+        """
+        n = int(np.prod(shape))
+        if n > self._NOISE_BANK // 2:
+            return rng.standard_normal(shape, dtype=np.float32)
+        bank = getattr(self, "_bank", None)
+        if bank is None:
+            bank = self._bank = np.random.default_rng(self.config.simulation.seed + 12345).standard_normal(
+                self._NOISE_BANK, dtype=np.float32)
+        start = int(rng.integers(0, self._NOISE_BANK - n))
+        return bank[start:start + n].reshape(shape)
+
+    @staticmethod
+    def _gamma_lut(gamma: float, bit_depth: int) -> np.ndarray:
+        top = 255 if bit_depth == 8 else 65535
+        lut = np.round((np.arange(65536) / 65535.0) ** gamma * top)
+        return lut.astype(np.uint8 if bit_depth == 8 else np.uint16)
 
     # ------------------------------------------------------------------ public
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from .texture import fractal_noise
+from .texture import fractal_noise, value_noise
 
 
 @dataclass(frozen=True)
@@ -52,13 +52,13 @@ class Specimen:
             sel = labels == li
             mat = self.materials[li]
             p = points[sel]
-            n = fractal_noise(p, mat.frequency, 6, self.seed * 7919 + int(li) * 31, gain=0.75)
+            n = fractal_noise(p, mat.frequency, 5, self.seed * 7919 + int(li) * 31, gain=0.75)
             # Spots at a coarser scale give distinct, matchable features.
-            spots = fractal_noise(p, mat.frequency * 0.7, 2, self.seed * 7919 + int(li) * 31 + 5000)
+            spots = value_noise(p, mat.frequency * 0.7, self.seed * 7919 + int(li) * 31 + 5000)
             shade = 1.0 + mat.contrast * (2.0 * n - 1.0)
             if mat.micro > 0:
                 # Cuticle microsculpture: detail at a few pixels, what focus and matching need.
-                m = fractal_noise(p, 7.0, 2, self.seed * 7919 + int(li) * 31 + 9000, gain=0.6)
+                m = value_noise(p, 7.0, self.seed * 7919 + int(li) * 31 + 9000)
                 shade = shade * (1.0 + mat.micro * (2.0 * m - 1.0) * 2.0)
             if mat.specular == 0:
                 shade *= np.where(spots > 0.62, 0.55, 1.0)
