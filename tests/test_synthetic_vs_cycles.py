@@ -71,8 +71,9 @@ def test_cycles_silhouette_matches_ground_truth_mask(tmp_path, view):
     theirs = alpha >= 128
     ours = sc.trace(cam).mask
     iou = (theirs & ours).sum() / (theirs | ours).sum()
-    assert iou > 0.95, f"IoU with Cycles {iou:.3f}"
-    # Same place, not just same area: centroids within a fifth of a pixel.
+    assert iou > 0.97, f"IoU with Cycles {iou:.3f}"
+    # Same place, not just same area: centroids agree well inside half a pixel
+    # (a half-pixel convention slip would show as 0.5).
     c_ours = np.argwhere(ours).mean(0)
     c_theirs = np.argwhere(theirs).mean(0)
-    assert np.abs(c_ours - c_theirs).max() < 0.2
+    assert np.abs(c_ours - c_theirs).max() < 0.35
