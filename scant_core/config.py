@@ -395,7 +395,7 @@ class ScanConfig(_Model):
                         f"(allowed range {cal.range_text()})"
                     )
         if problems:
-            raise ValueError("; ".join(problems))
+            raise ValueError("\n".join(problems))  # one line each; they name their own keys
         return self
 
     # Views in scan order: X outer, Y inner; Y keeps its sign and unit in names.
@@ -456,6 +456,8 @@ def _format_error(err: dict, source: str) -> str:
             close = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1)
             hint = f" (did you mean {close[0]}?)" if close else f" (allowed keys: {', '.join(model.model_fields)})"
         return f"{source}: {key}: unknown key{hint}"
+    if not loc:  # whole-document checks name their keys themselves
+        return "\n".join(f"{source}: {line}" for line in msg.splitlines())
     got = err.get("input")
     got_text = "" if err["type"] == "missing" or isinstance(got, dict) else f" (got {got!r})"
     return f"{source}: {key}: {msg}{got_text}"
@@ -471,7 +473,7 @@ def validate_config(raw: Any, source: str = "<config>") -> ScanConfig:
     try:
         return ScanConfig.model_validate(raw)
     except ValidationError as exc:
-        raise ConfigError([_format_error(e, source) for e in exc.errors()]) from None
+        raise ConfigError([line for e in exc.errors() for line in _format_error(e, source).splitlines()]) from None
 
 
 def load_config(path: str | Path) -> ScanConfig:

@@ -196,3 +196,14 @@ def test_import_reference_rejects_bad_values(tmp_path):
     doc["scanner_settings"]["z_max"] = 4000  # beyond the Z switch at 0
     with pytest.raises(ConfigError, match=r"scan\.z\.max_mm: 10 is outside hardware\.z soft limits"):
         import_reference_config(write_yaml(tmp_path / "bad2.yaml", doc))
+
+
+def test_cross_section_errors_are_one_line_each(tmp_path):
+    doc = _doc_with(("scan", "z"), {"min_mm": -200.0, "max_mm": 5.0, "step_mm": 1.0})
+    path = write_yaml(tmp_path / "scan.yaml", doc)
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert exc.value.lines == [
+        f"{path}: scan.z.min_mm: -200 is outside hardware.z soft limits (allowed range [-112.5, 0] mm)",
+        f"{path}: scan.z.max_mm: 5 is outside hardware.z soft limits (allowed range [-112.5, 0] mm)",
+    ]

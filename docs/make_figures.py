@@ -1,0 +1,83 @@
+"""Make the pictures in docs/ from the project's own synthetic scanner.
+
+    .venv/bin/python docs/make_figures.py
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from scant_core.config import ScanConfig  # noqa: E402
+from scant_core.synthetic import SyntheticCamera  # noqa: E402
+from scant_core.synthetic.scan import reference_slice  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "img"
+
+
+def label(img: np.ndarray, text: str) -> np.ndarray:
+    img = img.copy()
+    cv2.rectangle(img, (0, 0), (img.shape[1], 26), (255, 255, 255), -1)
+    cv2.putText(img, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def synthetic_stack_figure() -> Path:
+    cfg = ScanConfig()
+    cfg.camera.gamma = 0.6
+    cfg.camera.exposure_us = 30000.0
+    sc = SyntheticCamera(cfg)
+    x, y = 20.0, 60.0
+    zs = cfg.slices()
+    rng = np.random.default_rng(0)
+    picks = [zs[1], zs[4], zs[7], zs[10]]
+    tiles = []
+    for z in picks:
+        img = sc.capture(x, y, z, rng).image
+        off = cfg.camera.focus_distance_mm - cfg.hardware.geometry.pupil_distance.at(z)
+        tiles.append(label(img, f"raw slice z = {z:+.1f} mm (focus {off:+.1f} mm from centre)"))
+    z_ref = reference_slice(cfg)
+    gt = sc.all_in_focus(x, y, z_ref)
+    mask, depth = sc.coverage(gt.trace.camera, samples=2)
+    d = np.where(mask, depth, np.nan)
+    lo, hi = np.nanpercentile(d, [1, 99])
+    dn = np.nan_to_num((d - lo) / (hi - lo), nan=1.0)
+    depth_img = cv2.applyColorMap((np.clip(dn, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[:, :, ::-1]
+    depth_img[~mask] = 255
+    mask_img = np.repeat((mask * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    tiles += [label(gt.image, "ground truth: all in focus"), label(mask_img, "ground truth: mask"),
+              label(depth_img, f"ground truth: depth {lo:.0f}..{hi:.0f} mm (near = dark)")]
+    blank = np.full_like(tiles[0], 255)
+    tiles.append(blank)
+    rows = [np.hstack(tiles[i:i + 4]) for i in (0, 4)]
+    fig = np.vstack(rows)
+    fig = cv2.resize(fig, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    path = OUT / "synthetic-stack.jpg"
+    cv2.imwrite(str(path), fig[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return path
+
+
+def depth_of_field_figure() -> Path:
+    """One detail crop across the stack: the in-focus band moves with Z."""
+    cfg = ScanConfig()
+    cfg.camera.gamma = 0.6
+    cfg.camera.exposure_us = 30000.0
+    sc = SyntheticCamera(cfg)
+    crops = []
+    for z in cfg.slices()[::2]:
+        img = sc.capture(20.0, 60.0, z, np.random.default_rng(1)).image
+        crops.append(label(img[250:500, 380:680], f"z = {z:+.1f} mm"))
+    path = OUT / "synthetic-dof-crops.jpg"
+    cv2.imwrite(str(path), np.hstack(crops)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return path
+
+
+if __name__ == "__main__":
+    OUT.mkdir(parents=True, exist_ok=True)
+    for p in (synthetic_stack_figure(), depth_of_field_figure()):
+        print("wrote", p)
