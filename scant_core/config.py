@@ -76,7 +76,9 @@ class AxisCalibration(_Model):
     soft_max: float | None = Field(None, description="Highest allowed position (deg or mm); None: unlimited.")
     has_limit_switch: bool = False
     home_direction: HomeDirection | None = Field(None, description="Direction towards the limit switch.")
-    home_position: float = Field(0.0, description="Axis position (deg or mm) assigned at the switch.")
+    home_position: float = Field(
+        0.0, description="Axis position (deg or mm) at the limit switch; for X the pitch angle there (0 = level)."
+    )
     max_speed: Annotated[float, Field(gt=0, le=1e5)] = Field(20.0, description="deg/s or mm/s")
     acceleration: Annotated[float, Field(gt=0, le=1e6)] = Field(40.0, description="deg/s² or mm/s²")
     current_ma: Annotated[int, Field(gt=0, le=3500)] = 174
@@ -148,10 +150,13 @@ class PupilDistance(_Model):
 
 
 class ScannerGeometry(_Model):
+    """Where the camera sits relative to the rotation centre.
+
+    The other geometric calibration, the gimbal pitch at the X limit switch,
+    is ``hardware.x.home_position`` (the axis position the switch defines).
+    """
+
     pupil_distance: PupilDistance = PupilDistance()
-    x_angle_at_home_deg: Annotated[float, Field(ge=-180, le=180)] = Field(
-        -42.75, description="Gimbal pitch angle at the X limit switch (0 deg = arm level)."
-    )
     calibrated: bool = Field(
         True, description="False when the geometry is a default guess (e.g. after import-reference)."
     )
@@ -181,6 +186,11 @@ class HardwareConfig(_Model):
     y: AxisCalibration = Field(default_factory=_default_y)
     z: AxisCalibration = Field(default_factory=_default_z)
     geometry: ScannerGeometry = ScannerGeometry()
+
+    @property
+    def x_angle_at_home_deg(self) -> float:
+        """Gimbal pitch at the X limit switch (0 deg = arm level)."""
+        return self.x.home_position
 
     @model_validator(mode="after")
     def _kinds(self) -> "HardwareConfig":

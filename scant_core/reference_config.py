@@ -61,7 +61,6 @@ def reference_hardware() -> HardwareConfig:
                           home_direction=HomeDirection.forward, home_position=0.0,
                           soft_min=-45000 * mm_per_step, soft_max=0.0, max_speed=5.0, acceleration=20.0,
                           current_ma=REFERENCE_CURRENT_MA["z"], **common),
-        geometry={"x_angle_at_home_deg": x_home},
     )
 
 
@@ -183,7 +182,6 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
     z_mid = 0.5 * (ranges["z"]["min_mm"] + ranges["z"]["max_mm"])
     per_z = -1.0
     geometry = {
-        "x_angle_at_home_deg": hw.geometry.x_angle_at_home_deg,
         "pupil_distance": {"at_z0_mm": round(focus - per_z * z_mid, 6), "per_z_mm": per_z},
         "calibrated": False,
     }

@@ -167,6 +167,7 @@ def test_import_reference_reproduces_physical_ranges(tmp_path):
     assert cam.lens_make == "Computar" and cam.serial == "18290456"
     assert cfg.stacking.sharpness_threshold == 10 and cfg.masking.min_artifact_white_px == 2000
     assert cfg.hardware.geometry.calibrated is False
+    assert cfg.hardware.x_angle_at_home_deg == pytest.approx(-42.75)
     assert any("geometry" in n for n in result.assumptions)
     # The converted file is a normal, loadable scan.yaml.
     out = save_config(cfg, tmp_path / "scan.yaml")
