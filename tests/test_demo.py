@@ -104,3 +104,17 @@ def test_demo_refuses_to_overwrite_a_scan(project):
                          capture_output=True, text=True)
     assert run.returncode == 2
     assert f"{out}: already holds a scan" in " ".join(run.stderr.split())
+
+
+def test_overwrite_never_touches_real_captures(tmp_path):
+    from scant_core.synthetic.scan import render_synthetic_scan
+
+    cfg = demo_config(quick=True, seed=0, scene="arthropod")
+    paths = ProjectPaths(tmp_path)
+    real = paths.raw_image("x+000.0_y+000.0", "z-050.000")
+    real.parent.mkdir(parents=True)
+    real.write_bytes(b"a real capture")
+    Manifest(paths.manifest).append({"view": "x+000.0_y+000.0", "slice": "z-050.000", "camera": "FLIR BFS"})
+    with pytest.raises(FileExistsError, match="holds 1 real captures"):
+        render_synthetic_scan(cfg, tmp_path, workers=1, overwrite=True)
+    assert real.read_bytes() == b"a real capture"

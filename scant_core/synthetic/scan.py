@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,16 +98,28 @@ def _render_view(root: str, index: int, x: float, y: float) -> tuple[int, list[d
     return index, records, entry
 
 
+def _clear_synthetic_scan(paths: ProjectPaths) -> None:
+    """Remove an earlier *simulated* scan; a folder with real captures is never touched."""
+    real = [r for r in Manifest(paths.manifest).read() if r.get("camera") != "synthetic"]
+    if real:
+        raise FileExistsError(
+            f"{paths.root}: holds {len(real)} real captures (manifest.jsonl); refusing to overwrite them")
+    for folder in (paths.raw, paths.ground_truth):
+        if folder.exists():
+            shutil.rmtree(folder)
+    paths.manifest.unlink()
+
+
 def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progress: Progress | None = None,
                           overwrite: bool = False) -> SyntheticScanResult:
     """Render a whole simulated scan into the project folder ``out``."""
     t0 = time.perf_counter()
     out = Path(out)
     paths = ProjectPaths(out)
-    if paths.manifest.exists() and not overwrite:
-        raise FileExistsError(f"{out}: already holds a scan (manifest.jsonl); choose another --out or remove it")
-    if overwrite and paths.manifest.exists():
-        paths.manifest.unlink()
+    if paths.manifest.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out}: already holds a scan (manifest.jsonl); choose another --out or remove it")
+        _clear_synthetic_scan(paths)
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, paths.config)
 

@@ -73,11 +73,6 @@ class Specimen:
     def label_of(self, name: str) -> int:
         return self.label_names.index(name)
 
-    def bounding_radius(self, exclude: tuple[str, ...] = ("pin",)) -> float:
-        keep = ~np.isin(self.labels, [self.label_names.index(n) for n in exclude if n in self.label_names])
-        used = np.unique(self.faces[keep])
-        return float(np.linalg.norm(self.vertices[used], axis=1).max())
-
 
 # --------------------------------------------------------------------------- primitives
 
