@@ -122,7 +122,7 @@ def cmd_demo(args) -> int:
     t.add_column("where")
     where = {"raw images": "raw/<view>/<slice>.tif", "ground-truth EDOF images": "ground_truth/edof/",
              "ground-truth masks": "ground_truth/masks/", "depth maps": "ground_truth/depth/",
-             "meshes": "ground_truth/specimen.ply"}
+             "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json"}
     for k, v in result.written.items():
         t.add_row(k, str(v), where.get(k, ""))
     t.add_row("manifest", str(result.captures), "manifest.jsonl")

@@ -92,6 +92,11 @@ class ProjectPaths:
         return self.ground_truth / "specimen.ply"
 
     @property
+    def gt_specimen(self) -> Path:
+        """Segment names, joints and parameters of the synthetic specimen."""
+        return self.ground_truth / "specimen.json"
+
+    @property
     def gt_cameras(self) -> Path:
         return self.ground_truth / "cameras.json"
 

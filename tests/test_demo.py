@@ -53,6 +53,9 @@ def test_demo_writes_the_project_layout(project):
     for v in views:
         assert paths.gt_edof(v).is_file() and paths.gt_mask(v).is_file() and paths.gt_depth(v).is_file()
     assert paths.gt_mesh.is_file() and paths.gt_cameras.is_file()
+    spec = json.loads(paths.gt_specimen.read_text())
+    assert spec["kind"] == "arthropod" and "leg_hind_left" in spec["joints"]
+    assert spec["labels"] == read_labelled_ply(paths.gt_mesh)[3]
     cams = json.loads(paths.gt_cameras.read_text())
     assert [c["view"] for c in cams["views"]] == views
     assert "wrote" in log and str(out) in log.replace("\n", "")

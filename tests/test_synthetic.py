@@ -190,8 +190,9 @@ def test_specimen_segments_and_seeds():
     assert not np.array_equal(a.vertices.shape, c.vertices.shape) or not np.allclose(a.vertices, c.vertices)
     assert len(a.labels) == len(a.faces) and a.labels.min() >= 0
     names = set(a.label_names)
-    assert {"head", "thorax", "abdomen", "pin", "antenna_left", "antenna_right", "wing_left"} <= names
-    assert sum(n.startswith("leg_") for n in names) == 6
+    assert {"head", "thorax", "abdomen", "pin", "antenna_left_scape", "antenna_right_flagellum", "wing_left"} <= names
+    legs = [n for n in names if n.startswith("leg_")]
+    assert len(legs) == 18 and {n.rsplit("_", 1)[1] for n in legs} == {"femur", "tibia", "tarsus"}
     every = set(np.unique(a.labels))
     assert every == set(range(len(a.label_names)))
     nowings = make_arthropod(wings=False)
@@ -205,7 +206,7 @@ def test_specimen_segments_and_seeds():
 def test_tarsi_are_one_to_two_pixels_wide(config, camera):
     """The thinnest legs project to 1..2 px at the default resolution."""
     sp = camera.specimen
-    leg = sp.label_of("leg_front_left")
+    leg = sp.label_of("leg_front_left_tarsus")
     verts = np.unique(sp.faces[sp.labels == leg])
     v = sp.vertices[verts]
     # The tarsus tip is the leg vertex farthest from the body axis; its ring of
@@ -214,6 +215,23 @@ def test_tarsi_are_one_to_two_pixels_wide(config, camera):
     diam = np.max(np.linalg.norm(far[:, None] - far[None], axis=2))
     px_per_mm = config.camera.image_distance_mm / config.camera.focus_distance_mm / config.camera.pixel_mm
     assert 1.0 <= diam * px_per_mm <= 2.2
+
+
+def test_segment_labels_follow_the_joints():
+    """Every leg and antenna segment lies along the line between its two joints (rigging truth)."""
+    sp = make_arthropod(seed=3)
+    joints = sp.info["joints"]
+    chains = {leg: ("base", "knee", "ankle", "tip") for leg in joints if leg.startswith("leg_")}
+    chains |= {a: ("base", "elbow", "tip") for a in joints if a.startswith("antenna_")}
+    segments = {"leg": ("femur", "tibia", "tarsus"), "antenna": ("scape", "flagellum")}
+    for part, chain in chains.items():
+        for k, seg in enumerate(segments[part.split("_")[0]]):
+            a, b = np.array(joints[part][chain[k]]), np.array(joints[part][chain[k + 1]])
+            v = sp.vertices[np.unique(sp.faces[sp.labels == sp.label_of(f"{part}_{seg}")])]
+            t = np.clip((v - a) @ (b - a) / np.dot(b - a, b - a), 0, 1)
+            dist = np.linalg.norm(v - (a + t[:, None] * (b - a)), axis=1)
+            assert dist.max() < 0.45, f"{part}_{seg} strays {dist.max():.2f} mm from its joints"
+            assert t.max() - t.min() > 0.9, f"{part}_{seg} does not span its joints"
 
 
 def test_gauge_block_steps():

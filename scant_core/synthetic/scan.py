@@ -169,14 +169,13 @@ def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progr
                    "focal_length_mm": config.camera.focal_length_mm,
                    "focus_distance_mm": config.camera.focus_distance_mm,
                    "aperture_f": config.camera.aperture_f},
-        "labels": sp.label_names,
-        "specimen": sp.info,
         "views": [done[i][1] for i in range(total)],
     }
     write_json(paths.gt_cameras, cameras)
+    write_json(paths.gt_specimen, {"labels": sp.label_names, **sp.info})
     n_caps = total * len(config.slices())
     return SyntheticScanResult(
         root=out, views=names, captures=n_caps, seconds=time.perf_counter() - t0,
         written={"raw images": n_caps, "ground-truth EDOF images": total, "ground-truth masks": total,
-                 "depth maps": total, "meshes": 1},
+                 "depth maps": total, "meshes": 1, "specimen record": 1},
     )

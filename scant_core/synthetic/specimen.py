@@ -102,6 +102,14 @@ def _frames(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return normals, binormals
 
 
+def tube_face_segments(n_points: int, sides: int, samples_per_segment: int) -> np.ndarray:
+    """Segment index of every face of :func:`tapered_tube` on a :func:`_polyline` path."""
+    bands = np.repeat(np.arange(n_points - 1) // samples_per_segment, 2 * sides)
+    last = (n_points - 2) // samples_per_segment
+    caps = np.tile([0, last], sides)
+    return np.concatenate([bands, caps])
+
+
 def tapered_tube(path: np.ndarray, radii: np.ndarray, sides: int = 10) -> trimesh.Trimesh:
     """A closed tube along ``path`` (N, 3) with radius per point (N,)."""
     path = np.asarray(path, float)
@@ -157,24 +165,33 @@ def _slab(outline_xy: np.ndarray, thickness: float) -> trimesh.Trimesh:
     return mesh
 
 
-def _assemble(parts: list[tuple[str, trimesh.Trimesh]], label_names: list[str]):
+def _assemble(parts: list[tuple], label_names: list[str]):
+    """Concatenate parts; a part's label is a name, or (names, per-face index into names)."""
     verts, faces, labels, offset = [], [], [], 0
     for name, m in parts:
         verts.append(np.asarray(m.vertices))
         faces.append(np.asarray(m.faces) + offset)
-        labels.append(np.full(len(m.faces), label_names.index(name), dtype=np.int32))
+        if isinstance(name, str):
+            labels.append(np.full(len(m.faces), label_names.index(name), dtype=np.int32))
+        else:
+            names, per_face = name
+            lut = np.array([label_names.index(n) for n in names], dtype=np.int32)
+            labels.append(lut[per_face])
         offset += len(m.vertices)
     return np.vstack(verts), np.vstack(faces), np.concatenate(labels)
 
 
 # --------------------------------------------------------------------------- arthropod
 
-ARTHROPOD_LABELS = [
-    "head", "thorax", "abdomen",
-    "leg_front_left", "leg_front_right", "leg_middle_left", "leg_middle_right",
-    "leg_hind_left", "leg_hind_right",
-    "antenna_left", "antenna_right", "wing_left", "wing_right", "pin",
-]
+LEGS = [f"leg_{pos}_{side}" for pos in ("front", "middle", "hind") for side in ("left", "right")]
+LEG_SEGMENTS = ("femur", "tibia", "tarsus")
+ANTENNA_SEGMENTS = ("scape", "flagellum")
+ARTHROPOD_LABELS = (
+    ["head", "thorax", "abdomen"]
+    + [f"{leg}_{seg}" for leg in LEGS for seg in LEG_SEGMENTS]
+    + [f"antenna_{side}_{seg}" for side in ("left", "right") for seg in ANTENNA_SEGMENTS]
+    + ["wing_left", "wing_right", "pin"]
+)
 
 
 def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -> Specimen:
@@ -182,6 +199,9 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
 
     Proportions are jittered by ``seed``. Tarsi taper to about 0.04 mm
     diameter (1 to 2 px at the default 1024 px wide, 13.1 mm sensor set-up).
+    Legs are labelled per segment (femur, tibia, tarsus), antennae per scape
+    and flagellum, and ``info["joints"]`` holds every joint position: the
+    ground truth for rigging.
     """
     rng = np.random.default_rng(seed)
     s = length_mm / 0.89  # the body below spans 0.89 units head to tail
@@ -207,6 +227,12 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
     parts.append(("thorax", _ellipsoid(thorax_c, thorax_r, 4)))
     parts.append(("head", _ellipsoid(head_c, head_r, 4)))
     parts.append(("abdomen", _ellipsoid(abd_c, abd_r, 4, ring_mod=abdomen_rings)))
+    joints: dict[str, dict[str, list[float]]] = {
+        "body": {
+            "head": head_c.tolist(), "thorax": thorax_c.tolist(), "abdomen": abd_c.tolist(),
+            "neck": [thorax_r[0], 0.0, 0.01 * s], "waist": [-thorax_r[0], 0.0, -0.01 * s],
+        }
+    }
 
     # Legs: coxa on the thorax side, femur up and out, tibia down, tarsus along the ground.
     leg_specs = [("front", 0.09, 35.0), ("middle", 0.0, 95.0), ("hind", -0.09, 145.0)]
@@ -222,7 +248,11 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
             path, u = _polyline([base, knee, ankle, tip], 10)
             # Radius per segment: femur 0.3 mm -> tibia 0.17 mm -> tarsus 0.03 -> 0.02 mm.
             r = np.interp(u, [0, 0.33, 0.34, 0.66, 0.67, 1.0], [0.32, 0.24, 0.19, 0.13, 0.03, 0.02])
-            parts.append((f"leg_{pos}_{side}", tapered_tube(path, r * (length_mm / 20.0) ** 0.5, 8)))
+            leg = f"leg_{pos}_{side}"
+            segs = ([f"{leg}_{g}" for g in LEG_SEGMENTS], tube_face_segments(len(path), 8, 10))
+            parts.append((segs, tapered_tube(path, r * (length_mm / 20.0) ** 0.5, 8)))
+            joints[leg] = {"base": base.tolist(), "knee": knee.tolist(), "ankle": ankle.tolist(),
+                           "tip": tip.tolist()}
 
     # Geniculate antennae from the front of the head.
     for side, sgn in (("left", 1.0), ("right", -1.0)):
@@ -231,7 +261,9 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
         tip = elbow + np.array([0.22, sgn * 0.12, -0.02]) * s * j(1.0)
         path, u = _polyline([a0, elbow, tip], 12)
         r = np.interp(u, [0, 0.5, 0.95, 1.0], [0.11, 0.07, 0.06, 0.045]) * (length_mm / 20.0) ** 0.5
-        parts.append((f"antenna_{side}", tapered_tube(path, r, 8)))
+        segs = ([f"antenna_{side}_{g}" for g in ANTENNA_SEGMENTS], tube_face_segments(len(path), 8, 12))
+        parts.append((segs, tapered_tube(path, r, 8)))
+        joints[f"antenna_{side}"] = {"base": a0.tolist(), "elbow": elbow.tolist(), "tip": tip.tolist()}
 
     if wings:
         wl, ww = 0.55 * s, 0.16 * s
@@ -253,7 +285,8 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
     pin_head = trimesh.creation.icosphere(subdivisions=2, radius=pin_r * 2.2).apply_translation([0, 0, top])
     parts.append(("pin", trimesh.util.concatenate([pin, pin_head])))
 
-    labels = [n for n in ARTHROPOD_LABELS if any(p[0] == n for p in parts)]
+    used = {n for name, _ in parts for n in ([name] if isinstance(name, str) else name[0])}
+    labels = [n for n in ARTHROPOD_LABELS if n in used]
     verts, faces, lab = _assemble(parts, labels)
     base = {
         "head": (0.30, 0.14, 0.06), "thorax": (0.36, 0.19, 0.08), "abdomen": (0.26, 0.13, 0.06),
@@ -270,7 +303,8 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
         else:
             materials.append(Material(base[key], contrast=0.65, frequency=1.0 if key in ("leg", "antenna") else 0.7))
     return Specimen(verts, faces, lab, labels, materials, seed=seed,
-                    info={"kind": "arthropod", "length_mm": length_mm, "wings": wings})
+                    info={"kind": "arthropod", "length_mm": length_mm, "wings": wings, "seed": seed,
+                          "joints": joints})
 
 
 # --------------------------------------------------------------------------- gauge blocks
