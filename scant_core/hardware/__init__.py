@@ -1,0 +1,1 @@
+"""Scanner hardware: Tic stepper drivers, cameras, the three-axis scanner."""
