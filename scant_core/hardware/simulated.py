@@ -97,6 +97,7 @@ class TicFirmware:
             self.eeprom[Setting.LIMIT_SWITCH_REVERSE_MAP] = 1 << 2
         self.boot_time = self.clock()
         self.transfers = 0
+        self.motion: list[list] = []
         self._power_on()
 
     # ------------------------------------------------------------------ state
@@ -182,6 +183,7 @@ class TicFirmware:
 
     def _step(self, dt: float) -> None:
         if not self.energized:
+            self._log_motion(0.0)
             self.velocity = 0.0
         elif not self._can_move() or self.planning is PlanningMode.OFF and self.homing is None:
             self._velocity_towards(0.0, dt)  # soft errors decelerate to a hold
@@ -210,10 +212,22 @@ class TicFirmware:
     def _move(self, v: float, dt: float) -> None:
         if v > 0 and self.forward_limit() or v < 0 and self.reverse_limit():
             v = 0.0  # a limit switch blocks motion towards it, abruptly
+        self._log_motion(v)
         self.velocity = v
         if v:
             self.axis.physical += v * dt
             self.last_step_time = self.now
+
+    def _stop(self) -> None:
+        self._log_motion(0.0)
+        self.velocity = 0.0
+
+    def _log_motion(self, v: float) -> None:
+        """Intervals of motion, for checks such as 'one axis at a time'."""
+        if v and not self.velocity:
+            self.motion.append([self.now, None])
+        elif not v and self.velocity and self.motion and self.motion[-1][1] is None:
+            self.motion[-1][1] = self.now
 
     def _position_step(self, dt: float) -> None:
         """Trapezoidal profile: the fastest speed from which the target can still be reached."""
@@ -223,6 +237,7 @@ class TicFirmware:
         if v * d >= 0 and abs(d) <= abs(v) * dt + 0.5 and abs(v) <= slow:
             if not (d > 0 and self.forward_limit() or d < 0 and self.reverse_limit()):
                 self.axis.physical = self.offset + self.target_position
+            self._log_motion(0.0)
             self.velocity = 0.0
             return
         # Never slower than the starting speed: from it the Tic can stop at once.
@@ -236,10 +251,12 @@ class TicFirmware:
         speed_away = struct.unpack_from("<I", self.settings, Setting.HOMING_SPEED_AWAY)[0] / 10000.0
         if self.homing == "towards":
             if on_switch:
+                self._log_motion(0.0)
                 self.velocity = 0.0
                 self.homing = "pause"
                 self.homing_pause_until = self.now + 0.020
             else:
+                self._log_motion(toward_sign * speed_towards)
                 self.velocity = toward_sign * speed_towards
                 self.axis.physical += self.velocity * dt
         elif self.homing == "pause":
@@ -247,9 +264,11 @@ class TicFirmware:
                 self.homing = "away"
         elif self.homing == "away":
             if on_switch:
+                self._log_motion(-toward_sign * speed_away)
                 self.velocity = -toward_sign * speed_away
                 self.axis.physical += self.velocity * dt
             else:
+                self._log_motion(0.0)
                 self.velocity = 0.0
                 self.homing = None
                 self.offset = self.axis.physical  # position 0 here
@@ -287,13 +306,13 @@ class TicFirmware:
             self.planning, self.target_velocity = PlanningMode.TARGET_VELOCITY, s32
         elif cmd is Command.HALT_AND_SET_POSITION:
             self.homing = None
-            self.velocity = 0.0
+            self._stop()
             self.offset = self.axis.physical - s32
             self.planning, self.target_position = PlanningMode.OFF, s32
             self.position_uncertain = False
         elif cmd is Command.HALT_AND_HOLD:
             self.homing = None
-            self.velocity = 0.0
+            self._stop()
             self.planning = PlanningMode.OFF
             self.position_uncertain = True
         elif cmd is Command.GO_HOME:
@@ -304,7 +323,7 @@ class TicFirmware:
             self.position_uncertain = True
         elif cmd is Command.DEENERGIZE:
             self.energized = False
-            self.velocity = 0.0
+            self._stop()
             self.homing = None
             self.planning = PlanningMode.OFF
             self.position_uncertain = True
@@ -541,3 +560,54 @@ def array_of(payload: bytes):
 
     return array.array("B", payload)
 
+
+
+# --------------------------------------------------------------------------- a whole simulated scanner
+
+SIM_SERIALS = {"x": "00100001", "y": "00100002", "z": "00100003"}
+
+
+class SimulatedScannerRig:
+    """Three simulated T500s on one fake USB bus, wired as the calibration says.
+
+    The physical coordinate of each simulated axis counts microsteps from the
+    axis's true home position, and the limit switch sits exactly there, so
+    :meth:`true_position` is where the mechanics really are, whatever the
+    driver believes: the simulated camera photographs from there.
+    """
+
+    def __init__(self, hardware, clock: SimClock | None = None, start: tuple[float, float, float] = (0.0, 0.0, -50.0),
+                 product: str = "T500"):
+        from ..config import HomeDirection
+
+        self.clock = clock or SimClock()
+        self.backend = FakeUsbBackend()
+        self.devices: dict[str, FakeTicDevice] = {}
+        updates = {}
+        for axis, start_units in zip(("x", "y", "z"), start):
+            cal = getattr(hardware, axis)
+            switches = {}
+            if cal.has_limit_switch:
+                key = "forward_switch" if cal.home_direction is HomeDirection.forward else "reverse_switch"
+                switches[key] = 0.0
+            physical = (start_units - cal.home_position) * cal.microsteps_per_unit
+            fw = TicFirmware(product, self.clock, Axis(physical=physical, **switches))
+            serial = cal.serial_number or SIM_SERIALS[axis]
+            self.devices[axis] = self.backend.add(fw, serial)
+            updates[axis] = cal.model_copy(update={"serial_number": serial})
+        self.hardware = hardware.model_copy(update=updates)
+
+    def firmware(self, axis: str) -> TicFirmware:
+        return self.devices[axis].firmware
+
+    def true_position(self) -> tuple[float, float, float]:
+        out = []
+        for axis in ("x", "y", "z"):
+            cal = getattr(self.hardware, axis)
+            out.append(cal.home_position + self.firmware(axis).axis.physical / cal.microsteps_per_unit)
+        return tuple(out)
+
+    def scanner(self):
+        from .scanner import Scanner
+
+        return Scanner.open(self.hardware, backend=self.backend, clock=self.clock, sleep=self.clock.sleep)

@@ -595,9 +595,14 @@ class Tic:
         except TicError:
             pass
 
-    def move_to(self, position: int, timeout_s: float) -> TicStatus:
-        """Go to ``position`` (microsteps) and wait until there, within ``timeout_s``."""
+    def move_to(self, position: int, timeout_s: float, keep_alive: Callable[[], None] | None = None) -> TicStatus:
+        """Go to ``position`` (microsteps) and wait until there, within ``timeout_s``.
+
+        ``keep_alive`` runs at every poll (the scanner uses it to keep the
+        other, idle Tics' command timeouts from expiring).
+        """
         position = int(position)
+        self.reset_command_timeout()  # also clears a timeout error from an idle spell
         st = self.status()
         direction = (position > st.current_position) - (position < st.current_position)
         self._check(st, f"move to {position}", direction)
@@ -619,9 +624,12 @@ class Tic:
                     "check speed settings and that nothing blocks the axis")
             self.sleep(self.poll_s)
             self.reset_command_timeout()  # a move is kept alive by its driver
+            if keep_alive:
+                keep_alive()
 
-    def home(self, forward: bool, timeout_s: float) -> TicStatus:
+    def home(self, forward: bool, timeout_s: float, keep_alive: Callable[[], None] | None = None) -> TicStatus:
         """Run the Tic's homing procedure; bounded in time (without a switch it never ends)."""
+        self.reset_command_timeout()
         self.go_home(forward)
         deadline = self.clock() + timeout_s
         started = False
@@ -643,13 +651,15 @@ class Tic:
                     f"{self.name}: homing {side} found no limit switch within {timeout_s:g} s; check the switch "
                     "wiring and the Tic's limit-switch pin settings")
             self.sleep(self.poll_s)
+            if keep_alive:
+                keep_alive()
 
     def wait_settled(self, seconds: float) -> None:
         """Wait while keeping the command timeout alive."""
         end = self.clock() + seconds
         while self.clock() < end:
             self.reset_command_timeout()
-            self.sleep(min(self.poll_s, max(end - self.clock(), 0.0)))
+            self.sleep(min(self.poll_s * 10, max(end - self.clock(), 0.0)))
 
 
 def describe(statuses: Iterable[tuple[str, TicStatus]]) -> list[str]:

@@ -1,0 +1,231 @@
+"""The scanner: three Tic axes in physical units (degrees, millimetres).
+
+* Units go through the axis calibration in ``scan.yaml`` (steps per turn,
+  microstepping, gearing, lead), never through constants in code.
+* Targets outside the soft limits are refused before anything moves.
+* Axes move one at a time (the reference hardware shares one supply, and
+  peak current matters).
+* X and Z home on their limit switches; Y has none, so its zero is where it
+  stands when the scanner starts.
+* Every exit path (normal close, abort, a fault, an exception) de-energizes
+  all motors.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from ..config import AxisCalibration, HardwareConfig, HomeDirection
+from .tic import Setting, Tic, TicError, open_tic
+
+AXES = ("x", "y", "z")
+
+
+class ScannerError(RuntimeError):
+    """A scanner problem worded as one line naming the axis and what to do."""
+
+
+class ScannerLimitError(ScannerError):
+    pass
+
+
+class NotHomedError(ScannerError):
+    pass
+
+
+@dataclass(frozen=True)
+class Position:
+    x: float
+    y: float
+    z: float
+
+
+class Axis:
+    """One axis: a Tic plus its calibration."""
+
+    def __init__(self, name: str, tic: Tic, cal: AxisCalibration):
+        self.name = name
+        self.tic = tic
+        self.cal = cal
+        self.homed = False
+
+    @property
+    def label(self) -> str:
+        return f"axis {self.name.upper()} ({self.tic.name})"
+
+    def speed_code(self, units_per_s: float) -> int:
+        return int(round(units_per_s * self.cal.microsteps_per_unit * 10000))
+
+    def accel_code(self, units_per_s2: float) -> int:
+        return max(int(round(units_per_s2 * self.cal.microsteps_per_unit * 100)), 100)
+
+    def homing_speed(self) -> float:
+        """Units per second used for homing: a quarter of the top speed."""
+        return self.cal.max_speed / 4.0
+
+    def configure(self) -> None:
+        t = self.tic
+        t.set_step_mode(self.cal.microsteps)
+        t.set_current_limit(self.cal.current_ma)
+        t.set_max_speed(self.speed_code(self.cal.max_speed))
+        t.set_starting_speed(0)
+        t.set_max_accel(self.accel_code(self.cal.acceleration))
+        t.set_max_decel(0)
+        if self.cal.has_limit_switch:
+            code = self.speed_code(self.homing_speed())
+            want = struct.pack("<I", code)
+            # Write settings only when they differ: they live in EEPROM.
+            if (t.get_setting(Setting.HOMING_SPEED_TOWARDS, 4) != want
+                    or t.get_setting(Setting.HOMING_SPEED_AWAY, 4) != want):
+                t.set_setting(Setting.HOMING_SPEED_TOWARDS, want)
+                t.set_setting(Setting.HOMING_SPEED_AWAY, want)
+                t.reinitialize()
+
+    def travel(self) -> float:
+        if self.cal.soft_min is None or self.cal.soft_max is None:
+            return 360.0
+        return self.cal.soft_max - self.cal.soft_min
+
+    def move_time_bound(self, distance: float) -> float:
+        """A generous bound: twice the trapezoid's time plus a fixed margin."""
+        v, a = self.cal.max_speed, self.cal.acceleration
+        ramp = v / a
+        t = 2 * math.sqrt(abs(distance) / a) if abs(distance) < v * ramp else abs(distance) / v + ramp
+        return 2 * t + 5.0
+
+    def position(self) -> float:
+        return self.cal.from_microsteps(self.tic.status().current_position)
+
+
+class Scanner:
+    """The gimbal (X pitch, Y yaw) and the focus slider (Z)."""
+
+    def __init__(self, hardware: HardwareConfig, tics: dict[str, Tic], clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.hardware = hardware
+        self.clock, self.sleep = clock, sleep
+        self.axes = {name: Axis(name, tics[name], getattr(hardware, name)) for name in AXES}
+        self.started = False
+
+    @classmethod
+    def open(cls, hardware: HardwareConfig, backend=None, clock=time.monotonic, sleep=time.sleep) -> "Scanner":
+        """Find the three Tics by the serial numbers in the calibration."""
+        serials = {a: getattr(hardware, a).serial_number for a in AXES}
+        missing = [a for a, s in serials.items() if not s]
+        if missing:
+            raise ScannerError(f"hardware.{missing[0]}.serial_number is not set; 'scant devices' lists the "
+                               "serial numbers of the connected Tics")
+        tics = {a: Tic(open_tic(s, backend=backend), clock=clock, sleep=sleep) for a, s in serials.items()}
+        return cls(hardware, tics, clock, sleep)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Configure every axis from the calibration and energize it."""
+        try:
+            for ax in self.axes.values():
+                ax.configure()
+                ax.tic.start()
+        except TicError:
+            self.deenergize()
+            raise
+        # Y has no switch: its zero is where it stands now.
+        y = self.axes["y"]
+        y.tic.halt_and_set_position(y.cal.to_microsteps(y.cal.home_position))
+        y.homed = True
+        self.started = True
+
+    def deenergize(self) -> None:
+        for ax in self.axes.values():
+            try:
+                ax.tic.deenergize()
+            except TicError:
+                pass  # an unplugged Tic is de-energized already
+        self.started = False
+
+    def close(self) -> None:
+        self.deenergize()
+
+    def __enter__(self) -> "Scanner":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.deenergize()
+
+    # ------------------------------------------------------------------ motion
+
+    def _guard(self, fn, *args):
+        try:
+            return fn(*args)
+        except TicError:
+            self.deenergize()  # a fault on one axis stops them all
+            raise
+
+    def _keep_others_alive(self, moving: str) -> Callable[[], None]:
+        """While one axis moves, the idle ones still need their command timeouts reset."""
+        others = [ax.tic for n, ax in self.axes.items() if n != moving]
+        last = [self.clock()]
+
+        def ping():
+            if self.clock() - last[0] >= 0.25:
+                for t in others:
+                    t.reset_command_timeout()
+                last[0] = self.clock()
+
+        return ping
+
+    def keep_alive(self) -> None:
+        """Reset every Tic's command timeout (call while waiting between moves)."""
+        for ax in self.axes.values():
+            ax.tic.reset_command_timeout()
+
+    def wait(self, seconds: float) -> None:
+        """Wait (for vibrations to settle) while keeping every Tic alive."""
+        end = self.clock() + seconds
+        while self.clock() < end:
+            self._guard(self.keep_alive)
+            self.sleep(min(0.25, max(end - self.clock(), 0.0)))
+
+    def home(self, axes: tuple[str, ...] = ("z", "x")) -> None:
+        """Home the axes with switches, one at a time (Z first: the camera backs away)."""
+        for name in axes:
+            ax = self.axes[name]
+            if not ax.cal.has_limit_switch:
+                raise ScannerError(f"{ax.label}: has no limit switch to home on")
+            bound = ax.travel() / ax.homing_speed() * 1.5 + 10.0
+            forward = ax.cal.home_direction is HomeDirection.forward
+            self._guard(ax.tic.home, forward, bound, self._keep_others_alive(name))
+            ax.homed = True
+
+    def check_target(self, name: str, value: float) -> int:
+        ax = self.axes[name]
+        if not ax.cal.allows(value):
+            raise ScannerLimitError(f"{ax.label}: target {value:g} {ax.cal.unit} is outside the soft limits "
+                                    f"{ax.cal.range_text()}; nothing moved")
+        if not ax.homed:
+            raise NotHomedError(f"{ax.label}: not homed; run 'scant home' first")
+        return ax.cal.to_microsteps(value)
+
+    def move_axis(self, name: str, value: float) -> float:
+        ax = self.axes[name]
+        steps = self.check_target(name, value)
+        distance = abs(value - ax.position())
+        st = self._guard(ax.tic.move_to, steps, ax.move_time_bound(distance), self._keep_others_alive(name))
+        return ax.cal.from_microsteps(st.current_position)
+
+    def move(self, x: float | None = None, y: float | None = None, z: float | None = None) -> Position:
+        """Move the given axes, one after another; every target is checked before the first moves."""
+        targets = [(n, v) for n, v in (("x", x), ("y", y), ("z", z)) if v is not None]
+        for n, v in targets:
+            self.check_target(n, v)
+        for n, v in targets:
+            self.move_axis(n, v)
+        return self.position()
+
+    def position(self) -> Position:
+        return Position(*(self.axes[n].position() for n in AXES))

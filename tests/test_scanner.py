@@ -1,0 +1,101 @@
+"""The three-axis scanner on simulated Tics: units, homing, limits, one axis at a time, safe exits."""
+
+import pytest
+
+from scant_core.config import ScanConfig
+from scant_core.hardware.scanner import NotHomedError, ScannerError, ScannerLimitError
+from scant_core.hardware.simulated import SimulatedScannerRig
+from scant_core.hardware.tic import TicErrorBits, TicUnpluggedError
+
+
+@pytest.fixture
+def rig():
+    return SimulatedScannerRig(ScanConfig().hardware, start=(12.0, 0.0, -31.0))
+
+
+def energized(rig):
+    return [rig.firmware(a).energized for a in "xyz"]
+
+
+def test_homes_x_and_z_to_their_switches(rig):
+    with rig.scanner() as sc:
+        sc.home()
+        pos = sc.position()
+        assert (pos.x, pos.z) == pytest.approx((-42.75, 0.0))
+        true = rig.true_position()
+        assert true[0] == pytest.approx(-42.75, abs=0.01) and true[2] == pytest.approx(0.0, abs=0.01)
+
+
+def test_moves_in_physical_units(rig):
+    with rig.scanner() as sc:
+        sc.home()
+        pos = sc.move(x=11.25, y=-90.0, z=-50.0)
+        assert (pos.x, pos.y, pos.z) == pytest.approx((11.25, -90.0, -50.0))
+        true = rig.true_position()
+        assert true == pytest.approx((11.25, -90.0, -50.0), abs=0.01)
+        # 0.225 deg per microstep on X: a target between steps lands on the nearest one.
+        assert sc.move(x=30.0).x == pytest.approx(29.925)
+
+
+def test_target_outside_soft_limits_is_refused_before_anything_moves(rig):
+    with rig.scanner() as sc:
+        sc.home()
+        sc.move(x=0.0, z=-40.0)
+        before = rig.true_position()
+        with pytest.raises(ScannerLimitError, match=r"axis Z .*target 5 mm is outside the soft limits "
+                                                    r"\[-112.5, 0\] mm; nothing moved"):
+            sc.move(x=20.0, z=5.0)  # X is fine, but nothing moves when any target is bad
+        assert rig.true_position() == before
+
+
+def test_unhomed_axes_refuse_to_move(rig):
+    with rig.scanner() as sc:
+        with pytest.raises(NotHomedError, match="axis X .* not homed; run 'scant home' first"):
+            sc.move(x=0.0)
+        assert sc.move(y=45.0).y == pytest.approx(45.0)  # Y has no switch: zero is where it started
+
+
+def test_axes_move_one_at_a_time(rig):
+    with rig.scanner() as sc:
+        sc.home()
+        sc.move(x=20.0, y=180.0, z=-60.0)
+        sc.move(x=-20.0, y=360.0, z=-40.0)
+    spans = {a: rig.firmware(a).motion for a in "xyz"}
+    assert all(spans[a] for a in "xyz")
+    flat = sorted((s, e, a) for a, ivs in spans.items() for s, e in ivs)
+    for (s1, e1, a1), (s2, e2, a2) in zip(flat, flat[1:]):
+        assert e1 is not None and e1 <= s2 + 1e-9, f"{a1} and {a2} moved at the same time"
+
+
+def test_motors_are_deenergized_on_exit_exception_and_fault(rig):
+    with rig.scanner() as sc:
+        sc.home()
+    assert energized(rig) == [False, False, False]
+    with pytest.raises(RuntimeError, match="boom"):
+        with rig.scanner() as sc:
+            assert energized(rig) == [True, True, True]
+            raise RuntimeError("boom")
+    assert energized(rig) == [False, False, False]
+    sc = rig.scanner()
+    sc.start()
+    sc.home(("z",))
+    rig.devices["z"].unplug_after_transfers = 10
+    with pytest.raises(TicUnpluggedError):
+        sc.move(z=-80.0)
+    assert energized(rig) == [False, False, False]  # a fault on one axis stops them all
+
+
+def test_idle_axes_are_kept_alive_during_long_moves(rig):
+    with rig.scanner() as sc:
+        sc.home()  # tens of seconds of homing while Y stands still
+        sc.wait(3.0)
+        assert sc.move(y=45.0).y == pytest.approx(45.0)
+    for axis in "xyz":
+        assert not rig.firmware(axis).errors_occurred & TicErrorBits.COMMAND_TIMEOUT, axis
+
+
+def test_missing_serial_number_is_a_clear_error():
+    with pytest.raises(ScannerError, match="hardware.x.serial_number is not set"):
+        from scant_core.hardware.scanner import Scanner
+
+        Scanner.open(ScanConfig().hardware)
