@@ -173,6 +173,16 @@ class Manifest:
             fh.flush()
             os.fsync(fh.fileno())
 
+    def rewrite(self, records: list[dict]) -> None:
+        """Replace the manifest atomically (used by resume to drop entries whose files are gone)."""
+        tmp = self.path.with_name(self.path.name + ".partial")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            for rec in records:
+                fh.write(json.dumps(rec, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)
+
     def read(self) -> list[dict]:
         if not self.path.exists():
             return []

@@ -611,3 +611,9 @@ class SimulatedScannerRig:
         from .scanner import Scanner
 
         return Scanner.open(self.hardware, backend=self.backend, clock=self.clock, sleep=self.clock.sleep)
+
+    def camera(self, config, **kwargs):
+        """The simulated camera, photographing from where the mechanics really are."""
+        from .cameras.simulated import SimulatedCamera
+
+        return SimulatedCamera(config, pose=self.true_position, **kwargs)

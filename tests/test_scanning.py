@@ -1,0 +1,212 @@
+"""The scan runner on the simulated scanner: plan order, nothing lost, resume after every kind of failure."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+from scant_core.config import ScanConfig, load_config, save_config
+from scant_core.hardware.simulated import SimulatedScannerRig
+from scant_core.project import Manifest
+from scant_core.scanning import ScanError, ScanRunner, ViewProcessor, plan_scan, verify_project
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small_config(**scan) -> ScanConfig:
+    cfg = ScanConfig(project_name="beetle")
+    cfg.camera.width_px, cfg.camera.height_px, cfg.camera.sensor_height_mm = 320, 240, 9.825
+    cfg.scan.x = {"min_deg": -20.0, "max_deg": 20.0, "step_deg": 40.0}
+    cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": 180.0}
+    cfg.scan.z = {"min_mm": -58.0, "max_mm": -42.0, "step_mm": 8.0}
+    for k, v in scan.items():
+        setattr(cfg.scan, k, v)
+    return ScanConfig.model_validate(cfg.model_dump())
+
+
+def run(cfg, root, rig=None, **kw):
+    rig = rig or SimulatedScannerRig(cfg.hardware)
+    return ScanRunner(cfg, root, rig.scanner(), rig.camera(cfg), **kw).run(), rig
+
+
+def assert_complete(root, cfg):
+    report = verify_project(root, cfg)
+    assert report["listed"] == report["planned"] == len(cfg.views()) * len(cfg.slices())
+    assert report["missing"] == [] and report["duplicated"] == [] and report["unreadable"] == []
+    assert report["unplanned_files"] == []
+    assert not list(Path(root).glob("raw/*/.*"))  # no temporary files left
+
+
+def test_plan_is_x_outer_y_middle_z_inner_and_y_turns_forward():
+    cfg = small_config(y={"min_deg": 0.0, "max_deg": 360.0, "step_deg": 90.0})
+    plan = plan_scan(cfg)
+    assert [(c.x_deg, c.y_deg) for c in plan[::3]] == [(-20, 0), (-20, 90), (-20, 180), (-20, 270),
+                                                        (20, 0), (20, 90), (20, 180), (20, 270)]
+    # The yaw axis never unwinds: the second X level continues past 360.
+    assert [c.y_target_deg for c in plan[::3]] == [0, 90, 180, 270, 360, 450, 540, 630]
+    assert [c.z_mm for c in plan[:3]] == [-58, -50, -42]
+    assert plan[4].file == "raw/x-020.0_y+090.0/z-050.000.tif"
+
+
+def test_a_complete_scan_lists_every_capture_with_its_positions(tmp_path):
+    cfg = small_config()
+    events = []
+    res, rig = run(cfg, tmp_path, events=events.append)
+    assert res.state == "complete" and res.captured_now == 12
+    assert_complete(tmp_path, cfg)
+    recs = Manifest(tmp_path / "manifest.jsonl").read()
+    for r in recs:
+        assert r["x_actual_deg"] == pytest.approx(r["x_deg"], abs=0.12)  # within a microstep
+        assert r["z_actual_mm"] == pytest.approx(r["z_mm"], abs=0.003)
+        assert r["exposure_us"] == cfg.camera.exposure_us
+    assert recs[-1]["y_actual_deg"] == pytest.approx(360 + 180)  # forward, not unwound
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "done" and kinds.count("view_done") == 4
+    caps = [e for e in events if e.kind == "capture"]
+    assert [e.done for e in caps] == list(range(1, 13)) and caps[-1].remaining_s == 0
+    assert all(not rig.firmware(a).energized for a in "xyz")
+    assert load_config(tmp_path / "scan.yaml") == cfg
+
+
+def test_processing_while_scanning_gets_every_view_including_the_last(tmp_path):
+    cfg = small_config()
+    seen = []
+
+    def slow_stage(view, files):
+        time.sleep(0.15)  # slower than capturing: the bounded queue pushes back
+        assert len(files) == 3 and all(f.is_file() for f in files)
+        seen.append(view)
+
+    proc = ViewProcessor([slow_stage], workers=1, max_pending=1)
+    res, _ = run(cfg, tmp_path, processor=proc)
+    proc.close()
+    assert seen == [v for v in dict.fromkeys(c.view for c in plan_scan(cfg))]
+    assert res.processed_views == seen  # the scan waited for the queue before reporting
+
+
+def test_abort_stops_cleanly_and_resume_finishes(tmp_path):
+    cfg = small_config()
+    stop = threading.Event()
+
+    def events(e):
+        if e.kind == "capture" and e.done == 5:
+            stop.set()
+
+    res, rig = run(cfg, tmp_path, events=events, abort=stop)
+    assert res.state == "aborted" and res.captured_now == 5
+    assert all(not rig.firmware(a).energized for a in "xyz")
+    res2, _ = run(cfg, tmp_path)
+    assert (res2.captured_now, res2.already_done) == (7, 5)
+    assert_complete(tmp_path, cfg)
+
+
+def test_camera_failures_are_retried_then_reported(tmp_path):
+    cfg = small_config()
+    rig = SimulatedScannerRig(cfg.hardware)
+    cam = rig.camera(cfg, fail_captures=2)
+    retries = []
+    res = ScanRunner(cfg, tmp_path, rig.scanner(), cam, retries=2,
+                     events=lambda e: e.kind == "retry" and retries.append(e)).run()
+    assert res.state == "complete" and len(retries) == 2
+    other = tmp_path / "second"
+    rig = SimulatedScannerRig(cfg.hardware)
+    cam = rig.camera(cfg)
+    runner = ScanRunner(cfg, other, rig.scanner(), cam, retries=1)
+    orig = cam.capture
+    calls = {"n": 0}
+
+    def flaky():
+        calls["n"] += 1
+        if calls["n"] == 4:
+            cam.fail_captures = 2  # this capture fails twice: more than one retry allows
+        return orig()
+
+    cam.capture = flaky
+    with pytest.raises(ScanError, match=r"capture .* failed after 2 attempts.*3 of 12 captures are safe.*--resume"):
+        runner.run()
+    assert all(not rig.firmware(a).energized for a in "xyz")
+    run(cfg, other)
+    assert_complete(other, cfg)
+
+
+def test_unplugged_tic_mid_scan_then_resume(tmp_path):
+    cfg = small_config()
+    rig = SimulatedScannerRig(cfg.hardware)
+    rig.devices["y"].unplug_after_transfers = 400
+    with pytest.raises(ScanError, match=r"Tic T500 #00100002: device unplugged"):
+        run(cfg, tmp_path, rig=rig)
+    assert 0 < len(Manifest(tmp_path / "manifest.jsonl").read()) < 12
+    run(cfg, tmp_path)  # plugged back in: a fresh rig
+    assert_complete(tmp_path, cfg)
+
+
+def test_disk_preflight_and_full_disk_mid_scan(tmp_path, monkeypatch):
+    cfg = small_config()
+    import shutil as sh
+
+    real_usage = sh.disk_usage
+    monkeypatch.setattr(sh, "disk_usage", lambda p: real_usage(p)._replace(free=100_000))
+    with pytest.raises(ScanError, match=r"needs 2.8 MB for 12 captures but only 100.0 kB is free"):
+        run(cfg, tmp_path)
+    monkeypatch.setattr(sh, "disk_usage", real_usage)
+    assert not (tmp_path / "manifest.jsonl").exists()  # refused before anything moved
+
+    writes = {"n": 0}
+    real_imwrite = cv2.imwrite
+
+    def filling_disk(path, img, params=()):
+        writes["n"] += 1
+        if writes["n"] > 6:
+            Path(path).write_bytes(b"")  # ENOSPC: nothing usable written
+            return False
+        return real_imwrite(path, img, params)
+
+    monkeypatch.setattr(cv2, "imwrite", filling_disk)
+    with pytest.raises(ScanError, match=r"could not write image.*6 of 12 captures are safe"):
+        run(cfg, tmp_path)
+    state = (tmp_path / "scan_state.json").read_text()
+    assert '"failed"' in state
+    monkeypatch.setattr(cv2, "imwrite", real_imwrite)
+    res, _ = run(cfg, tmp_path)
+    assert res.already_done == 6
+    assert_complete(tmp_path, cfg)
+
+
+def test_resume_with_a_changed_plan_is_refused(tmp_path):
+    cfg = small_config()
+    stop = threading.Event()
+    stop.set()
+    run(cfg, tmp_path, abort=stop)
+    changed = small_config(z={"min_mm": -60.0, "max_mm": -40.0, "step_mm": 5.0})
+    with pytest.raises(ScanError, match="different plan"):
+        run(changed, tmp_path)
+
+
+def test_kill_9_mid_scan_then_cli_resume(tmp_path):
+    cfg = small_config()
+    cfg_path = save_config(cfg, tmp_path / "plan.yaml")
+    root = tmp_path / "scan"
+    scant = [sys.executable, "-m", "scant_core.cli"]
+    proc = subprocess.Popen(scant + ["scan", str(cfg_path), "--simulate", "--out", str(root)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    deadline = time.time() + 120
+    manifest = root / "manifest.jsonl"
+    while time.time() < deadline:
+        if manifest.exists() and len(manifest.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(Manifest(manifest).read())
+    assert 4 <= n_before < 12, "the scan should have been killed mid-way"
+    done = subprocess.run(scant + ["scan", "--resume", str(root), "--simulate"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "complete" in done.stderr
+    assert_complete(root, cfg)
