@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -97,34 +96,30 @@ def demo_config(quick: bool, seed: int, scene: str) -> ScanConfig:
 
 
 def cmd_demo(args) -> int:
-    from .synthetic.scan import render_synthetic_scan
+    from .synthetic.scan import WRITTEN_WHERE, simulate_scan
 
     cfg = load_config(args.config) if args.config else demo_config(args.quick, args.seed, args.scene)
     if args.config and args.seed is not None:
         cfg.simulation.seed = args.seed
     out_dir = Path(args.out)
-    n = len(cfg.views())
-    console.print(f"rendering a simulated scan of a {cfg.simulation.scene.replace('_', ' ')} "
-                  f"({n} views x {len(cfg.slices())} slices, {cfg.camera.width_px} x {cfg.camera.height_px}) "
-                  f"into {out_dir}", highlight=False)
+    n = len(cfg.views()) * len(cfg.slices())
+    console.print(f"scanning a simulated {cfg.simulation.scene.replace('_', ' ')} on the simulated scanner "
+                  f"({len(cfg.views())} views x {len(cfg.slices())} slices, {cfg.camera.width_px} x "
+                  f"{cfg.camera.height_px}) into {out_dir}", highlight=False)
     with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False) as bar:
-        task = bar.add_task("views", total=n)
+        task = bar.add_task("captures", total=n)
 
-        def progress(done, total, view):
-            bar.update(task, completed=done, description=f"view {view}")
+        def progress(done, total, what):
+            bar.update(task, completed=done, description=what)
 
-        result = render_synthetic_scan(cfg, out_dir, workers=args.workers, progress=progress,
-                                       overwrite=args.overwrite)
+        result = simulate_scan(cfg, out_dir, progress=progress, overwrite=args.overwrite, gt_workers=args.workers)
     t = Table(title=f"wrote {result.root} in {result.seconds:.1f} s")
     t.add_column("what")
     t.add_column("count", justify="right")
     t.add_column("where")
-    where = {"raw images": "raw/<view>/<slice>.tif", "ground-truth EDOF images": "ground_truth/edof/",
-             "ground-truth masks": "ground_truth/masks/", "depth maps": "ground_truth/depth/",
-             "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json"}
     for k, v in result.written.items():
-        t.add_row(k, str(v), where.get(k, ""))
+        t.add_row(k, str(v), WRITTEN_WHERE.get(k, ""))
     t.add_row("manifest", str(result.captures), "manifest.jsonl")
     t.add_row("config", "1", "scan.yaml")
     t.add_row("cameras", str(len(result.views)), "ground_truth/cameras.json")
@@ -287,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=None)
     d.add_argument("--scene", choices=["arthropod", "gauge_blocks"], default="arthropod")
     d.add_argument("--config", help="render this scan.yaml instead of the demo plan")
-    d.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    d.add_argument("--workers", type=int, default=1, help="processes rendering the ground truth while scanning")
     d.add_argument("--overwrite", action="store_true", help="replace a scan already in --out")
     d.set_defaults(func=cmd_demo)
     return p

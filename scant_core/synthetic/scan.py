@@ -1,10 +1,18 @@
-"""A simulated scan written as a project folder, with ground truth.
+"""Simulated scans written as project folders, with ground truth.
 
-Every view is a focus stack along Z; views run in scan order (X outer, Y
-inner). Views are rendered in worker processes (Embree calls are
-single-threaded); the main process writes the manifest in scan order as
-views complete, so an interrupted run keeps a consistent record of what is
-on disk.
+Two ways to fill a project folder from the synthetic world:
+
+* :func:`simulate_scan` (``scant demo``): the real scan path. The
+  :class:`~scant_core.scanning.ScanRunner` drives the :class:`Scanner` on
+  simulated Tics at the USB level and photographs with the simulated camera
+  from wherever the mechanics really are; the ground truth of each view is
+  rendered in a worker process as the view completes (processing while
+  scanning).
+* :func:`render_synthetic_scan`: rendering only, every view in parallel
+  worker processes with the camera placed exactly; what the rendering
+  benchmark measures.
+
+Both write the same layout and the same ground truth.
 """
 
 from __future__ import annotations
@@ -22,10 +30,16 @@ import numpy as np
 from ..config import ScanConfig, config_to_dict, save_config, validate_config
 from ..geometry import focus_plane_offset
 from ..meshio import write_labelled_ply
-from ..project import Manifest, ProjectPaths, slice_name, view_name, write_image, write_json
+from ..project import Manifest, ProjectPaths, parse_view_name, slice_name, view_name, write_image, write_json
 from .camera import SyntheticCamera
 
 Progress = Callable[[int, int, str], None]
+
+WRITTEN_WHERE = {
+    "raw images": "raw/<view>/<slice>.tif", "ground-truth EDOF images": "ground_truth/edof/",
+    "ground-truth masks": "ground_truth/masks/", "depth maps": "ground_truth/depth/",
+    "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json",
+}
 
 
 @dataclass
@@ -43,6 +57,8 @@ def reference_slice(config: ScanConfig) -> float:
     return min(zs, key=lambda z: (abs(focus_plane_offset(config, z)), z))
 
 
+# --------------------------------------------------------------------------- ground truth
+
 _WORKER: dict = {}
 
 
@@ -52,28 +68,10 @@ def _init_worker(config_dict: dict) -> None:
     _WORKER["camera"] = SyntheticCamera(config)
 
 
-def _render_view(root: str, index: int, x: float, y: float) -> tuple[int, list[dict], dict]:
-    """Render and write one view's focus stack and ground truth; return manifest records."""
-    config: ScanConfig = _WORKER["config"]
-    sc: SyntheticCamera = _WORKER["camera"]
+def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path, x: float, y: float) -> dict:
+    """All-in-focus image, mask and depth of one view; returns its cameras.json entry."""
     paths = ProjectPaths(Path(root))
     view = view_name(x, y)
-    records = []
-    cam_cfg = config.camera
-    hw = config.hardware
-    for k, z in enumerate(config.slices()):
-        rng = np.random.default_rng([config.simulation.seed, index, k])
-        cap = sc.capture(x, y, z, rng)
-        file = paths.raw_image(view, slice_name(z))
-        write_image(file, cap.image)
-        records.append({
-            "view": view, "slice": slice_name(z), "view_index": index, "slice_index": k,
-            "x_deg": x, "y_deg": y, "z_mm": z,
-            "x_steps": hw.x.to_microsteps(x), "y_steps": hw.y.to_microsteps(y), "z_steps": hw.z.to_microsteps(z),
-            "file": str(file.relative_to(paths.root)),
-            "exposure_us": cam_cfg.exposure_us, "gain_db": cam_cfg.gain_db,
-            "camera": "synthetic", "time": time.time(),
-        })
     z_ref = reference_slice(config)
     gt = sc.all_in_focus(x, y, z_ref)
     write_image(paths.gt_edof(view), gt.image)
@@ -82,55 +80,146 @@ def _render_view(root: str, index: int, x: float, y: float) -> tuple[int, list[d
     write_image(paths.gt_mask(view), (mask * 255).astype(np.uint8))
     paths.gt_depth(view).parent.mkdir(parents=True, exist_ok=True)
     np.save(paths.gt_depth(view), depth)
-    cam = gt.trace.camera
-    entry = {
-        "view": view, "x_deg": x, "y_deg": y, "reference_z_mm": z_ref,
-        "camera": cam.to_dict(),
-        "slices": [
-            {
-                "slice": slice_name(z), "z_mm": z,
-                "t": sc.camera(x, y, z).t.tolist(), "center": sc.camera(x, y, z).center.tolist(),
-                "focus_offset_mm": focus_plane_offset(config, z),
-            }
-            for z in config.slices()
-        ],
-    }
-    return index, records, entry
+    slices = []
+    for z in config.slices():
+        cam = sc.camera(x, y, z)
+        slices.append({"slice": slice_name(z), "z_mm": z, "t": cam.t.tolist(), "center": cam.center.tolist(),
+                       "focus_offset_mm": focus_plane_offset(config, z)})
+    return {"view": view, "x_deg": x, "y_deg": y, "reference_z_mm": z_ref, "camera": gt.trace.camera.to_dict(),
+            "slices": slices}
 
 
-def _clear_synthetic_scan(paths: ProjectPaths) -> None:
+def _gt_in_worker(root: str, x: float, y: float) -> dict:
+    return write_view_ground_truth(_WORKER["config"], _WORKER["camera"], Path(root), x, y)
+
+
+def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPaths, entries: list[dict]) -> None:
+    sp = sc.specimen
+    write_labelled_ply(paths.gt_mesh, sp.vertices, sp.faces, sp.labels, sp.label_names)
+    write_json(paths.gt_specimen, {"labels": sp.label_names, **sp.info})
+    write_json(paths.gt_cameras, {
+        "units": "mm",
+        "frame": "specimen: pin along +Z through the rotation centre (origin)",
+        "convention": "OpenCV/COLMAP: x right, y down, z forward; p_cam = R p_world + t; pixel centres at +0.5",
+        "depth": "ground_truth/depth/<view>.npy: nearest camera z (mm) in each pixel at the reference slice, "
+                 "NaN on background",
+        "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers any part of the pixel (2x2 rays)",
+        "sensor": {"width_mm": config.camera.sensor_width_mm, "height_mm": config.camera.sensor_height_mm,
+                   "focal_length_mm": config.camera.focal_length_mm,
+                   "focus_distance_mm": config.camera.focus_distance_mm, "aperture_f": config.camera.aperture_f},
+        "views": entries,
+    })
+
+
+def _clear_simulated_scan(paths: ProjectPaths) -> None:
     """Remove an earlier *simulated* scan; a folder with real captures is never touched."""
-    real = [r for r in Manifest(paths.manifest).read() if r.get("camera") != "synthetic"]
+    real = [r for r in Manifest(paths.manifest).read() if r.get("camera") not in ("synthetic", "simulated")]
     if real:
         raise FileExistsError(
             f"{paths.root}: holds {len(real)} real captures (manifest.jsonl); refusing to overwrite them")
     for folder in (paths.raw, paths.ground_truth):
         if folder.exists():
             shutil.rmtree(folder)
-    paths.manifest.unlink()
+    for f in (paths.manifest, paths.root / "scan_state.json"):
+        f.unlink(missing_ok=True)
+
+
+def _prepare(config: ScanConfig, out: Path, overwrite: bool) -> ProjectPaths:
+    paths = ProjectPaths(Path(out))
+    if paths.manifest.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out}: already holds a scan (manifest.jsonl); choose another --out or remove it")
+        _clear_simulated_scan(paths)
+    paths.root.mkdir(parents=True, exist_ok=True)
+    save_config(config, paths.config)
+    return paths
+
+
+def _result(config: ScanConfig, paths: ProjectPaths, t0: float) -> SyntheticScanResult:
+    names = [view_name(x, y) for x, y in config.views()]
+    n, total = len(names) * len(config.slices()), len(names)
+    return SyntheticScanResult(
+        root=paths.root, views=names, captures=n, seconds=time.perf_counter() - t0,
+        written={"raw images": n, "ground-truth EDOF images": total, "ground-truth masks": total,
+                 "depth maps": total, "meshes": 1, "specimen record": 1},
+    )
+
+
+def _pool(config: ScanConfig, workers: int) -> cf.ProcessPoolExecutor:
+    ctx = mp.get_context("spawn")  # never fork a process that may hold bpy or threads
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(config_to_dict(config),))
+
+
+# --------------------------------------------------------------------------- through the scanner
+
+
+def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = None, overwrite: bool = False,
+                  gt_workers: int = 1) -> SyntheticScanResult:
+    """Scan the synthetic specimen through the simulated Tics and camera, then add the ground truth."""
+    from ..hardware.simulated import SimulatedScannerRig
+    from ..scanning import ScanRunner, ViewProcessor
+
+    t0 = time.perf_counter()
+    paths = _prepare(config, out, overwrite)
+    total = len(config.views()) * len(config.slices())
+    entries: dict[str, dict] = {}
+    with _pool(config, gt_workers) as pool:
+
+        def ground_truth(view: str, files: list[Path]) -> None:
+            x, y = parse_view_name(view)
+            entries[view] = pool.submit(_gt_in_worker, str(paths.root), x, y).result()
+
+        def events(e) -> None:
+            if progress and e.kind in ("start", "capture"):
+                progress(e.done, total, f"{e.view} {e.slice}" if e.view else "homing")
+
+        rig = SimulatedScannerRig(config.hardware)
+        processor = ViewProcessor([ground_truth], workers=gt_workers, max_pending=4)
+        try:
+            ScanRunner(config, paths.root, rig.scanner(), rig.camera(config), events=events,
+                       processor=processor).run()
+        finally:
+            processor.close()
+    sc = SyntheticCamera(config)
+    _write_scene_truth(config, sc, paths, [entries[view_name(x, y)] for x, y in config.views()])
+    return _result(config, paths, t0)
+
+
+# --------------------------------------------------------------------------- rendering only
+
+
+def _render_view(root: str, index: int, x: float, y: float) -> tuple[int, list[dict], dict]:
+    """Render and write one view's focus stack and ground truth, camera placed exactly."""
+    config: ScanConfig = _WORKER["config"]
+    sc: SyntheticCamera = _WORKER["camera"]
+    paths = ProjectPaths(Path(root))
+    view = view_name(x, y)
+    records = []
+    hw = config.hardware
+    for k, z in enumerate(config.slices()):
+        rng = np.random.default_rng([config.simulation.seed, index, k])
+        file = paths.raw_image(view, slice_name(z))
+        write_image(file, sc.capture(x, y, z, rng).image)
+        records.append({
+            "view": view, "slice": slice_name(z), "view_index": index, "slice_index": k,
+            "x_deg": x, "y_deg": y, "z_mm": z,
+            "x_steps": hw.x.to_microsteps(x), "y_steps": hw.y.to_microsteps(y), "z_steps": hw.z.to_microsteps(z),
+            "file": str(file.relative_to(paths.root)),
+            "exposure_us": config.camera.exposure_us, "gain_db": config.camera.gain_db,
+            "camera": "synthetic", "time": time.time(),
+        })
+    return index, records, write_view_ground_truth(config, sc, paths.root, x, y)
 
 
 def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progress: Progress | None = None,
                           overwrite: bool = False) -> SyntheticScanResult:
-    """Render a whole simulated scan into the project folder ``out``."""
+    """Render a whole simulated scan into ``out``, views in parallel (no motion simulation)."""
     t0 = time.perf_counter()
-    out = Path(out)
-    paths = ProjectPaths(out)
-    if paths.manifest.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out}: already holds a scan (manifest.jsonl); choose another --out or remove it")
-        _clear_synthetic_scan(paths)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(config, paths.config)
-
-    sc = SyntheticCamera(config)
-    sp = sc.specimen
-    write_labelled_ply(paths.gt_mesh, sp.vertices, sp.faces, sp.labels, sp.label_names)
-
+    paths = _prepare(config, out, overwrite)
     views = config.views()
     names = [view_name(x, y) for x, y in views]
-    total = len(views)
-    done: dict[int, tuple[list[dict], dict]] = {}
+    done: dict[int, tuple[list[dict] | None, dict]] = {}
     manifest = Manifest(paths.manifest)
     next_to_write = 0
 
@@ -144,38 +233,17 @@ def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progr
             done[next_to_write] = (None, done[next_to_write][1])
             next_to_write += 1
         if progress:
-            progress(len(done), total, names[index])
+            progress(len(done), len(views), names[index])
 
-    if workers <= 1 or total == 1:
+    sc = SyntheticCamera(config)
+    if workers <= 1 or len(views) == 1:
         _WORKER.update(config=config, camera=sc)
         for i, (x, y) in enumerate(views):
-            collect(*_render_view(str(out), i, x, y))
+            collect(*_render_view(str(paths.root), i, x, y))
     else:
-        ctx = mp.get_context("spawn")  # never fork a process that may hold bpy or threads
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                    initargs=(config_to_dict(config),)) as pool:
-            futures = [pool.submit(_render_view, str(out), i, x, y) for i, (x, y) in enumerate(views)]
+        with _pool(config, workers) as pool:
+            futures = [pool.submit(_render_view, str(paths.root), i, x, y) for i, (x, y) in enumerate(views)]
             for fut in cf.as_completed(futures):
                 collect(*fut.result())
-
-    cameras = {
-        "units": "mm",
-        "frame": "specimen: pin along +Z through the rotation centre (origin)",
-        "convention": "OpenCV/COLMAP: x right, y down, z forward; p_cam = R p_world + t; pixel centres at +0.5",
-        "depth": "ground_truth/depth/<view>.npy: nearest camera z (mm) in each pixel at the reference slice, "
-                 "NaN on background",
-        "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers any part of the pixel (2x2 rays)",
-        "sensor": {"width_mm": config.camera.sensor_width_mm, "height_mm": config.camera.sensor_height_mm,
-                   "focal_length_mm": config.camera.focal_length_mm,
-                   "focus_distance_mm": config.camera.focus_distance_mm,
-                   "aperture_f": config.camera.aperture_f},
-        "views": [done[i][1] for i in range(total)],
-    }
-    write_json(paths.gt_cameras, cameras)
-    write_json(paths.gt_specimen, {"labels": sp.label_names, **sp.info})
-    n_caps = total * len(config.slices())
-    return SyntheticScanResult(
-        root=out, views=names, captures=n_caps, seconds=time.perf_counter() - t0,
-        written={"raw images": n_caps, "ground-truth EDOF images": total, "ground-truth masks": total,
-                 "depth maps": total, "meshes": 1, "specimen record": 1},
-    )
+    _write_scene_truth(config, sc, paths, [done[i][1] for i in range(len(views))])
+    return _result(config, paths, t0)
