@@ -221,6 +221,10 @@ class CameraConfig(_Model):
     make: str = "scant"
     model: str = "Synthetic Camera"
     serial: str = "SIM-0001"
+    device: str | None = Field(
+        None, description="Backend-specific device: V4L2 index or path, or an image pattern (opencv); "
+        "a gphoto2 port such as usb:001,007."
+    )
     width_px: Annotated[int, Field(ge=16, le=20000)] = 1024
     height_px: Annotated[int, Field(ge=16, le=20000)] = 768
     sensor_width_mm: Annotated[float, Field(gt=0, le=100)] = 13.1

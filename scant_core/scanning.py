@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import queue
 import shutil
 import threading
@@ -273,6 +274,7 @@ class ScanRunner:
                 frame = self._capture(cap, t0, already + captured, total)
                 path = self.paths.root / cap.file
                 write_image(path, frame.image)
+                original = self._keep_original(path, frame)
                 rec = {
                     "view": cap.view, "slice": cap.slice, "view_index": cap.view_index, "slice_index": cap.slice_index,
                     "x_deg": cap.x_deg, "y_deg": cap.y_deg, "z_mm": cap.z_mm,
@@ -282,6 +284,7 @@ class ScanRunner:
                     "z_steps": self.config.hardware.z.to_microsteps(pos.z),
                     "file": cap.file, "camera": self.camera.info().backend, "time": frame.timestamp,
                     **{k: v for k, v in frame.metadata.items() if k in ("exposure_us", "gain_db", "white_balance")},
+                    **({"original": original} if original else {}),
                 }
                 manifest.append(rec)
                 captured += 1
@@ -311,6 +314,16 @@ class ScanRunner:
         self._state("complete")
         self.events(ScanEvent("done", total, total, time.monotonic() - t0))
         return self._result(t0, captured, already, "complete")
+
+    def _keep_original(self, tif: Path, frame) -> str | None:
+        """A camera's own file (a DSLR's JPEG or RAW) is kept byte for byte next to the TIFF."""
+        if not frame.encoded:
+            return None
+        dest = tif.with_suffix(frame.encoded_suffix or ".bin")
+        tmp = dest.with_name(f".{dest.stem}.partial{dest.suffix}")
+        tmp.write_bytes(frame.encoded)
+        os.replace(tmp, dest)
+        return str(dest.relative_to(self.paths.root))
 
     def _view_done(self, view: str, n: int, total: int, t0: float) -> None:
         self.events(ScanEvent("view_done", n, total, time.monotonic() - t0, view=view))

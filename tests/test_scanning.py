@@ -210,3 +210,24 @@ def test_kill_9_mid_scan_then_cli_resume(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "complete" in done.stderr
     assert_complete(root, cfg)
+
+
+def test_a_cameras_own_file_is_kept_byte_for_byte(tmp_path):
+    cfg = small_config()
+    rig = SimulatedScannerRig(cfg.hardware)
+    cam = rig.camera(cfg)
+    plain = cam.capture
+
+    def with_jpeg():
+        frame = plain()
+        frame.encoded = cv2.imencode(".jpg", frame.image[:, :, ::-1])[1].tobytes()
+        frame.encoded_suffix = ".jpg"
+        return frame
+
+    cam.capture = with_jpeg
+    ScanRunner(cfg, tmp_path, rig.scanner(), cam).run()
+    recs = Manifest(tmp_path / "manifest.jsonl").read()
+    assert all(r["original"].endswith(".jpg") and (tmp_path / r["original"]).is_file() for r in recs)
+    jpg = (tmp_path / recs[0]["original"]).read_bytes()
+    assert jpg[:2] == b"\xff\xd8"
+    assert_complete(tmp_path, cfg)
