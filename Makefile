@@ -26,6 +26,7 @@ test-all: $(STAMP)
 
 benchmarks: $(STAMP)
 	$(BIN)/python benchmarks/bench_synthetic_render.py
+	$(BIN)/python benchmarks/scan_overhead.py
 
 $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-packages
