@@ -231,3 +231,15 @@ def test_a_cameras_own_file_is_kept_byte_for_byte(tmp_path):
     jpg = (tmp_path / recs[0]["original"]).read_bytes()
     assert jpg[:2] == b"\xff\xd8"
     assert_complete(tmp_path, cfg)
+
+
+def test_a_limit_switch_hit_mid_scan_stops_it_with_a_clear_error(tmp_path):
+    cfg = small_config()
+    rig = SimulatedScannerRig(cfg.hardware)
+    x = cfg.hardware.x
+    # A forward end-stop where the calibration says there is none: at +10 deg.
+    rig.firmware("x").axis.forward_switch = (10.0 - x.home_position) * x.microsteps_per_unit
+    with pytest.raises(ScanError, match=r"forward limit switch active.*6 of 12 captures are safe"):
+        run(cfg, tmp_path, rig=rig)  # the second X level (+20 deg) runs into it
+    assert all(not rig.firmware(a).energized for a in "xyz")
+    assert len(Manifest(tmp_path / "manifest.jsonl").read()) == 6
