@@ -23,8 +23,9 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scant_core.config import ScanConfig  # noqa: E402
+from _scan_plans import grid_config  # noqa: E402
 from scant_core.hardware.simulated import SimulatedScannerRig  # noqa: E402
 from scant_core.scanning import ScanRunner  # noqa: E402
 
@@ -39,14 +40,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--height", type=int, default=768)
     args = ap.parse_args()
-    cfg = ScanConfig(project_name="bench")
-    cfg.camera.width_px, cfg.camera.height_px = args.width, args.height
-    cfg.camera.sensor_height_mm = cfg.camera.sensor_width_mm * args.height / args.width
-    x_step = 60.0 / max(args.views_x - 1, 1)
-    cfg.scan.x = {"min_deg": -30.0, "max_deg": -30.0 + x_step * (args.views_x - 1), "step_deg": x_step}
-    cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": 360.0 / args.views_y}
-    cfg.scan.z = {"min_mm": -62.0, "max_mm": -38.0, "step_mm": 24.0 / (args.slices - 1)}
-    cfg = ScanConfig.model_validate(cfg.model_dump())
+    cfg = grid_config(args.views_x, args.views_y, args.slices, args.width, args.height)
 
     rig = SimulatedScannerRig(cfg.hardware)
     cam = rig.camera(cfg)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -286,6 +287,19 @@ class CameraConfig(_Model):
     def focal_length_35mm(self) -> int:
         # As EXIF writers do: floor(36 * f / sensor width).
         return int(math.floor(36.0 * self.focal_length_mm / self.sensor_width_mm))
+
+
+def parse_shutter_us(text) -> float | None:
+    """A shutter speed as cameras write it ('1/50', '0.0200s', '30') in microseconds; None for 'bulb'."""
+    if text is None:
+        return None
+    s = str(text).strip().lower().rstrip("s").strip()
+    m = re.fullmatch(r"(\d+)\s*/\s*(\d+)", s)
+    try:
+        seconds = int(m[1]) / int(m[2]) if m else float(s)
+    except (ValueError, ZeroDivisionError):
+        return None
+    return seconds * 1e6
 
 
 # --------------------------------------------------------------------------- scan ranges

@@ -26,6 +26,7 @@ from .config import (
     HardwareConfig,
     HomeDirection,
     ScanConfig,
+    parse_shutter_us,
     validate_config,
 )
 
@@ -69,19 +70,6 @@ def _num(section: dict, key: str, source: str, where: str):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ConfigError([f"{source}: {where}.{key}: must be a number (got {v!r})"])
     return v
-
-
-def _shutter_us(text) -> float | None:
-    """'1/50' or '0.5' or '2' (seconds) -> microseconds."""
-    if text is None:
-        return None
-    s = str(text).strip().rstrip("s")
-    m = re.fullmatch(r"(\d+)\s*/\s*(\d+)", s)
-    try:
-        seconds = int(m[1]) / int(m[2]) if m else float(s)
-    except (ValueError, ZeroDivisionError):
-        return None
-    return seconds * 1e6
 
 
 def _first_float(v) -> float | None:
@@ -156,8 +144,8 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
     }
     if "exposure_time" in cam_in:
         camera["exposure_us"] = float(_num(cam_in, "exposure_time", source, "camera_settings"))
-    elif _shutter_us(cam_in.get("shutterspeed")):
-        camera["exposure_us"] = _shutter_us(cam_in.get("shutterspeed"))
+    elif parse_shutter_us(cam_in.get("shutterspeed")):
+        camera["exposure_us"] = parse_shutter_us(cam_in.get("shutterspeed"))
     if "gain_level" in cam_in:
         camera["gain_db"] = float(_num(cam_in, "gain_level", source, "camera_settings"))
     if "gamma" in cam_in:

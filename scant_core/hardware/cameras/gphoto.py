@@ -13,21 +13,11 @@ import re
 import cv2
 import numpy as np
 
+from ...config import parse_shutter_us as parse_shutter
 from .base import CameraCapabilities, CameraError, CameraInfo, CameraUnsupported, Frame
 
 GP_ERROR_NOT_SUPPORTED = -6
 GP_ERROR_BAD_PARAMETERS = -2
-
-
-def parse_shutter(text: str) -> float | None:
-    """'1/50', '0.0200s', '30', '2.5' -> microseconds; None for 'bulb' and the like."""
-    s = str(text).strip().lower().rstrip("s").strip()
-    m = re.fullmatch(r"(\d+)\s*/\s*(\d+)", s)
-    try:
-        seconds = int(m[1]) / int(m[2]) if m else float(s)
-    except (ValueError, ZeroDivisionError):
-        return None
-    return seconds * 1e6
 
 
 def _gp():

@@ -1,0 +1,1 @@
+"""Small bpy helpers and scripts run inside Blender."""
