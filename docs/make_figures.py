@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scant_core.config import ScanConfig  # noqa: E402
 from scant_core.synthetic import SyntheticCamera  # noqa: E402
-from scant_core.synthetic.scan import reference_slice  # noqa: E402
+from scant_core.geometry import reference_slice  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "img"
 

@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from .config import ConfigError, ScanConfig, dump_config, load_config, save_config
-from .project import ProjectError
+from .project import ProjectError, write_image
 
 console = Console(stderr=True)
 out = Console()
@@ -220,13 +220,65 @@ def cmd_scan(args) -> int:
             elif e.kind == "retry":
                 console.print(f"[yellow]retry:[/] {e.view}/{e.slice}: {e.message}", highlight=False)
 
+        from .pipeline import stacking_stage
+        from .scanning import ViewProcessor
+
+        processor = ViewProcessor([stacking_stage(root, cfg)] if cfg.stacking.enabled else [], max_pending=2)
         try:
-            result = ScanRunner(cfg, root, scanner, camera, events=events).run()
+            result = ScanRunner(cfg, root, scanner, camera, events=events, processor=processor).run()
         except ScanError as exc:
             return _err(str(exc))
+        finally:
+            processor.close()
     console.print(f"{result.state}: {result.captured_now} captures taken now, {result.already_done} already on disk, "
                   f"{result.planned} planned, in {root} ({result.seconds:.1f} s)", highlight=False)
     return 0
+
+
+# ------------------------------------------------------------------ processing
+
+
+def cmd_stack(args) -> int:
+    from .project import write_json
+    from .stacking import StackingError, StackOptions, focus_stack
+
+    opts = StackOptions(drop_blurred=not args.keep_all, sharpness_threshold=args.threshold, align=not args.no_align,
+                        reference=args.reference)
+    try:
+        result = focus_stack([Path(p) for p in args.images], opts)
+    except StackingError as exc:
+        return _err(str(exc))
+    write_image(Path(args.output), result.edof)
+    if args.depth_map:
+        write_image(Path(args.depth_map), result.depth)
+    if args.record:
+        write_json(Path(args.record), result.record())
+    for s in result.slices:
+        if not s.kept:
+            console.print(f"[yellow]not used:[/] {s.source}: {s.reason}", highlight=False)
+    note = " (passed through: fewer than two usable slices)" if result.passed_through else ""
+    console.print(f"wrote {args.output}: {len(result.kept)} of {len(result.slices)} slices fused in "
+                  f"{result.timings['total']:.1f} s{note}", highlight=False)
+    return 0
+
+
+def cmd_process(args) -> int:
+    from .pipeline import process_project
+
+    root = Path(args.project)
+    with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task("stacking", total=None)
+
+        def progress(done, total, view):
+            bar.update(task, total=total, completed=done, description=f"stacking {view}")
+
+        summary = process_project(root, force=args.force, progress=progress)
+    for view, why in summary.failed.items():
+        console.print(f"[yellow]{view}:[/] {why}", highlight=False)
+    console.print(f"edof/: {len(summary.stacked)} views stacked, {len(summary.skipped)} already done, "
+                  f"{len(summary.failed)} not processed", highlight=False)
+    return 1 if summary.failed and not summary.stacked and not summary.skipped else 0
 
 
 # ------------------------------------------------------------------ main
@@ -275,6 +327,21 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--resume", metavar="DIR", help="finish an interrupted scan in DIR")
     sc.add_argument("--simulate", action="store_true", help="simulated Tics and camera")
     sc.set_defaults(func=cmd_scan)
+
+    st = sub.add_parser("stack", help="fuse a focus stack (images in Z order) into one EDOF image")
+    st.add_argument("images", nargs="+")
+    st.add_argument("--output", "-o", required=True)
+    st.add_argument("--depth-map", help="write the source-slice index per pixel here (PNG)")
+    st.add_argument("--record", help="write the per-stack record (JSON) here")
+    st.add_argument("--threshold", type=float, help="sharpness threshold (default: automatic)")
+    st.add_argument("--keep-all", action="store_true", help="do not drop blurred slices")
+    st.add_argument("--no-align", action="store_true")
+    st.add_argument("--reference", type=int, help="index of the slice whose frame the output is in")
+    st.set_defaults(func=cmd_stack)
+    pr = sub.add_parser("process", help="run the processing stages on a project (stacking into edof/)")
+    pr.add_argument("project")
+    pr.add_argument("--force", action="store_true", help="redo views that are already done")
+    pr.set_defaults(func=cmd_process)
 
     d = sub.add_parser("demo", help="render a simulated scan with ground truth into a project folder")
     d.add_argument("--out", default="demo_project")

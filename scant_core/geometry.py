@@ -126,3 +126,9 @@ def circle_of_confusion_px(camera: CameraConfig, depth_mm: np.ndarray) -> np.nda
 def focus_plane_offset(config: ScanConfig, z_mm: float) -> float:
     """How far the in-focus plane lies behind the rotation centre (mm, along the view)."""
     return config.camera.focus_distance_mm - config.hardware.geometry.pupil_distance.at(z_mm)
+
+
+def reference_slice(config: ScanConfig) -> float:
+    """The Z whose frame a view's EDOF (and its ground truth) is in: focused nearest the rotation centre."""
+    zs = config.slices()
+    return min(zs, key=lambda z: (abs(focus_plane_offset(config, z)), z))

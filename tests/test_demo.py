@@ -121,3 +121,34 @@ def test_overwrite_never_touches_real_captures(tmp_path):
     with pytest.raises(FileExistsError, match="holds 1 real captures"):
         render_synthetic_scan(cfg, tmp_path, workers=1, overwrite=True)
     assert real.read_bytes() == b"a real capture"
+
+
+def test_demo_ends_with_edof_images_better_than_their_reference_slice(project):
+    out, _ = project
+    paths = ProjectPaths(out)
+    cams = json.loads(paths.gt_cameras.read_text())
+    gains = []
+    for entry in cams["views"]:
+        v = entry["view"]
+        edof = read_image(out / "edof" / f"{v}.tif")
+        depth = cv2.imread(str(out / "edof" / f"{v}.depth.png"), cv2.IMREAD_UNCHANGED)
+        rec = json.loads((out / "edof" / f"{v}.json").read_text())
+        gt = read_image(paths.gt_edof(v)).astype(float)
+        ref_file = out / "raw" / v / f"{entry['slices'][rec['reference']]['slice']}.tif"
+        psnr = lambda a: 10 * np.log10(255**2 / np.mean((a.astype(float) - gt) ** 2))  # noqa: E731
+        gains.append(psnr(edof) - psnr(read_image(ref_file)))
+        assert edof.shape == gt.shape and depth.shape == gt.shape[:2]
+        assert rec["view"] == v and len(rec["slices"]) == 6
+    assert np.mean(gains) > 1.0, gains  # fusing the stack beats its best-aligned slice on average
+
+
+def test_process_skips_done_views_and_redoes_on_force(project):
+    out, _ = project
+    scant = str(ROOT / ".venv/bin/scant")
+    run = subprocess.run([scant, "process", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0 and "0 views stacked, 8 already done" in " ".join(run.stderr.split())
+    first = out / "edof" / "x+020.0_y+000.0.tif"
+    before = first.stat().st_mtime_ns
+    run = subprocess.run([scant, "process", str(out), "--force"], capture_output=True, text=True)
+    assert run.returncode == 0 and "8 views stacked" in " ".join(run.stderr.split())
+    assert first.stat().st_mtime_ns > before

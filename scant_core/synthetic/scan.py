@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ..config import ScanConfig, config_to_dict, save_config, validate_config
-from ..geometry import focus_plane_offset
+from ..geometry import focus_plane_offset, reference_slice
 from ..meshio import write_labelled_ply
 from ..project import Manifest, ProjectPaths, parse_view_name, slice_name, view_name, write_image, write_json
 from .camera import SyntheticCamera
@@ -36,7 +36,7 @@ from .camera import SyntheticCamera
 Progress = Callable[[int, int, str], None]
 
 WRITTEN_WHERE = {
-    "raw images": "raw/<view>/<slice>.tif", "ground-truth EDOF images": "ground_truth/edof/",
+    "raw images": "raw/<view>/<slice>.tif", "EDOF images": "edof/<view>.tif (+ .depth.png, .json)", "ground-truth EDOF images": "ground_truth/edof/",
     "ground-truth masks": "ground_truth/masks/", "depth maps": "ground_truth/depth/",
     "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json",
 }
@@ -51,12 +51,6 @@ class SyntheticScanResult:
     written: dict[str, int] = field(default_factory=dict)
 
 
-def reference_slice(config: ScanConfig) -> float:
-    """The slice whose ground truth is recorded: the one focused nearest the rotation centre."""
-    zs = config.slices()
-    return min(zs, key=lambda z: (abs(focus_plane_offset(config, z)), z))
-
-
 # --------------------------------------------------------------------------- ground truth
 
 _WORKER: dict = {}
@@ -68,12 +62,20 @@ def _init_worker(config_dict: dict) -> None:
     _WORKER["camera"] = SyntheticCamera(config)
 
 
-def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path, x: float, y: float) -> dict:
-    """All-in-focus image, mask and depth of one view; returns its cameras.json entry."""
+def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path, x: float, y: float,
+                            actual: dict[float, tuple[float, float, float]] | None = None) -> dict:
+    """All-in-focus image, mask and depth of one view; returns its cameras.json entry.
+
+    ``actual`` maps each planned Z to the (x, y, z) the mechanics really reached
+    (microstep rounding); the ground truth is rendered from there, since that is
+    where the raw images were taken. Without it the planned positions are used.
+    """
     paths = ProjectPaths(Path(root))
     view = view_name(x, y)
+    actual = actual or {}
     z_ref = reference_slice(config)
-    gt = sc.all_in_focus(x, y, z_ref)
+    xr, yr, zr = actual.get(z_ref, (x, y, z_ref))
+    gt = sc.all_in_focus(xr, yr, zr)
     write_image(paths.gt_edof(view), gt.image)
     # Masks count every pixel the specimen touches, so sub-pixel tarsi are in them.
     mask, depth = sc.coverage(gt.trace.camera, samples=2)
@@ -82,15 +84,18 @@ def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path,
     np.save(paths.gt_depth(view), depth)
     slices = []
     for z in config.slices():
-        cam = sc.camera(x, y, z)
-        slices.append({"slice": slice_name(z), "z_mm": z, "t": cam.t.tolist(), "center": cam.center.tolist(),
-                       "focus_offset_mm": focus_plane_offset(config, z)})
-    return {"view": view, "x_deg": x, "y_deg": y, "reference_z_mm": z_ref, "camera": gt.trace.camera.to_dict(),
+        xa, ya, za = actual.get(z, (x, y, z))
+        cam = sc.camera(xa, ya, za)
+        slices.append({"slice": slice_name(z), "z_mm": z, "pose": {"x_deg": xa, "y_deg": ya, "z_mm": za},
+                       "R": cam.R.tolist(), "t": cam.t.tolist(), "center": cam.center.tolist(),
+                       "focus_offset_mm": focus_plane_offset(config, za)})
+    return {"view": view, "x_deg": x, "y_deg": y, "reference_z_mm": z_ref,
+            "reference_pose": {"x_deg": xr, "y_deg": yr, "z_mm": zr}, "camera": gt.trace.camera.to_dict(),
             "slices": slices}
 
 
-def _gt_in_worker(root: str, x: float, y: float) -> dict:
-    return write_view_ground_truth(_WORKER["config"], _WORKER["camera"], Path(root), x, y)
+def _gt_in_worker(root: str, x: float, y: float, actual: dict | None = None) -> dict:
+    return write_view_ground_truth(_WORKER["config"], _WORKER["camera"], Path(root), x, y, actual)
 
 
 def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPaths, entries: list[dict]) -> None:
@@ -140,7 +145,8 @@ def _result(config: ScanConfig, paths: ProjectPaths, t0: float) -> SyntheticScan
     n, total = len(names) * len(config.slices()), len(names)
     return SyntheticScanResult(
         root=paths.root, views=names, captures=n, seconds=time.perf_counter() - t0,
-        written={"raw images": n, "ground-truth EDOF images": total, "ground-truth masks": total,
+        written={"raw images": n, "EDOF images": total if config.stacking.enabled else 0,
+                 "ground-truth EDOF images": total, "ground-truth masks": total,
                  "depth maps": total, "meshes": 1, "specimen record": 1},
     )
 
@@ -168,14 +174,19 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
 
         def ground_truth(view: str, files: list[Path]) -> None:
             x, y = parse_view_name(view)
-            entries[view] = pool.submit(_gt_in_worker, str(paths.root), x, y).result()
+            actual = {r["z_mm"]: (r["x_actual_deg"], r["y_actual_deg"], r["z_actual_mm"])
+                      for r in Manifest(paths.manifest).read() if r["view"] == view}
+            entries[view] = pool.submit(_gt_in_worker, str(paths.root), x, y, actual).result()
 
         def events(e) -> None:
             if progress and e.kind in ("start", "capture"):
                 progress(e.done, total, f"{e.view} {e.slice}" if e.view else "homing")
 
+        from ..pipeline import stacking_stage
+
         rig = SimulatedScannerRig(config.hardware)
-        processor = ViewProcessor([ground_truth], workers=gt_workers, max_pending=4)
+        stages = [ground_truth] + ([stacking_stage(paths.root, config)] if config.stacking.enabled else [])
+        processor = ViewProcessor(stages, workers=gt_workers, max_pending=4)
         try:
             ScanRunner(config, paths.root, rig.scanner(), rig.camera(config), events=events,
                        processor=processor).run()

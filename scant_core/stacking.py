@@ -1,0 +1,480 @@
+"""Focus stacking: a stack of slices along Z into one extended-depth-of-field (EDOF) image.
+
+Two streaming passes over the slices, so memory does not grow with their number:
+
+1. **Measure.** Each slice is decoded once; a sharpness score (variance of the
+   3x3 Laplacian at reduced scale) goes to the pre-filter; its transform to
+   the previous slice is estimated coarse to fine with ECC (affine: the
+   magnification change along Z, shifts, small rotation) on reduced grey
+   images, along with an exposure gain and offset; its focus energy
+   (Gaussian-smoothed squared Laplacian of the lightly denoised grey image,
+   computed in the slice's own pixels, so interpolation cannot bias it) is
+   warped into the first slice's frame and folded into a running maximum and
+   its slice index.
+2. **Blend.** The index map is cleaned (dropped slices reassigned, low-energy
+   pixels, where noise would pick, filled from confident neighbours, a median
+   against single-pixel picks) and moved into the reference slice's frame.
+   Each kept slice is decoded again, exposure-corrected, warped to the
+   reference, and its Laplacian pyramid is added to the output pyramid
+   through the Gaussian pyramid of its hard mask. Collapsing gives the EDOF:
+   away from transitions every pixel is its source's value, and transitions
+   are blended per scale, which keeps seams and halos small.
+
+Pixels a slice does not cover (after warping) are never taken from it; the
+record says which rectangle every kept slice covers.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .project import ProjectError, read_image
+
+
+class StackingError(ValueError):
+    """A stack that cannot be fused; the message says why."""
+
+
+@dataclass
+class StackOptions:
+    drop_blurred: bool = True
+    sharpness_threshold: float | None = None  # None: derived from the stack's own scores
+    align: bool = True
+    correct_exposure: bool = True
+    reference: int | None = None  # index of the slice whose frame the output is in; None: the middle kept slice
+    focus_sigma: float = 2.0  # px; smoothing of the focus energy
+    align_width: int = 1400  # px; the finest alignment level is at most this wide
+    pyramid_levels: int | None = None  # None: down to about 32 px
+    workers: int = 2
+    # Known scale from each slice's in-focus plane to the reference slice's image, about the image
+    # centre (from the scanner geometry; see magnifications_for_stack). With a camera moving along
+    # its axis, a global fit between slices compromises between depths; the focus plane's own
+    # scale is exact. Requires ``reference``.
+    magnifications: Sequence[float] | None = None
+
+
+@dataclass
+class SliceRecord:
+    index: int
+    source: str
+    score: float | None = None
+    noise_floor: float | None = None
+    kept: bool = False
+    reason: str | None = None
+    transform: list | None = None  # 2x3, this slice -> reference frame (full-resolution pixels)
+    gain: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass
+class StackResult:
+    edof: np.ndarray
+    depth: np.ndarray  # uint8/uint16 index of the source slice per pixel (into the input list)
+    slices: list[SliceRecord]
+    reference: int
+    common_rect: tuple[int, int, int, int] | None  # x, y, w, h covered by every kept slice
+    timings: dict = field(default_factory=dict)
+    threshold: float | None = None
+    passed_through: bool = False
+
+    @property
+    def kept(self) -> list[int]:
+        return [s.index for s in self.slices if s.kept]
+
+    def record(self) -> dict:
+        return {
+            "reference": self.reference, "threshold": self.threshold, "passed_through": self.passed_through,
+            "common_rect": self.common_rect, "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "slices": [asdict(s) for s in self.slices],
+        }
+
+
+# --------------------------------------------------------------------------- small pieces
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return g.astype(np.float32) * (1.0 / (255.0 if img.dtype == np.uint8 else 65535.0))
+
+
+def sharpness_score(grey: np.ndarray, block: int = 8) -> tuple[float, float]:
+    """Variance of the 3x3 Laplacian (median-filtered grey, 0..255) where the slice is sharpest.
+
+    Returned as (the 99.5th percentile of the per-block variances, the 10th
+    percentile: the noise floor). A percentile, not the whole-image variance,
+    so that a slice with only a leg tip in focus still scores high, while a
+    slice with nothing in focus scores low even when its blurred silhouette
+    fills the frame.
+    """
+    g = cv2.medianBlur(np.clip(grey * 255, 0, 255).astype(np.uint8), 3).astype(np.float32)
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    h, w = (lap.shape[0] // block) * block, (lap.shape[1] // block) * block
+    if not (h and w):
+        v = float(lap.var())
+        return v, v
+    blocks = lap[:h, :w].reshape(h // block, block, w // block, block).var(axis=(1, 3))
+    return float(np.percentile(blocks, 99.5)), float(np.percentile(blocks, 10))
+
+
+def focus_energy(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """Noise-robust focus measure: smoothed squared Laplacian of the lightly denoised image."""
+    g = cv2.GaussianBlur(grey, (0, 0), 0.8)
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    return cv2.GaussianBlur(lap * lap, (0, 0), sigma)
+
+
+def auto_threshold(scores: Sequence[float], fraction: float = 0.15) -> float:
+    """``fraction`` of the stack's best score.
+
+    Measured on synthetic stacks: slices with nothing in focus score about 5 %
+    of the best, slices with a small part in focus (the ends of the stack) 20 %
+    or more.
+    """
+    return fraction * float(np.max(np.asarray(scores, float)))
+
+
+def _affine3(m: np.ndarray) -> np.ndarray:
+    return np.vstack([m, [0.0, 0.0, 1.0]])
+
+
+def _scale_affine(m: np.ndarray, s: float) -> np.ndarray:
+    """A transform estimated on images scaled by s, expressed in full-resolution pixels."""
+    S = np.diag([s, s, 1.0])
+    return (np.linalg.inv(S) @ _affine3(m) @ S)[:2]
+
+
+def estimate_transform(moving: np.ndarray, fixed: np.ndarray, levels: int = 3,
+                       init: np.ndarray | None = None) -> np.ndarray:
+    """Affine 2x3 mapping ``moving`` pixel coordinates onto ``fixed`` (grey float32), coarse to fine.
+
+    ECC maximises the correlation coefficient, so exposure differences do not
+    matter; each level starts from the coarser one.
+    """
+    warp = np.eye(2, 3, dtype=np.float32) if init is None else init.astype(np.float32)
+    pyr_m, pyr_f = [moving], [fixed]
+    for _ in range(levels - 1):
+        if min(pyr_m[-1].shape) < 64:
+            break
+        pyr_m.append(cv2.pyrDown(pyr_m[-1]))
+        pyr_f.append(cv2.pyrDown(pyr_f[-1]))
+    n = len(pyr_m)
+    warp = _scale_affine(warp, 2.0 ** (n - 1)).astype(np.float32)  # into the coarsest level's pixels
+    for lvl in range(n - 1, -1, -1):
+        m, f = pyr_m[lvl], pyr_f[lvl]
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60 if lvl else 40, 1e-5)
+        try:
+            # ECC's warp maps template pixels to input pixels: template = moving, input = fixed.
+            _, warp = cv2.findTransformECC(m, f, warp.astype(np.float32), cv2.MOTION_AFFINE, criteria, None, 5)
+        except cv2.error:
+            pass  # keep the coarser estimate at this level
+        if lvl:
+            warp = _scale_affine(warp, 0.5).astype(np.float32)  # into the next finer level's pixels
+    return warp.astype(np.float64)
+
+
+def _centre_scaling(scale: float, shape) -> np.ndarray:
+    """3x3 scaling about the image centre, in OpenCV pixel-index coordinates."""
+    h, w = shape[:2]
+    cx, cy = w / 2.0 - 0.5, h / 2.0 - 0.5  # the centre, with pixel centres at integer indices
+    return np.array([[scale, 0.0, cx * (1 - scale)], [0.0, scale, cy * (1 - scale)], [0.0, 0.0, 1.0]])
+
+
+def magnifications_for_stack(focus_distance_mm: float, pupil_distances_mm: Sequence[float], reference: int) -> list[float]:
+    """Scale from each slice's in-focus plane to the reference slice's image.
+
+    The plane in focus in slice k lies ``u_f`` in front of camera k, so
+    ``u_f + D_ref - D_k`` in front of the reference camera: its image there is
+    ``u_f / (u_f + D_ref - D_k)`` times as large.
+    """
+    d_ref = pupil_distances_mm[reference]
+    return [focus_distance_mm / (focus_distance_mm + d_ref - d) for d in pupil_distances_mm]
+
+
+def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tuple[float, float]:
+    """Exposure correction for moving -> fixed: match robust percentiles on the overlap."""
+    h, w = fixed.shape
+    warped = cv2.warpAffine(moving, warp.astype(np.float32), (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
+    valid = warped >= 0
+    if valid.mean() < 0.2:
+        return 1.0, 0.0
+    a, b = warped[valid], fixed[valid]
+    pa, pb = np.percentile(a, [5, 95]), np.percentile(b, [5, 95])
+    if pa[1] - pa[0] < 1e-3:
+        return 1.0, 0.0
+    g = (pb[1] - pb[0]) / (pa[1] - pa[0])
+    return float(g), float(pb[0] - g * pa[0])
+
+
+def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
+    """A generous axis-aligned rectangle inside the valid area (rows/cols fully valid)."""
+    rows = np.flatnonzero(valid.all(axis=1))
+    cols = np.flatnonzero(valid.all(axis=0))
+    if not len(rows) or not len(cols):
+        return None
+    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
+
+
+def _levels(shape, requested: int | None) -> int:
+    if requested:
+        return requested
+    return int(max(1, min(8, np.floor(np.log2(min(shape[:2]) / 32.0)))))
+
+
+def laplacian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    g = [img]
+    for _ in range(levels - 1):
+        g.append(cv2.pyrDown(g[-1]))
+    out = []
+    for i in range(levels - 1):
+        up = cv2.pyrUp(g[i + 1], dstsize=(g[i].shape[1], g[i].shape[0]))
+        out.append(g[i] - up)
+    out.append(g[-1])
+    return out
+
+
+def gaussian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    g = [img]
+    for _ in range(levels - 1):
+        g.append(cv2.pyrDown(g[-1]))
+    return g
+
+
+def collapse(pyr: list[np.ndarray]) -> np.ndarray:
+    img = pyr[-1]
+    for lap in reversed(pyr[:-1]):
+        img = cv2.pyrUp(img, dstsize=(lap.shape[1], lap.shape[0])) + lap
+    return img
+
+
+# --------------------------------------------------------------------------- the stacker
+
+
+class FocusStacker:
+    def __init__(self, options: StackOptions | None = None):
+        self.options = options or StackOptions()
+
+    # ------------------------------------------------------------------ inputs
+
+    @staticmethod
+    def _name(src) -> str:
+        return str(src) if not isinstance(src, np.ndarray) else "<array>"
+
+    @staticmethod
+    def _load(src) -> np.ndarray:
+        if isinstance(src, np.ndarray):
+            return src
+        return read_image(Path(src))
+
+    # ------------------------------------------------------------------ pass 1
+
+    def _measure(self, sources: list) -> dict:
+        opt = self.options
+        recs: list[SliceRecord] = []
+        state: dict = {"shape": None, "dtype": None, "small": None, "prev_small": None, "prev_index": None}
+        to_first: dict[int, np.ndarray] = {}  # full-res 3x3, slice -> first good slice
+        gains: dict[int, tuple[float, float]] = {}
+        best_e = best_i = None
+        scale = None
+        for i, src in enumerate(sources):
+            rec = SliceRecord(i, self._name(src))
+            recs.append(rec)
+            try:
+                img = self._load(src)
+            except ProjectError as exc:
+                rec.reason = str(exc)
+                continue
+            if state["shape"] is None:
+                state["shape"], state["dtype"] = img.shape, img.dtype
+                scale = min(1.0, opt.align_width / img.shape[1])
+            elif img.shape != state["shape"] or img.dtype != state["dtype"]:
+                rec.reason = (f"{rec.source}: {img.shape[1]}x{img.shape[0]} {img.dtype} differs from the stack's "
+                              f"{state['shape'][1]}x{state['shape'][0]} {state['dtype']}; skipped")
+                continue
+            grey = _grey(img)
+            del img
+            small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale,
+                                                          interpolation=cv2.INTER_AREA)
+            rec.score, rec.noise_floor = sharpness_score(
+                cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
+            if state["prev_small"] is None:
+                T = np.eye(3) if opt.magnifications is None else _centre_scaling(opt.magnifications[i], grey.shape)
+                g, o = 1.0, 0.0
+            else:
+                p = state["prev_index"]
+                if opt.magnifications is not None:
+                    # The "first" frame is the reference frame here: every slice maps straight onto it.
+                    T_step = np.linalg.inv(to_first[p]) @ _centre_scaling(opt.magnifications[i], grey.shape)
+                    w_small = _scale_affine(T_step[:2], 1.0 / scale) if scale != 1.0 else T_step[:2]
+                elif opt.align:
+                    w_small = estimate_transform(small, state["prev_small"])
+                    T_step = _affine3(_scale_affine(w_small, scale))
+                else:
+                    w_small, T_step = np.eye(2, 3), np.eye(3)
+                T = to_first[p] @ T_step
+                if opt.correct_exposure:
+                    gs, os_ = _gain_offset(small, state["prev_small"], w_small)
+                    pg, po = gains[p]
+                    g, o = pg * gs, pg * os_ + po
+                else:
+                    g, o = 1.0, 0.0
+            to_first[i], gains[i] = T, (g, o)
+            state["prev_small"], state["prev_index"] = small, i
+            energy = focus_energy(grey, opt.focus_sigma) * (g * g)  # exposure-corrected energy
+            h, w = grey.shape
+            if not np.allclose(T, np.eye(3)):
+                energy = cv2.warpAffine(energy, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            if best_e is None:
+                best_e = energy
+                best_i = np.full(energy.shape, i, np.int32)
+            else:
+                better = energy > best_e
+                best_e = np.where(better, energy, best_e)
+                best_i[better] = i
+            rec.kept = True  # provisionally; the pre-filter decides after all scores are in
+        return {"records": recs, "to_first": to_first, "gains": gains, "best_e": best_e, "best_i": best_i,
+                "shape": state["shape"], "dtype": state["dtype"]}
+
+    # ------------------------------------------------------------------ index map
+
+    def _clean_index(self, best_i: np.ndarray, best_e: np.ndarray, kept: list[int]) -> np.ndarray:
+        kept_arr = np.array(sorted(kept))
+        # Dropped slices hand their pixels to the nearest kept slice (in Z order).
+        lut = np.arange(int(best_i.max()) + 1)
+        for j in range(len(lut)):
+            if j not in set(kept):
+                lut[j] = kept_arr[np.argmin(np.abs(kept_arr - j))]
+        idx = lut[best_i].astype(np.float32)
+        # Where the best focus energy is near the noise floor (flat areas), noise picks the
+        # slice: take the index from confident neighbours instead.
+        floor = float(np.median(best_e[best_e >= 0])) if (best_e >= 0).any() else 0.0
+        conf = (best_e > 3.0 * floor).astype(np.float32)
+        if conf.mean() > 0.001:
+            f = 0.25
+            small_conf = cv2.resize(conf, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+            small_idx = cv2.resize(idx * conf, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+            num = cv2.GaussianBlur(small_idx, (0, 0), 6)
+            den = cv2.GaussianBlur(small_conf, (0, 0), 6)
+            fill = np.where(den > 1e-4, num / np.maximum(den, 1e-6), np.median(kept_arr))
+            fill = cv2.resize(fill, (idx.shape[1], idx.shape[0]), interpolation=cv2.INTER_LINEAR)
+            snapped = kept_arr[np.abs(fill[..., None] - kept_arr[None, None, :]).argmin(axis=2)]
+            idx = np.where(conf > 0, idx, snapped.astype(np.float32))
+        idx = cv2.medianBlur(idx.astype(np.uint8) if idx.max() < 256 else idx.astype(np.float32), 5)
+        return idx.astype(np.int32)
+
+    # ------------------------------------------------------------------ pass 2
+
+    def _blend(self, sources, kept, to_ref, gains, idx_ref, shape, dtype) -> np.ndarray:
+        opt = self.options
+        h, w = shape[:2]
+        levels = _levels(shape, opt.pyramid_levels)
+        acc = None
+        lock = threading.Lock()
+
+        def one(k):
+            nonlocal acc
+            img = self._load(sources[k]).astype(np.float32)
+            g, o = gains[k]
+            top = 255.0 if dtype == np.uint8 else 65535.0
+            if (g, o) != (1.0, 0.0):
+                img = img * g + o * top
+            T = to_ref[k]
+            if not np.allclose(T, np.eye(3)):
+                img = cv2.warpAffine(img, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_CUBIC,
+                                     borderMode=cv2.BORDER_REFLECT)
+            mask = (idx_ref == k).astype(np.float32)
+            if not mask.any():
+                return
+            lap = laplacian_pyramid(img, levels)
+            gm = gaussian_pyramid(mask, levels)
+            contrib = [lp * (m[..., None] if lp.ndim == 3 else m) for lp, m in zip(lap, gm)]
+            with lock:
+                if acc is None:
+                    acc = contrib
+                else:
+                    for a, c in zip(acc, contrib):
+                        a += c
+
+        with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
+            list(pool.map(one, kept))
+        out = collapse(acc)
+        top = 255 if dtype == np.uint8 else 65535
+        return np.clip(np.rint(out), 0, top).astype(dtype)
+
+    # ------------------------------------------------------------------ entry
+
+    def stack(self, sources: Sequence) -> StackResult:
+        sources = list(sources)
+        if not sources:
+            raise StackingError("empty stack: give at least one image")
+        opt = self.options
+        t0 = time.perf_counter()
+        m = self._measure(sources)
+        t1 = time.perf_counter()
+        recs: list[SliceRecord] = m["records"]
+        good = [r for r in recs if r.score is not None]
+        if not good:
+            raise StackingError("no readable image in the stack: " + "; ".join(r.reason or r.source for r in recs))
+        thr = None
+        if opt.drop_blurred:
+            thr = opt.sharpness_threshold if opt.sharpness_threshold is not None else \
+                auto_threshold([r.score for r in good])
+            for r in good:
+                if r.score < thr:
+                    r.kept, r.reason = False, f"sharpness {r.score:.3g} below threshold {thr:.3g}"
+        kept = [r.index for r in good if r.kept]
+        if len(kept) < 2:
+            best = max(good, key=lambda r: r.score)
+            img = self._load(sources[best.index])
+            for r in good:
+                r.kept = r is best
+            best.reason = "passed through: fewer than two usable slices"
+            best.transform = np.eye(3)[:2].tolist()
+            depth = np.full(img.shape[:2], best.index, np.uint8 if best.index < 256 else np.uint16)
+            return StackResult(img, depth, recs, best.index, (0, 0, img.shape[1], img.shape[0]),
+                               {"measure": t1 - t0, "total": time.perf_counter() - t0}, thr, True)
+        ref = opt.reference if opt.reference in kept else kept[len(kept) // 2]
+        if opt.magnifications is not None and ref != opt.reference:
+            raise StackingError(f"the reference slice {opt.reference} was dropped or unreadable; the known "
+                                "magnifications are relative to it")
+        # Everything is expressed in the reference slice's frame: T_k->ref = inv(T_ref->first) T_k->first.
+        inv_ref = np.linalg.inv(m["to_first"][ref])
+        to_ref = {k: inv_ref @ m["to_first"][k] for k in kept}
+        g_ref, o_ref = m["gains"][ref]
+        gains = {k: (m["gains"][k][0] / g_ref, (m["gains"][k][1] - o_ref) / g_ref) for k in kept}
+        for k in kept:
+            recs[k].transform = np.round(to_ref[k][:2], 8).tolist()
+            recs[k].gain, recs[k].offset = round(gains[k][0], 6), round(gains[k][1], 6)
+        idx_first = self._clean_index(m["best_i"], m["best_e"], kept)
+        h, w = m["shape"][:2]
+        to_first_ref = m["to_first"][ref]  # reference pixels -> first-frame pixels
+        idx_ref = cv2.warpAffine(idx_first.astype(np.float32), to_first_ref[:2].astype(np.float32), (w, h),
+                                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        idx_ref = idx_ref.astype(np.int32)
+        # A slice is never used where it does not cover the reference frame.
+        valid_all = np.ones((h, w), bool)
+        for k in kept:
+            inv = np.linalg.inv(to_ref[k])[:2].astype(np.float32)
+            cover = cv2.warpAffine(np.ones((h, w), np.uint8), inv, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                   borderValue=0).astype(bool)
+            valid_all &= cover
+            idx_ref = np.where((idx_ref == k) & ~cover, ref, idx_ref)
+        t2 = time.perf_counter()
+        edof = self._blend(sources, kept, to_ref, gains, idx_ref, m["shape"], m["dtype"])
+        t3 = time.perf_counter()
+        depth = idx_ref.astype(np.uint8 if max(kept) < 256 else np.uint16)
+        return StackResult(edof, depth, recs, ref, _largest_common_rect(valid_all),
+                           {"measure": t1 - t0, "index": t2 - t1, "blend": t3 - t2, "total": t3 - t0}, thr)
+
+
+def focus_stack(sources: Sequence, options: StackOptions | None = None) -> StackResult:
+    """Fuse a focus stack (paths or arrays, in Z order) into an EDOF image."""
+    return FocusStacker(options).stack(sources)

@@ -1,0 +1,122 @@
+"""Focus stacking against the synthetic scanner's ground truth."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from scant_core.config import ScanConfig
+from scant_core.project import write_image
+from scant_core.stacking import StackingError, StackOptions, estimate_transform, focus_stack
+from scant_core.synthetic import SyntheticCamera
+
+
+def psnr(a, b, top=255.0):
+    return 10 * np.log10(top**2 / np.mean((a.astype(float) - b.astype(float)) ** 2))
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """A 9-slice stack of one view at 640 x 480, its ground truth, and two far-out-of-focus extras."""
+    cfg = ScanConfig()
+    cfg.camera.width_px, cfg.camera.height_px = 640, 480
+    cfg.camera.gamma, cfg.camera.exposure_us = 0.6, 30000.0
+    cfg.scan.z = {"min_mm": -62.0, "max_mm": -38.0, "step_mm": 3.0}
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    sc = SyntheticCamera(cfg)
+    rng = np.random.default_rng(5)
+    folder = tmp_path_factory.mktemp("stack")
+    x, y = 20.0, 60.0
+    zs = cfg.slices()
+    files = []
+    for z in zs:
+        files.append(write_image(folder / f"z{z:+08.3f}.tif", sc.capture(x, y, z, rng).image))
+    gt = sc.all_in_focus(x, y, zs[len(zs) // 2]).image
+    # Focused 30 mm in front of and behind the specimen: nothing in focus at all.
+    extras = [write_image(folder / f"blur{z}.tif", sc.capture(x, y, z, rng).image) for z in (-95.0, -5.0)]
+    return files, gt, extras
+
+
+def test_alignment_recovers_scale_and_shift():
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.random((480, 640)).astype(np.float32), (0, 0), 2.0)
+    A = np.array([[1.012, 0.0, 3.3], [0.0, 1.012, -2.1]])
+    moving = cv2.warpAffine(base, cv2.invertAffineTransform(A), (640, 480), flags=cv2.INTER_CUBIC)
+    est = estimate_transform(moving, base)
+    corners = np.array([[0, 0, 1], [639, 0, 1], [0, 479, 1], [639, 479, 1]], float).T
+    err = np.abs(est @ corners - A @ corners).max()
+    assert err < 0.1, f"corner error {err:.3f} px"
+
+
+def test_fused_image_beats_every_slice_and_a_naive_pick(stack):
+    files, gt, _ = stack
+    res = focus_stack(files)
+    fused = psnr(res.edof, gt)
+    imgs = [cv2.imread(str(f))[:, :, ::-1] for f in files]
+    best_slice = max(psnr(i, gt) for i in imgs)
+    lap = np.stack([np.abs(cv2.Laplacian(cv2.cvtColor(i, cv2.COLOR_RGB2GRAY).astype(np.float32), cv2.CV_32F))
+                    for i in imgs])
+    naive = np.take_along_axis(np.stack(imgs), lap.argmax(0)[None, :, :, None], 0)[0]
+    assert fused > best_slice + 0.5, (fused, best_slice)
+    assert fused > psnr(naive, gt) + 3.0
+    assert res.edof.dtype == np.uint8 and res.edof.shape == gt.shape
+    assert res.depth.shape == gt.shape[:2] and set(np.unique(res.depth)) <= set(res.kept)
+    rec = res.record()
+    assert len(rec["slices"]) == len(files) and rec["reference"] == len(files) // 2
+    assert all(s["transform"] is not None for s in rec["slices"] if s["kept"])
+
+
+def test_prefilter_drops_slices_with_nothing_in_focus(stack):
+    files, gt, extras = stack
+    res = focus_stack([extras[0], *files, extras[1]])
+    kept = [s.kept for s in res.slices]
+    assert kept == [False] + [True] * len(files) + [False], [(s.score, s.noise_floor) for s in res.slices]
+    assert "below threshold" in res.slices[0].reason
+    assert psnr(res.edof, gt) > psnr(focus_stack(files).edof, gt) - 0.3  # dropping them costs nothing
+    fixed = focus_stack(files, StackOptions(sharpness_threshold=1e9))
+    assert fixed.passed_through and sum(s.kept for s in fixed.slices) == 1
+
+
+def test_sixteen_bit_input_keeps_its_depth(stack):
+    files, gt, _ = stack
+    imgs16 = [cv2.imread(str(f))[:, :, ::-1].astype(np.uint16) * 257 for f in files]
+    res = focus_stack(imgs16)
+    assert res.edof.dtype == np.uint16
+    assert psnr(res.edof, gt.astype(np.uint16) * 257, top=65535.0) > psnr(imgs16[len(files) // 2],
+                                                                          gt.astype(np.uint16) * 257, top=65535.0)
+
+
+def test_unreadable_slices_are_named_and_skipped(stack, tmp_path):
+    files, gt, _ = stack
+    broken = tmp_path / "z+000.000.tif"
+    broken.write_bytes(Path(files[0]).read_bytes()[:5000])
+    res = focus_stack([*files[:4], broken, *files[4:]])
+    rec = res.slices[4]
+    assert not rec.kept and str(broken) in rec.reason and "truncated" in rec.reason
+    assert psnr(res.edof, gt) > 30
+    with pytest.raises(StackingError, match="empty stack"):
+        focus_stack([])
+    with pytest.raises(StackingError, match="no readable image"):
+        focus_stack([broken])
+
+
+def test_stack_cli_writes_edof_depth_and_record(stack, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    files, gt, extras = stack
+    out = tmp_path / "edof.tif"
+    run = subprocess.run([sys.executable, "-m", "scant_core.cli", "stack", *map(str, [extras[0], *files]), "-o",
+                          str(out), "--depth-map", str(tmp_path / "d.png"), "--record", str(tmp_path / "r.json")],
+                         capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stderr
+    assert f"not used: {extras[0]}" in " ".join(run.stderr.split())
+    assert psnr(cv2.imread(str(out))[:, :, ::-1], gt) > 30
+    assert cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED).shape == gt.shape[:2]
+    assert len(json.loads((tmp_path / "r.json").read_text())["slices"]) == len(files) + 1
+    bad = subprocess.run([sys.executable, "-m", "scant_core.cli", "stack", str(tmp_path / "none.tif"), "-o",
+                          str(tmp_path / "x.tif")], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert bad.returncode == 2 and "no readable image" in bad.stderr and "none.tif: no such image" in bad.stderr
