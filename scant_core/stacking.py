@@ -125,9 +125,13 @@ def sharpness_score(grey: np.ndarray, block: int = 8) -> tuple[float, float]:
 
 
 def focus_energy(grey: np.ndarray, sigma: float) -> np.ndarray:
-    """Noise-robust focus measure: smoothed squared Laplacian of the lightly denoised image."""
-    g = cv2.GaussianBlur(grey, (0, 0), 0.8)
-    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    """Noise-robust focus measure: the squared 3x3 Laplacian, averaged over a Gaussian window.
+
+    Averaging the energy (rather than denoising the image first) keeps the
+    finest detail, which is what separates the sharpest slice from its
+    neighbours, while noise averages out over the window.
+    """
+    lap = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
     return cv2.GaussianBlur(lap * lap, (0, 0), sigma)
 
 
@@ -210,7 +214,11 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
     if pa[1] - pa[0] < 1e-3:
         return 1.0, 0.0
     g = (pb[1] - pb[0]) / (pa[1] - pa[0])
-    return float(g), float(pb[0] - g * pa[0])
+    o = pb[0] - g * pa[0]
+    # Defocus changes percentiles a little; only a clear exposure change is corrected.
+    if abs(g - 1.0) < 0.02 and abs(o) < 0.01:
+        return 1.0, 0.0
+    return float(g), float(o)
 
 
 def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -276,62 +284,86 @@ class FocusStacker:
     # ------------------------------------------------------------------ pass 1
 
     def _measure(self, sources: list) -> dict:
+        """Pass 1, from the reference slice outwards: scores, transforms, gains, the focus argmax.
+
+        Working outwards, each slice's neighbour towards the reference is
+        already done, so every transform and every energy map lands directly in
+        the reference frame (no resampling of the index map afterwards), and
+        ECC's template is always the slice farther out, whose own in-focus
+        detail then drives its transform.
+        """
         opt = self.options
-        recs: list[SliceRecord] = []
-        state: dict = {"shape": None, "dtype": None, "small": None, "prev_small": None, "prev_index": None}
-        to_first: dict[int, np.ndarray] = {}  # full-res 3x3, slice -> first good slice
+        n = len(sources)
+        recs = [SliceRecord(i, self._name(src)) for i, src in enumerate(sources)]
+        want = opt.reference if opt.reference is not None else n // 2
+        order = [want] + list(range(want + 1, n)) + list(range(want - 1, -1, -1))
+        to_ref: dict[int, np.ndarray] = {}
         gains: dict[int, tuple[float, float]] = {}
+        smalls: dict[int, np.ndarray] = {}
+        shape = dtype = scale = None
+        ref = None
         best_e = best_i = None
-        scale = None
-        for i, src in enumerate(sources):
-            rec = SliceRecord(i, self._name(src))
-            recs.append(rec)
+        for i in order:
+            rec = recs[i]
             try:
-                img = self._load(src)
+                img = self._load(sources[i])
             except ProjectError as exc:
                 rec.reason = str(exc)
                 continue
-            if state["shape"] is None:
-                state["shape"], state["dtype"] = img.shape, img.dtype
+            if shape is None:
+                shape, dtype = img.shape, img.dtype
                 scale = min(1.0, opt.align_width / img.shape[1])
-            elif img.shape != state["shape"] or img.dtype != state["dtype"]:
+            elif img.shape != shape or img.dtype != dtype:
                 rec.reason = (f"{rec.source}: {img.shape[1]}x{img.shape[0]} {img.dtype} differs from the stack's "
-                              f"{state['shape'][1]}x{state['shape'][0]} {state['dtype']}; skipped")
+                              f"{shape[1]}x{shape[0]} {dtype}; skipped")
                 continue
             grey = _grey(img)
             del img
-            small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale,
-                                                          interpolation=cv2.INTER_AREA)
+            small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
             rec.score, rec.noise_floor = sharpness_score(
                 cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
-            if state["prev_small"] is None:
-                T = np.eye(3) if opt.magnifications is None else _centre_scaling(opt.magnifications[i], grey.shape)
-                g, o = 1.0, 0.0
-            else:
-                p = state["prev_index"]
+            # The neighbour towards the reference that was read successfully.
+            step = -1 if i > want else 1
+            p = next((j for j in range(i + step, want + step, step) if j in to_ref), None) if ref is not None else None
+            if ref is None:  # the first readable slice defines the frame
+                ref = i
+                T, (g, o) = np.eye(3), (1.0, 0.0)
                 if opt.magnifications is not None:
-                    # The "first" frame is the reference frame here: every slice maps straight onto it.
-                    T_step = np.linalg.inv(to_first[p]) @ _centre_scaling(opt.magnifications[i], grey.shape)
+                    T = _centre_scaling(opt.magnifications[i], grey.shape)
+            else:
+                if p is None:
+                    p = ref
+                if opt.magnifications is not None:
+                    T = _centre_scaling(opt.magnifications[i], grey.shape)
+                    T_step = np.linalg.inv(to_ref[p]) @ T
                     w_small = _scale_affine(T_step[:2], 1.0 / scale) if scale != 1.0 else T_step[:2]
-                elif opt.align:
-                    w_small = estimate_transform(small, state["prev_small"])
-                    T_step = _affine3(_scale_affine(w_small, scale))
                 else:
-                    w_small, T_step = np.eye(2, 3), np.eye(3)
-                T = to_first[p] @ T_step
+                    if opt.align:
+                        w_small = estimate_transform(small, smalls[p])
+                        T_step = _affine3(_scale_affine(w_small, scale))
+                    else:
+                        w_small, T_step = np.eye(2, 3), np.eye(3)
+                    T = to_ref[p] @ T_step
                 if opt.correct_exposure:
-                    gs, os_ = _gain_offset(small, state["prev_small"], w_small)
+                    gs, os_ = _gain_offset(small, smalls[p], w_small)
                     pg, po = gains[p]
                     g, o = pg * gs, pg * os_ + po
                 else:
                     g, o = 1.0, 0.0
-            to_first[i], gains[i] = T, (g, o)
-            state["prev_small"], state["prev_index"] = small, i
-            energy = focus_energy(grey, opt.focus_sigma) * (g * g)  # exposure-corrected energy
+            to_ref[i], gains[i] = T, (g, o)
+            # Keep only what a later neighbour can still need: the reference and the newest.
+            smalls = {k: v for k, v in smalls.items() if k == ref}
+            smalls[i] = small
             h, w = grey.shape
             if not np.allclose(T, np.eye(3)):
-                energy = cv2.warpAffine(energy, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
-                                        borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+                # Measured on the slice as it will be fused: resampled into the reference frame.
+                grey = cv2.warpAffine(grey, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_REFLECT)
+                cover = cv2.warpAffine(np.ones((h, w), np.uint8), T[:2].astype(np.float32), (w, h),
+                                       flags=cv2.INTER_NEAREST, borderValue=0)
+                energy = np.where(cover > 0, focus_energy(grey, opt.focus_sigma) * (g * g), -1.0).astype(np.float32)
+            else:
+                energy = focus_energy(grey, opt.focus_sigma) * (g * g)  # exposure-corrected energy
             if best_e is None:
                 best_e = energy
                 best_i = np.full(energy.shape, i, np.int32)
@@ -340,8 +372,8 @@ class FocusStacker:
                 best_e = np.where(better, energy, best_e)
                 best_i[better] = i
             rec.kept = True  # provisionally; the pre-filter decides after all scores are in
-        return {"records": recs, "to_first": to_first, "gains": gains, "best_e": best_e, "best_i": best_i,
-                "shape": state["shape"], "dtype": state["dtype"]}
+        return {"records": recs, "to_ref": to_ref, "gains": gains, "best_e": best_e, "best_i": best_i,
+                "shape": shape, "dtype": dtype, "reference": ref}
 
     # ------------------------------------------------------------------ index map
 
@@ -388,7 +420,7 @@ class FocusStacker:
                 img = img * g + o * top
             T = to_ref[k]
             if not np.allclose(T, np.eye(3)):
-                img = cv2.warpAffine(img, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_CUBIC,
+                img = cv2.warpAffine(img, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REFLECT)
             mask = (idx_ref == k).astype(np.float32)
             if not mask.any():
@@ -441,24 +473,17 @@ class FocusStacker:
             depth = np.full(img.shape[:2], best.index, np.uint8 if best.index < 256 else np.uint16)
             return StackResult(img, depth, recs, best.index, (0, 0, img.shape[1], img.shape[0]),
                                {"measure": t1 - t0, "total": time.perf_counter() - t0}, thr, True)
-        ref = opt.reference if opt.reference in kept else kept[len(kept) // 2]
+        ref = m["reference"]
         if opt.magnifications is not None and ref != opt.reference:
-            raise StackingError(f"the reference slice {opt.reference} was dropped or unreadable; the known "
-                                "magnifications are relative to it")
-        # Everything is expressed in the reference slice's frame: T_k->ref = inv(T_ref->first) T_k->first.
-        inv_ref = np.linalg.inv(m["to_first"][ref])
-        to_ref = {k: inv_ref @ m["to_first"][k] for k in kept}
-        g_ref, o_ref = m["gains"][ref]
-        gains = {k: (m["gains"][k][0] / g_ref, (m["gains"][k][1] - o_ref) / g_ref) for k in kept}
+            raise StackingError(f"the reference slice {opt.reference} is unreadable; the known magnifications are "
+                                "relative to it")
+        to_ref = {k: m["to_ref"][k] for k in kept}
+        gains = {k: m["gains"][k] for k in kept}
         for k in kept:
             recs[k].transform = np.round(to_ref[k][:2], 8).tolist()
             recs[k].gain, recs[k].offset = round(gains[k][0], 6), round(gains[k][1], 6)
-        idx_first = self._clean_index(m["best_i"], m["best_e"], kept)
+        idx_ref = self._clean_index(m["best_i"], m["best_e"], kept)
         h, w = m["shape"][:2]
-        to_first_ref = m["to_first"][ref]  # reference pixels -> first-frame pixels
-        idx_ref = cv2.warpAffine(idx_first.astype(np.float32), to_first_ref[:2].astype(np.float32), (w, h),
-                                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-        idx_ref = idx_ref.astype(np.int32)
         # A slice is never used where it does not cover the reference frame.
         valid_all = np.ones((h, w), bool)
         for k in kept:
