@@ -77,7 +77,58 @@ def depth_of_field_figure() -> Path:
     return path
 
 
+def stacking_figure() -> Path:
+    """A stack, its depth map, the EDOF next to ground truth, and an occlusion edge next to enfuse's."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    from scant_core.project import write_image
+    from scant_core.stacking import focus_stack
+
+    cfg = ScanConfig()
+    cfg.camera.gamma = 0.6
+    cfg.camera.exposure_us = 30000.0
+    sc = SyntheticCamera(cfg)
+    x, y = 20.0, 60.0
+    zs = cfg.slices()
+    rng = np.random.default_rng(0)
+    tmp = Path(tempfile.mkdtemp())
+    files = [str(write_image(tmp / f"z{z:+08.3f}.tif", sc.capture(x, y, z, rng).image)) for z in zs]
+    ref = len(zs) // 2
+    res = focus_stack(files)
+    gt = sc.all_in_focus(x, y, zs[ref]).image
+    enf = None
+    if shutil.which("align_image_stack") and shutil.which("enfuse"):
+        order = [files[ref]] + [f for i, f in enumerate(files) if i != ref]
+        subprocess.run(["align_image_stack", "-m", "-x", "-y", "-c", "100", "-a", str(tmp / "ais_"), *order],
+                       check=True, capture_output=True)
+        subprocess.run(["enfuse", "--exposure-weight=0", "--saturation-weight=0", "--contrast-weight=1",
+                        "--hard-mask", "--contrast-edge-scale=1", "-o", str(tmp / "enfuse.tif"),
+                        *sorted(str(p) for p in tmp.glob("ais_*.tif"))], check=True, capture_output=True)
+        enf = cv2.imread(str(tmp / "enfuse.tif"), cv2.IMREAD_COLOR)[:, :, ::-1]
+    depth = cv2.applyColorMap((res.depth.astype(np.float32) * 255 / max(len(zs) - 1, 1)).astype(np.uint8),
+                              cv2.COLORMAP_VIRIDIS)[:, :, ::-1]
+    raw = [cv2.imread(files[i])[:, :, ::-1] for i in (1, 4, 7, 10)]
+    top = np.hstack([label(r, f"slice {i}") for r, i in zip(raw, (1, 4, 7, 10))])
+    bottom = np.hstack([label(depth, "source slice per pixel"), label(res.edof, "scant EDOF"),
+                        label(gt, "ground truth"), label(enf if enf is not None else np.full_like(gt, 255),
+                                                         "Hugin + enfuse" if enf is not None else "(no enfuse)")])
+    fig = cv2.resize(np.vstack([top, bottom]), None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    path = OUT / "stacking.jpg"
+    cv2.imwrite(str(path), fig[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
+    # Close-up of an occlusion edge: a leg in front of the abdomen, x3 nearest.
+    r0, c0, size = 330, 400, 120
+    crops = [label(cv2.resize(im[r0:r0 + size, c0:c0 + size], None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST), t)
+             for im, t in ((res.edof, "scant"), (enf if enf is not None else np.full_like(gt, 255), "enfuse"),
+                           (gt, "ground truth"))]
+    close = OUT / "stacking-edge.jpg"
+    cv2.imwrite(str(close), np.hstack(crops)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    shutil.rmtree(tmp)
+    return path
+
+
 if __name__ == "__main__":
     OUT.mkdir(parents=True, exist_ok=True)
-    for p in (synthetic_stack_figure(), depth_of_field_figure()):
+    for p in (synthetic_stack_figure(), depth_of_field_figure(), stacking_figure()):
         print("wrote", p)

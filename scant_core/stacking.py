@@ -230,6 +230,16 @@ def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
 
 
+def _snap(values: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Each value replaced by the nearest of the sorted ``allowed`` values (no H x W x K temporary)."""
+    pos = np.clip(np.searchsorted(allowed, values), 1, len(allowed) - 1) if len(allowed) > 1 else \
+        np.zeros(values.shape, np.int64)
+    if len(allowed) == 1:
+        return np.full(values.shape, allowed[0])
+    lo, hi = allowed[pos - 1], allowed[pos]
+    return np.where(values - lo <= hi - values, lo, hi)
+
+
 def _levels(shape, requested: int | None) -> int:
     if requested:
         return requested
@@ -302,7 +312,7 @@ class FocusStacker:
         smalls: dict[int, np.ndarray] = {}
         shape = dtype = scale = None
         ref = None
-        best_e = best_i = None
+        best_e = best_i = common = None
         for i in order:
             rec = recs[i]
             try:
@@ -362,6 +372,7 @@ class FocusStacker:
                 cover = cv2.warpAffine(np.ones((h, w), np.uint8), T[:2].astype(np.float32), (w, h),
                                        flags=cv2.INTER_NEAREST, borderValue=0)
                 energy = np.where(cover > 0, focus_energy(grey, opt.focus_sigma) * (g * g), -1.0).astype(np.float32)
+                common = (cover > 0) if common is None else (common & (cover > 0))
             else:
                 energy = focus_energy(grey, opt.focus_sigma) * (g * g)  # exposure-corrected energy
             if best_e is None:
@@ -373,7 +384,8 @@ class FocusStacker:
                 best_i[better] = i
             rec.kept = True  # provisionally; the pre-filter decides after all scores are in
         return {"records": recs, "to_ref": to_ref, "gains": gains, "best_e": best_e, "best_i": best_i,
-                "shape": shape, "dtype": dtype, "reference": ref}
+                "shape": shape, "dtype": dtype, "reference": ref,
+                "common": common if common is not None or best_e is None else np.ones(best_e.shape, bool)}
 
     # ------------------------------------------------------------------ index map
 
@@ -397,8 +409,7 @@ class FocusStacker:
             den = cv2.GaussianBlur(small_conf, (0, 0), 6)
             fill = np.where(den > 1e-4, num / np.maximum(den, 1e-6), np.median(kept_arr))
             fill = cv2.resize(fill, (idx.shape[1], idx.shape[0]), interpolation=cv2.INTER_LINEAR)
-            snapped = kept_arr[np.abs(fill[..., None] - kept_arr[None, None, :]).argmin(axis=2)]
-            idx = np.where(conf > 0, idx, snapped.astype(np.float32))
+            idx = np.where(conf > 0, idx, _snap(fill, kept_arr).astype(np.float32))
         idx = cv2.medianBlur(idx.astype(np.uint8) if idx.max() < 256 else idx.astype(np.float32), 5)
         return idx.astype(np.int32)
 
@@ -484,19 +495,11 @@ class FocusStacker:
             recs[k].gain, recs[k].offset = round(gains[k][0], 6), round(gains[k][1], 6)
         idx_ref = self._clean_index(m["best_i"], m["best_e"], kept)
         h, w = m["shape"][:2]
-        # A slice is never used where it does not cover the reference frame.
-        valid_all = np.ones((h, w), bool)
-        for k in kept:
-            inv = np.linalg.inv(to_ref[k])[:2].astype(np.float32)
-            cover = cv2.warpAffine(np.ones((h, w), np.uint8), inv, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                   borderValue=0).astype(bool)
-            valid_all &= cover
-            idx_ref = np.where((idx_ref == k) & ~cover, ref, idx_ref)
         t2 = time.perf_counter()
         edof = self._blend(sources, kept, to_ref, gains, idx_ref, m["shape"], m["dtype"])
         t3 = time.perf_counter()
         depth = idx_ref.astype(np.uint8 if max(kept) < 256 else np.uint16)
-        return StackResult(edof, depth, recs, ref, _largest_common_rect(valid_all),
+        return StackResult(edof, depth, recs, ref, _largest_common_rect(m["common"]),
                            {"measure": t1 - t0, "index": t2 - t1, "blend": t3 - t2, "total": t3 - t0}, thr)
 
 
