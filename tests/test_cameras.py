@@ -112,3 +112,15 @@ def test_spinnaker_without_sdk_names_what_to_install(monkeypatch):
     cam.sdk = None
     with pytest.raises(CameraError, match=r"no Spinnaker SDK found; install rotpy"):
         cam.open()
+
+
+def test_spinnaker_through_rotpy_reports_no_camera_plainly():
+    """rotpy is installed by make (extra 'flir'): its real enumeration runs and finds no camera here."""
+    pytest.importorskip("rotpy")
+    from scant_core.hardware.cameras.spinnaker import SpinnakerCamera
+
+    cam = SpinnakerCamera(ScanConfig().camera)
+    assert cam.sdk == "rotpy"
+    with pytest.raises(CameraError, match="no FLIR camera found; check the USB 3 cable"):
+        cam.open()
+    cam.close()  # closing after a failed open is safe
