@@ -165,7 +165,7 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
 
     w, h = SIZES[name]
     folder = tmp / f"{name}_{slices}"
-    folder.mkdir()
+    folder.mkdir(exist_ok=True)
     t = time.perf_counter()
     cfg, files, ref, gt, depth = render_stack(folder, w, h, slices)
     print(f"[{name} x {slices}] rendered in {time.perf_counter() - t:.0f} s", file=sys.stderr)
@@ -250,17 +250,16 @@ def main() -> int:
     args = ap.parse_args()
     hugin = not args.no_hugin and ensure_hugin()
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for spec in filter(None, args.sizes.split(",")):
-            name, n = spec.split(":")
-            rows += bench_size(name, int(n), Path(tmp), hugin)
-        for spec in filter(None, args.memory.split(",")):
-            name, n = spec.split(":")
-            rows += bench_size(name, int(n), Path(tmp), False, memory_only=True)
-    print_table(rows)
-    if args.json:
-        Path(args.json).write_text(json.dumps([{k: v for k, v in r.items() if k != "out"} for r in rows], indent=1,
-                                              default=float))
+    jobs = [(s, False) for s in filter(None, args.sizes.split(","))] + \
+        [(s, True) for s in filter(None, args.memory.split(","))]
+    for spec, memory_only in jobs:
+        name, n = spec.split(":")
+        with tempfile.TemporaryDirectory() as tmp:  # one stack on disk at a time
+            rows += bench_size(name, int(n), Path(tmp), hugin and not memory_only, memory_only=memory_only)
+        print_table(rows)  # after every stack: a long run never loses what it measured
+        if args.json:
+            Path(args.json).write_text(json.dumps([{k: v for k, v in r.items() if k != "out"} for r in rows],
+                                                  indent=1, default=float))
     return 0
 
 

@@ -2,26 +2,26 @@
 
 Two streaming passes over the slices, so memory does not grow with their number:
 
-1. **Measure.** Each slice is decoded once; a sharpness score (variance of the
-   3x3 Laplacian at reduced scale) goes to the pre-filter; its transform to
-   the previous slice is estimated coarse to fine with ECC (affine: the
-   magnification change along Z, shifts, small rotation) on reduced grey
-   images, along with an exposure gain and offset; its focus energy
-   (Gaussian-smoothed squared Laplacian of the lightly denoised grey image,
-   computed in the slice's own pixels, so interpolation cannot bias it) is
-   warped into the first slice's frame and folded into a running maximum and
-   its slice index.
+1. **Measure**, from the reference slice outwards. Each slice is decoded
+   once; a sharpness score (variance of the 3x3 Laplacian per block at
+   reduced scale) goes to the pre-filter; its transform to its neighbour
+   towards the reference is estimated coarse to fine with ECC (affine: the
+   magnification change along Z, shifts, small rotation), or set exactly from
+   the scan geometry when it is known, along with an exposure gain and
+   offset; its focus energy (the squared Laplacian averaged over a Gaussian
+   window), measured on the slice resampled into the reference frame, is
+   folded into a running maximum and its slice index.
 2. **Blend.** The index map is cleaned (dropped slices reassigned, low-energy
    pixels, where noise would pick, filled from confident neighbours, a median
-   against single-pixel picks) and moved into the reference slice's frame.
-   Each kept slice is decoded again, exposure-corrected, warped to the
-   reference, and its Laplacian pyramid is added to the output pyramid
-   through the Gaussian pyramid of its hard mask. Collapsing gives the EDOF:
-   away from transitions every pixel is its source's value, and transitions
-   are blended per scale, which keeps seams and halos small.
+   against single-pixel picks). Each kept slice is decoded again,
+   exposure-corrected, resampled into the reference frame, and its Laplacian
+   pyramid is added to the output pyramid through the Gaussian pyramid of its
+   hard mask. Collapsing gives the EDOF: away from transitions every pixel is
+   its source's value, and transitions are blended per scale, which keeps
+   seams and halos small.
 
-Pixels a slice does not cover (after warping) are never taken from it; the
-record says which rectangle every kept slice covers.
+Pixels a slice does not cover (after resampling) are never taken from it; the
+record says which rectangle every slice covers. See docs/stacking.md.
 """
 
 from __future__ import annotations
