@@ -160,6 +160,12 @@ def scores(img, gt, valid, band) -> dict:
             "edge_psnr": 10 * np.log10(255**2 / sub[bsub].mean())}
 
 
+def _say(row: dict) -> None:
+    """One line per tool as soon as it is measured (a long run never loses what it has)."""
+    print(f"  {row['tool']}: {row['wall']:.1f} s" + (f", {row['rss']:.0f} MB" if row.get("rss") else ""),
+          file=sys.stderr, flush=True)
+
+
 def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool = False) -> list[dict]:
     from scant_core.stacking import magnifications_for_stack
 
@@ -175,11 +181,13 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
     for f in files:
         cv2.imread(f)
     rows.append({"tool": "decode only (floor)", "wall": time.perf_counter() - t, "rss": None})
+    _say(rows[-1])
 
     ours = folder / "scant.tif"
     wall, rss = run_measured([py, "-m", "scant_core.cli", "stack", *files, "-o", str(ours), "--reference", str(ref),
                               "--record", str(folder / "scant.json")])
     rows.append({"tool": "scant stack (generic, ECC)", "wall": wall, "rss": rss, "out": ours})
+    _say(rows[-1])
     rec = json.loads((folder / "scant.json").read_text())
     if not memory_only:
         mags = magnifications_for_stack(cfg.camera.focus_distance_mm,
@@ -191,9 +199,11 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
         wall, rss = run_measured([py, "-c", script, json.dumps({"files": files, "ref": ref, "mags": mags,
                                                                 "out": str(geo)})])
         rows.append({"tool": "scant with scan geometry (scant process)", "wall": wall, "rss": rss, "out": geo})
+        _say(rows[-1])
         base = folder / "baseline.tif"
         wall, rss = run_measured([py, str(Path(__file__)), "--run-baseline", str(base), str(ref), *files])
         rows.append({"tool": "plain baseline (ECC + argmax + pyramid)", "wall": wall, "rss": rss, "out": base})
+        _say(rows[-1])
         if hugin:
             order = [files[ref]] + [f for i, f in enumerate(files) if i != ref]  # Hugin aligns to the first
             t = time.perf_counter()

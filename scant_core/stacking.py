@@ -222,12 +222,32 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
 
 
 def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
-    """A generous axis-aligned rectangle inside the valid area (rows/cols fully valid)."""
-    rows = np.flatnonzero(valid.all(axis=1))
-    cols = np.flatnonzero(valid.all(axis=0))
+    """An axis-aligned rectangle (x, y, w, h) inside the valid area (convex: an intersection of slices).
+
+    Starts from the bounding box and shaves off whichever border line has the
+    most invalid pixels until none is left.
+    """
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
     if not len(rows) or not len(cols):
         return None
-    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
+    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
+    while r0 <= r1 and c0 <= c1:
+        bad = {
+            "top": int((~valid[r0, c0:c1 + 1]).sum()), "bottom": int((~valid[r1, c0:c1 + 1]).sum()),
+            "left": int((~valid[r0:r1 + 1, c0]).sum()), "right": int((~valid[r0:r1 + 1, c1]).sum()),
+        }
+        side = max(bad, key=bad.get)
+        if bad[side] == 0:
+            return int(c0), int(r0), int(c1 - c0 + 1), int(r1 - r0 + 1)
+        if side == "top":
+            r0 += 1
+        elif side == "bottom":
+            r1 -= 1
+        elif side == "left":
+            c0 += 1
+        else:
+            c1 -= 1
+    return None
 
 
 def _snap(values: np.ndarray, allowed: np.ndarray) -> np.ndarray:

@@ -120,3 +120,13 @@ def test_stack_cli_writes_edof_depth_and_record(stack, tmp_path):
                           str(tmp_path / "x.tif")], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert bad.returncode == 2 and "no readable image" in bad.stderr and "none.tif: no such image" in bad.stderr
+
+
+def test_common_rect_lies_inside_every_slice():
+    from scant_core.stacking import _largest_common_rect
+
+    valid = np.zeros((100, 160), bool)
+    valid[10:90, 12:150] = True
+    valid[10:20, 12:30] = False  # a corner cut off, as a zoomed-out slice leaves
+    x, y, w, h = _largest_common_rect(valid)
+    assert valid[y:y + h, x:x + w].all() and w * h > 0.7 * valid.sum()
