@@ -20,6 +20,12 @@ from scant_core.geometry import reference_slice  # noqa: E402
 OUT = Path(__file__).resolve().parent / "img"
 
 
+def demo_config() -> ScanConfig:
+    """The demo's camera settings at the default 1024 x 768."""
+    cfg = demo_config()
+    return cfg
+
+
 def label(img: np.ndarray, text: str) -> np.ndarray:
     img = img.copy()
     cv2.rectangle(img, (0, 0), (img.shape[1], 26), (255, 255, 255), -1)
@@ -28,9 +34,7 @@ def label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def synthetic_stack_figure() -> Path:
-    cfg = ScanConfig()
-    cfg.camera.gamma = 0.6
-    cfg.camera.exposure_us = 30000.0
+    cfg = demo_config()
     sc = SyntheticCamera(cfg)
     x, y = 20.0, 60.0
     zs = cfg.slices()
@@ -64,9 +68,7 @@ def synthetic_stack_figure() -> Path:
 
 def depth_of_field_figure() -> Path:
     """One detail crop across the stack: the in-focus band moves with Z."""
-    cfg = ScanConfig()
-    cfg.camera.gamma = 0.6
-    cfg.camera.exposure_us = 30000.0
+    cfg = demo_config()
     sc = SyntheticCamera(cfg)
     crops = []
     for z in cfg.slices()[::2]:
@@ -86,9 +88,7 @@ def stacking_figure() -> Path:
     from scant_core.project import write_image
     from scant_core.stacking import focus_stack
 
-    cfg = ScanConfig()
-    cfg.camera.gamma = 0.6
-    cfg.camera.exposure_us = 30000.0
+    cfg = demo_config()
     sc = SyntheticCamera(cfg)
     x, y = 20.0, 60.0
     zs = cfg.slices()

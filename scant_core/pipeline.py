@@ -11,8 +11,6 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-
 from .config import ScanConfig, load_config
 from .geometry import reference_slice
 from .project import Manifest, ProjectPaths, parse_slice_name, write_image, write_json
@@ -105,7 +103,3 @@ def stacking_stage(root: Path, config: ScanConfig):
         stack_view(root, config, view)
 
     return stage
-
-
-def read_depth_map(path: Path):
-    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

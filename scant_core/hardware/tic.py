@@ -23,7 +23,7 @@ import struct
 import time
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Callable, Iterable, Protocol
+from typing import Callable, Protocol
 
 VENDOR_ID = 0x1FFB
 PRODUCTS = {0x00B3: "T825", 0x00B5: "T834", 0x00BD: "T500", 0x00C3: "N825", 0x00C9: "T249", 0x00CB: "36v4"}
@@ -653,21 +653,3 @@ class Tic:
             self.sleep(self.poll_s)
             if keep_alive:
                 keep_alive()
-
-    def wait_settled(self, seconds: float) -> None:
-        """Wait while keeping the command timeout alive."""
-        end = self.clock() + seconds
-        while self.clock() < end:
-            self.reset_command_timeout()
-            self.sleep(min(self.poll_s * 10, max(end - self.clock(), 0.0)))
-
-
-def describe(statuses: Iterable[tuple[str, TicStatus]]) -> list[str]:
-    """One line per Tic for listings."""
-    lines = []
-    for name, st in statuses:
-        faults = st.errors & FAULT_BITS
-        lines.append(f"{name}: {st.operation_state.name.lower()}, position {st.current_position}, "
-                     f"{'energized' if st.energized else 'de-energized'}"
-                     + (f", errors: {faults!r}" if faults else ""))
-    return lines
