@@ -72,8 +72,8 @@ def plan_scan(config: ScanConfig) -> list[PlannedCapture]:
 
 def plan_digest(config: ScanConfig) -> str:
     """What must not change between a scan and its resume: the plan and the camera format."""
-    key = {"scan": config_to_dict(config)["scan"],
-           "camera": {k: config_to_dict(config)["camera"][k] for k in ("width_px", "height_px", "bit_depth")}}
+    doc = config_to_dict(config)
+    key = {"scan": doc["scan"], "camera": {k: doc["camera"][k] for k in ("width_px", "height_px", "bit_depth")}}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -412,10 +412,7 @@ class FocusStacker:
     def _clean_index(self, best_i: np.ndarray, best_e: np.ndarray, kept: list[int]) -> np.ndarray:
         kept_arr = np.array(sorted(kept))
         # Dropped slices hand their pixels to the nearest kept slice (in Z order).
-        lut = np.arange(int(best_i.max()) + 1)
-        for j in range(len(lut)):
-            if j not in set(kept):
-                lut[j] = kept_arr[np.argmin(np.abs(kept_arr - j))]
+        lut = _snap(np.arange(int(best_i.max()) + 1), kept_arr)
         idx = lut[best_i].astype(np.float32)
         # Where the best focus energy is near the noise floor (flat areas), noise picks the
         # slice: take the index from confident neighbours instead.
