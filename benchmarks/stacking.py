@@ -135,7 +135,7 @@ def render_stack(folder: Path, width: int, height: int, slices: int, seed: int =
     files = [str(write_image(folder / f"z{z:+08.3f}.tif", sc.capture(x, y, z, rng).image)) for z in zs]
     ref = len(zs) // 2
     gt = sc.all_in_focus(x, y, zs[ref])
-    mask, depth = sc.coverage(gt.trace.camera, samples=1)
+    mask, depth, _ = sc.coverage(gt.trace.camera, samples=1)
     return cfg, files, ref, gt.image, depth
 
 

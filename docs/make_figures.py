@@ -47,7 +47,7 @@ def synthetic_stack_figure() -> Path:
         tiles.append(label(img, f"raw slice z = {z:+.1f} mm (focus {off:+.1f} mm from centre)"))
     z_ref = reference_slice(cfg)
     gt = sc.all_in_focus(x, y, z_ref)
-    mask, depth = sc.coverage(gt.trace.camera, samples=2)
+    mask, depth, _ = sc.coverage(gt.trace.camera, samples=2)
     d = np.where(mask, depth, np.nan)
     lo, hi = np.nanpercentile(d, [1, 99])
     dn = np.nan_to_num((d - lo) / (hi - lo), nan=1.0)

@@ -220,10 +220,11 @@ def cmd_scan(args) -> int:
             elif e.kind == "retry":
                 console.print(f"[yellow]retry:[/] {e.view}/{e.slice}: {e.message}", highlight=False)
 
-        from .pipeline import stacking_stage
+        from .pipeline import view_stages
         from .scanning import ViewProcessor
 
-        processor = ViewProcessor([stacking_stage(root, cfg)] if cfg.stacking.enabled else [], max_pending=2)
+        processing = cfg.stacking.enabled or cfg.masking.enabled
+        processor = ViewProcessor([view_stages(root, cfg)] if processing else [], max_pending=2)
         try:
             result = ScanRunner(cfg, root, scanner, camera, events=events, processor=processor).run()
         except ScanError as exc:
@@ -262,23 +263,57 @@ def cmd_stack(args) -> int:
     return 0
 
 
+def cmd_mask(args) -> int:
+    from .masking import MaskOptions, mask_image, write_cutouts
+    from .project import read_image
+
+    try:
+        image = read_image(Path(args.image))
+    except ProjectError as exc:
+        return _err(str(exc))
+    opts = MaskOptions(threshold=args.threshold, work_px=args.work_px)
+    if args.structured_model:
+        opts.detector, opts.structured_model = "structured", args.structured_model
+    try:
+        result = mask_image(image, opts)
+    except (ValueError, FileNotFoundError) as exc:
+        return _err(f"{args.image}: {exc}")
+    write_image(Path(args.output), result.mask)
+    if args.cutout:
+        cut = Path(args.cutout)
+        write_cutouts(image, result.mask, cut, cut.with_suffix(".jpg") if args.jpeg else None)
+    for w in result.warnings:
+        console.print(f"[yellow]warning:[/] {args.image}: {w}", highlight=False)
+    console.print(f"wrote {args.output}: {result.coverage:.1%} specimen, threshold {result.threshold:.3f}, "
+                  f"{result.timings['total']:.2f} s", highlight=False)
+    return 0
+
+
 def cmd_process(args) -> int:
     from .pipeline import process_project
 
     root = Path(args.project)
     with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
-        task = bar.add_task("stacking", total=None)
+        task = bar.add_task("processing", total=None)
 
         def progress(done, total, view):
-            bar.update(task, total=total, completed=done, description=f"stacking {view}")
+            bar.update(task, total=total, completed=done, description=f"processing {view}")
 
-        summary = process_project(root, force=args.force, progress=progress)
+        try:
+            summary = process_project(root, force=args.force, progress=progress)
+        except (ConfigError, ProjectError) as exc:
+            return _err(str(exc))
     for view, why in summary.failed.items():
         console.print(f"[yellow]{view}:[/] {why}", highlight=False)
-    console.print(f"edof/: {len(summary.stacked)} views stacked, {len(summary.skipped)} already done, "
-                  f"{len(summary.failed)} not processed", highlight=False)
-    return 1 if summary.failed and not summary.stacked and not summary.skipped else 0
+    for view, warnings in summary.warnings.items():
+        for w in warnings:
+            console.print(f"[yellow]warning:[/] {view}: {w}", highlight=False)
+    console.print(f"{len(summary.stacked)} views stacked (edof/), {len(summary.masked)} masked and tagged "
+                  f"(masks/, cutouts/), {len(summary.skipped)} already done, {len(summary.failed)} not processed",
+                  highlight=False)
+    done = summary.stacked or summary.masked or summary.skipped
+    return 1 if summary.failed and not done else 0
 
 
 # ------------------------------------------------------------------ main
@@ -338,7 +373,17 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--no-align", action="store_true")
     st.add_argument("--reference", type=int, help="index of the slice whose frame the output is in")
     st.set_defaults(func=cmd_stack)
-    pr = sub.add_parser("process", help="run the processing stages on a project (stacking into edof/)")
+    mk = sub.add_parser("mask", help="remove the background of one image: a mask, optionally an RGBA cut-out")
+    mk.add_argument("image")
+    mk.add_argument("--output", "-o", required=True, help="mask PNG (white = specimen)")
+    mk.add_argument("--cutout", help="RGBA PNG with the mask as alpha")
+    mk.add_argument("--jpeg", action="store_true", help="also a black-background JPEG next to the cut-out")
+    mk.add_argument("--threshold", type=float, help="relative distance from the dome (default: automatic)")
+    mk.add_argument("--work-px", type=int, default=1280, help="long side at which the outline is traced")
+    mk.add_argument("--structured-model", help="use OpenCV's structured-edge detector with this model file")
+    mk.set_defaults(func=cmd_mask)
+
+    pr = sub.add_parser("process", help="run the processing stages on a project: stacking (edof/), masks, cut-outs, EXIF")
     pr.add_argument("project")
     pr.add_argument("--force", action="store_true", help="redo views that are already done")
     pr.set_defaults(func=cmd_process)

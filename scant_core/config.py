@@ -361,19 +361,49 @@ class StackingOptions(_Model):
     additional_sharpening: bool = False
 
 
+# The reference scanner worked at 1500 x 1500; its pixel sizes become fractions of that.
+REFERENCE_MASK_AREA_PX = 1500 * 1500
+
+
 class MaskingOptions(_Model):
+    """Background removal (see docs/masking.md); sizes are fractions of the image area."""
+
     enabled: bool = True
-    threshold_min: Annotated[int, Field(ge=0, le=255)] = 175
-    threshold_max: Annotated[int, Field(ge=0, le=255)] = 215
-    min_artifact_black_px: Annotated[int, Field(ge=0)] = 1000
-    min_artifact_white_px: Annotated[int, Field(ge=0)] = 2000
+    detector: Literal["forest", "structured"] = Field(
+        "forest", description="forest: the edge forest shipped with scant; structured: OpenCV's structured "
+        "edge detector, which needs structured_model.")
+    structured_model: str | None = Field(None, description="Path to an OpenCV structured-edge model (.yml.gz).")
+    clahe_clip: Annotated[float, Field(gt=0, le=40)] = 1.0
+    clahe_tiles: Annotated[int, Field(ge=1, le=64)] = 7
+    threshold: float | Literal["auto"] = Field(
+        "auto", description="Relative colour distance from the dome above which a pixel is specimen; "
+        "auto: from the background's own noise.")
+    min_speck_fraction: Annotated[float, Field(ge=0, le=0.1)] = 2e-5
+    min_hole_fraction: Annotated[float, Field(ge=0, le=0.1)] = 2e-5
+    work_px: Annotated[int, Field(ge=256, le=8192)] = Field(
+        1280, description="Long side at which the outline is traced; the mask itself is full resolution.")
+    jpeg_quality: Annotated[int, Field(ge=50, le=100)] = 95
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy(cls, data):
+        # Version-1 files written before masking existed used the reference scanner's keys.
+        if isinstance(data, dict):
+            data = dict(data)
+            for key in ("threshold_min", "threshold_max"):
+                data.pop(key, None)
+            for old, new in (("min_artifact_white_px", "min_speck_fraction"),
+                             ("min_artifact_black_px", "min_hole_fraction")):
+                if old in data:
+                    data.setdefault(new, float(data.pop(old)) / REFERENCE_MASK_AREA_PX)
+        return data
 
     @model_validator(mode="after")
-    def _order(self) -> "MaskingOptions":
-        if self.threshold_min > self.threshold_max:
-            raise ValueError(
-                f"threshold_min ({self.threshold_min}) must not exceed threshold_max ({self.threshold_max})"
-            )
+    def _detector(self) -> "MaskingOptions":
+        if self.detector == "structured" and not self.structured_model:
+            raise ValueError("detector 'structured' needs structured_model: the path to a model file")
+        if isinstance(self.threshold, float) and not 0 < self.threshold < 1:
+            raise ValueError(f"threshold {self.threshold:g} must be between 0 and 1 (relative distance), or auto")
         return self
 
 
@@ -393,6 +423,10 @@ class SimulationOptions(_Model):
     read_noise_e: Annotated[float, Field(ge=0, le=1000)] = 4.0
     # Exposure (us) at which a white surface reaches the full well at 0 dB.
     exposure_for_full_well_us: Annotated[float, Field(gt=0)] = 40000.0
+    # The dome behind the specimen, relative to a white Lambertian surface, and its
+    # top-to-bottom brightness change (varied when the edge forest is trained).
+    dome_radiance: Annotated[float, Field(gt=0, le=2)] = 0.8
+    dome_gradient: Annotated[float, Field(ge=-0.5, le=0.5)] = 0.04
 
 
 class ScanConfig(_Model):

@@ -84,6 +84,10 @@ class ProjectPaths:
     def gt_mask(self, view: str) -> Path:
         return self.ground_truth / "masks" / f"{view}.png"
 
+    def gt_labels(self, view: str) -> Path:
+        """Segment label of the nearest surface per pixel (index into specimen.json labels; 255 = none)."""
+        return self.ground_truth / "labels" / f"{view}.png"
+
     def gt_depth(self, view: str) -> Path:
         return self.ground_truth / "depth" / f"{view}.npy"
 
@@ -105,16 +109,20 @@ def _tmp_for(path: Path) -> Path:
     return path.with_name(f".{path.stem}.partial{path.suffix}")
 
 
-def write_image(path: Path, rgb: np.ndarray) -> Path:
-    """Write an RGB (or single-channel) image atomically; a clear error when it fails.
+def write_image(path: Path, rgb: np.ndarray, params: list[int] | None = None) -> Path:
+    """Write an RGB, RGBA or single-channel image atomically; a clear error when it fails.
 
     TIFFs are written uncompressed: ten times faster to write and four times
     faster to read than LZW, which matters for thousands of raw captures.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_for(path)
-    data = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
+    if rgb.ndim == 2:
+        data = rgb
+    else:
+        data = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR if rgb.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    if params is None:
+        params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
     try:
         ok = cv2.imwrite(str(tmp), data, params)
     except cv2.error as exc:  # pragma: no cover - codec errors are rare

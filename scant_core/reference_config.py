@@ -25,6 +25,7 @@ from .config import (
     ConfigError,
     HardwareConfig,
     HomeDirection,
+    REFERENCE_MASK_AREA_PX,
     ScanConfig,
     parse_shutter_us,
     validate_config,
@@ -188,10 +189,10 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
     }
     masking = {
         "enabled": bool(masking_in.get("mask_images", True)),
-        "threshold_min": int(masking_in.get("mask_thresh_min", 175)),
-        "threshold_max": int(masking_in.get("mask_thresh_max", 215)),
-        "min_artifact_black_px": int(masking_in.get("min_artifact_size_black", 1000)),
-        "min_artifact_white_px": int(masking_in.get("min_artifact_size_white", 2000)),
+        # Its colour-range thresholds (mask_thresh_min/max) have no counterpart: scant
+        # measures distance from a fitted dome background instead.
+        "min_hole_fraction": int(masking_in.get("min_artifact_size_black", 1000)) / REFERENCE_MASK_AREA_PX,
+        "min_speck_fraction": int(masking_in.get("min_artifact_size_white", 2000)) / REFERENCE_MASK_AREA_PX,
     }
     extra = {}
     f35 = exif.get("FocalLengthIn35mmFormat")

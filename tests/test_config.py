@@ -165,7 +165,7 @@ def test_import_reference_reproduces_physical_ranges(tmp_path):
     assert (cam.white_balance.red, cam.white_balance.blue) == pytest.approx((1.58, 1.79))
     assert cam.focal_length_35mm == 96  # floor(36 * 35 / 13.1)
     assert cam.lens_make == "Computar" and cam.serial == "18290456"
-    assert cfg.stacking.sharpness_threshold == 10 and cfg.masking.min_artifact_white_px == 2000
+    assert cfg.stacking.sharpness_threshold == 10 and cfg.masking.min_speck_fraction == pytest.approx(2000 / 1500**2)
     assert cfg.hardware.geometry.calibrated is False
     assert cfg.hardware.x_angle_at_home_deg == pytest.approx(-42.75)
     assert any("geometry" in n for n in result.assumptions)

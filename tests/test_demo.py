@@ -146,9 +146,33 @@ def test_process_skips_done_views_and_redoes_on_force(project):
     out, _ = project
     scant = str(ROOT / ".venv/bin/scant")
     run = subprocess.run([scant, "process", str(out)], capture_output=True, text=True)
-    assert run.returncode == 0 and "0 views stacked, 8 already done" in " ".join(run.stderr.split())
+    assert run.returncode == 0 and "0 views stacked (edof/), 0 masked and tagged (masks/, cutouts/), 8 already done" in " ".join(run.stderr.split())
     first = out / "edof" / "x+020.0_y+000.0.tif"
     before = first.stat().st_mtime_ns
     run = subprocess.run([scant, "process", str(out), "--force"], capture_output=True, text=True)
     assert run.returncode == 0 and "8 views stacked" in " ".join(run.stderr.split())
     assert first.stat().st_mtime_ns > before
+
+
+def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
+    from scant_core.evaluate import mask_scores
+    from scant_core.metadata import read_metadata
+
+    out, _ = project
+    paths = ProjectPaths(out)
+    cfg = load_config(paths.config)
+    names = json.loads(paths.gt_specimen.read_text())["labels"]
+    for x, y in cfg.views():
+        v = view_name(x, y)
+        mask = cv2.imread(str(out / "masks" / f"{v}.png"), cv2.IMREAD_UNCHANGED)
+        truth = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_UNCHANGED)
+        labels = cv2.imread(str(paths.gt_labels(v)), cv2.IMREAD_UNCHANGED).astype(np.int16)
+        scores = mask_scores(mask, truth, labels, names)
+        assert scores["iou"] > 0.95 and scores["thin_recall"] > 0.9, (v, scores)
+        cut = read_image(out / "cutouts" / f"{v}.png")
+        assert cut.shape[2] == 4 and np.array_equal(cut[:, :, 3], mask)
+        assert (out / "cutouts" / f"{v}.jpg").is_file()
+        rec = json.loads((out / "masks" / f"{v}.json").read_text())
+        assert rec["source"] == f"edof/{v}.tif"
+    tags = read_metadata(out / "edof" / f"{v}.tif")
+    assert tags["IFD0:Make"] == cfg.camera.make and tags["ExifIFD:SerialNumber"] == cfg.camera.serial

@@ -105,7 +105,7 @@ def test_ground_truth_mask_equals_rendered_silhouette(config, camera, view):
     assert stray.sum() <= 0.002 * union, f"{stray.sum()} mask pixels disagree away from the boundary"
     # The written ground-truth mask counts partly covered pixels: it holds the
     # pixel-centre silhouette and stays within one pixel of the rasterised one.
-    cov, cov_depth = camera.coverage(gt.trace.camera, samples=2)
+    cov, cov_depth, _ = camera.coverage(gt.trace.camera, samples=2)
     assert (mask & ~cov).sum() <= 0.001 * mask.sum()
     assert not (cov & ~cv2.dilate(s8, k).astype(bool)).any()
     assert np.array_equal(cov, np.isfinite(cov_depth))
@@ -131,7 +131,7 @@ def test_magnification_grows_with_z_as_thin_lens_says(config):
     measured, predicted = [], []
     for z in config.slices():
         tr = sc.trace(sc.camera(0.0, 0.0, z))
-        measured.append(np.sqrt(tr.mask.sum() / np.pi))
+        measured.append(np.sqrt(tr.alpha.sum() / np.pi))
         distance = config.hardware.geometry.pupil_distance.at_z0_mm + config.hardware.geometry.pupil_distance.per_z_mm * z
         predicted.append(5.0 * v / distance / px)
     measured, predicted = np.array(measured), np.array(predicted)

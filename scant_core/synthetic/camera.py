@@ -3,8 +3,10 @@
 Rendering one capture
 ---------------------
 1. Cast one ray per pixel from the entrance pupil of the camera at this slider
-   position (Embree through embreex, the engine trimesh uses). Only the
-   projected bounding box of the specimen is traced; the rest is dome.
+   position (Embree through embreex, the engine trimesh uses), and 2 x 2 rays
+   in a band along the silhouette, so partly covered pixels blend specimen
+   and dome as a sensor does. Only the projected bounding box of the
+   specimen is traced; the rest is dome.
 2. Shade: solid-texture albedo times a soft dome term on interpolated normals.
 3. Depth of field: the signed circle of confusion of every pixel follows the
    thin lens, c = A v (1/u_f - 1/s). Pixels are split into layers of similar
@@ -30,7 +32,6 @@ from ..config import ScanConfig
 from ..geometry import PinholeCamera, circle_of_confusion_px, gimbal_camera
 from .specimen import Specimen, make_scene
 
-DOME_RADIANCE = 0.8  # grey dome relative to a white Lambertian surface
 VIGNETTING = 0.22  # fall-off at the image corner
 
 
@@ -39,10 +40,11 @@ class Trace:
     """Pinhole render of one camera: what every pixel sees, before blur and noise."""
 
     camera: PinholeCamera
-    mask: np.ndarray  # (H, W) bool, specimen hit
+    mask: np.ndarray  # (H, W) bool, any part of the pixel covered
     depth: np.ndarray  # (H, W) float32, camera z in mm; NaN on background
-    radiance: np.ndarray  # (H, W, 3) float32, linear, specimen only (0 elsewhere)
+    radiance: np.ndarray  # (H, W, 3) float32, linear, premultiplied by alpha (0 off the specimen)
     label: np.ndarray  # (H, W) int16, segment label; -1 on background
+    alpha: np.ndarray  # (H, W) float32, fraction of the pixel the specimen covers
 
 
 @dataclass
@@ -107,20 +109,23 @@ class SyntheticCamera:
         origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
         return dirs, self._scene.run(origins, dirs, output=1)
 
-    def coverage(self, cam: PinholeCamera, samples: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def coverage(self, cam: PinholeCamera, samples: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ground-truth silhouette: pixels any part of which the specimen covers.
 
         ``samples`` x ``samples`` rays per pixel, so legs thinner than a pixel
-        are still in the mask. Returns the mask and the nearest depth (NaN off it).
+        are still in the mask. Returns the mask, the nearest depth (NaN off it)
+        and the label of the nearest surface (-1 off it).
         """
         mask = np.zeros((cam.height, cam.width), bool)
         depth = np.full((cam.height, cam.width), np.nan, np.float32)
+        label = np.full((cam.height, cam.width), -1, np.int16)
         box = self._footprint(cam)
         if box is None:
-            return mask, depth
+            return mask, depth, label
         r0, r1, c0, c1 = box
         rows, cols = np.mgrid[r0:r1, c0:c1]
         best = np.full(rows.shape, np.inf, np.float32)
+        best_label = np.full(rows.shape, -1, np.int16)
         for i in range(samples):
             for j in range(samples):
                 off_r, off_c = (i + 0.5) / samples - 0.5, (j + 0.5) / samples - 0.5
@@ -129,28 +134,22 @@ class SyntheticCamera:
                 zc = np.full(ok.shape, np.inf, np.float32)
                 # Camera depth = ray length times the ray's forward component.
                 zc[ok] = hit["tfar"][ok] * (dirs[ok] @ cam.R[2].astype(np.float32))
-                best = np.minimum(best, zc.reshape(rows.shape))
+                lab = np.full(ok.shape, -1, np.int16)
+                lab[ok] = self.specimen.labels[hit["primID"][ok]]
+                zc, lab = zc.reshape(rows.shape), lab.reshape(rows.shape)
+                closer = zc < best
+                best[closer] = zc[closer]
+                best_label[closer] = lab[closer]
         found = np.isfinite(best)
         mask[r0:r1, c0:c1] = found
         depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
-        return mask, depth
+        label[r0:r1, c0:c1] = best_label
+        return mask, depth, label
 
-    def trace(self, cam: PinholeCamera) -> Trace:
-        """One ray per pixel centre: what the camera's pixels see."""
-        H, W = cam.height, cam.width
-        mask = np.zeros((H, W), bool)
-        depth = np.full((H, W), np.nan, np.float32)
-        radiance = np.zeros((H, W, 3), np.float32)
-        label = np.full((H, W), -1, np.int16)
-        box = self._footprint(cam)
-        if box is None:
-            return Trace(cam, mask, depth, radiance, label)
-        r0, r1, c0, c1 = box
-        dirs, hit = self._cast(cam, None, None, box)
+    def _shade(self, cam: PinholeCamera, dirs: np.ndarray, hit: dict):
+        """Hit mask, radiance, camera depth and label of rays cast by :meth:`_cast`."""
         prim = hit["primID"]
         ok = prim >= 0
-        if not ok.any():
-            return Trace(cam, mask, depth, radiance, label)
         prim = prim[ok]
         d = dirs[ok]
         tfar = hit["tfar"][ok]
@@ -169,27 +168,74 @@ class SyntheticCamera:
         spec = np.array([m.specular for m in sp.materials], np.float32)[labels]
         # The dome lights from every direction around the camera: soft, mostly frontal.
         shade = 0.35 + 0.65 * cosv + spec * cosv**24
-        rad = albedo * shade[:, None]
-        zc = (points @ cam.R.T + cam.t)[:, 2]
+        rad = (albedo * shade[:, None]).astype(np.float32)
+        zc = (points @ cam.R.T + cam.t)[:, 2].astype(np.float32)
+        return ok, rad, zc, labels
 
-        flat = np.zeros((r1 - r0) * (c1 - c0), bool)
-        flat[ok] = True
-        sub = flat.reshape(r1 - r0, c1 - c0)
-        mask[r0:r1, c0:c1] = sub
-        dview = depth[r0:r1, c0:c1]
-        dview[sub] = zc
-        rview = radiance[r0:r1, c0:c1]
-        rview[sub] = rad
-        lview = label[r0:r1, c0:c1]
-        lview[sub] = labels
-        return Trace(cam, mask, depth, radiance, label)
+    def trace(self, cam: PinholeCamera) -> Trace:
+        """What the camera's pixels see: one ray per pixel, 2 x 2 along the silhouette.
+
+        Pixels on or next to the outline are supersampled so that a pixel a leg
+        covers in part is a blend of leg and dome (``alpha``), as on a real
+        sensor, and legs thinner than a pixel do not vanish between pixel
+        centres. ``radiance`` is premultiplied by ``alpha``.
+        """
+        H, W = cam.height, cam.width
+        alpha = np.zeros((H, W), np.float32)
+        depth = np.full((H, W), np.nan, np.float32)
+        radiance = np.zeros((H, W, 3), np.float32)
+        label = np.full((H, W), -1, np.int16)
+        box = self._footprint(cam)
+        if box is None:
+            return Trace(cam, alpha > 0, depth, radiance, label, alpha)
+        r0, r1, c0, c1 = box
+        dirs, hit = self._cast(cam, None, None, box)
+        ok, rad, zc, labels = self._shade(cam, dirs, hit)
+        if not ok.any():
+            return Trace(cam, alpha > 0, depth, radiance, label, alpha)
+        shape = (r1 - r0, c1 - c0)
+        sub = ok.reshape(shape)
+        alpha[r0:r1, c0:c1] = sub
+        depth[r0:r1, c0:c1][sub] = zc
+        radiance[r0:r1, c0:c1][sub] = rad
+        label[r0:r1, c0:c1][sub] = labels
+
+        # The outline band: hit pixels next to a miss and misses within two pixels of a hit.
+        hits8 = sub.astype(np.uint8)
+        near = cv2.dilate(hits8, np.ones((5, 5), np.uint8)).astype(bool)
+        inner = cv2.erode(hits8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
+        br, bc = np.nonzero(near & ~inner)
+        if len(br):
+            n = len(br)
+            offsets = np.array([-0.25, 0.25], np.float32)
+            # All four sub-rays of every band pixel in one cast and one shading pass.
+            sr = (br[None, :] + r0 + np.repeat(offsets, 2)[:, None]).ravel()
+            scol = (bc[None, :] + c0 + np.tile(offsets, 2)[:, None]).ravel()
+            d2, h2 = self._cast(cam, sr, scol)
+            ok2, rad2, zc2, lab2 = self._shade(cam, d2, h2)
+            pix = np.tile(np.arange(n), 4)[ok2]
+            acc = np.zeros((n, 3), np.float32)
+            np.add.at(acc, pix, rad2)
+            count = np.bincount(pix, minlength=n).astype(np.float32)
+            near_z = np.full(n, np.inf, np.float32)
+            np.minimum.at(near_z, pix, zc2)
+            near_label = np.full(n, -1, np.int16)
+            nearest = zc2 <= near_z[pix]
+            near_label[pix[nearest]] = lab2[nearest]
+            rr, cc = br + r0, bc + c0
+            alpha[rr, cc] = count / 4.0
+            radiance[rr, cc] = acc / 4.0
+            depth[rr, cc] = np.where(count > 0, near_z, np.nan)
+            label[rr, cc] = near_label
+        return Trace(cam, alpha > 0, depth, radiance, label, alpha)
 
     # ------------------------------------------------------------------ optics
 
     def _dome_background(self) -> np.ndarray:
         cam = self.config.camera
         rows = np.linspace(-1.0, 1.0, cam.height_px, dtype=np.float32)[:, None]
-        grad = DOME_RADIANCE * (1.0 + 0.04 * -rows)  # a little brighter towards the top
+        sim = self.config.simulation
+        grad = sim.dome_radiance * (1.0 + sim.dome_gradient * -rows)  # a little brighter towards the top
         return np.repeat(np.broadcast_to(grad, (cam.height_px, cam.width_px))[:, :, None], 3, axis=2).copy()
 
     def _vignetting(self) -> np.ndarray:
@@ -212,6 +258,7 @@ class SyntheticCamera:
         R0, R1, C0, C1 = _bbox(tr.mask, reach)
         mask = tr.mask[R0:R1, C0:C1]
         radiance = tr.radiance[R0:R1, C0:C1]
+        alpha = tr.alpha[R0:R1, C0:C1]
         canvas = out[R0:R1, C0:C1]
         bins = np.full(mask.shape, -1, np.int32)
         rr, cc = np.nonzero(mask)
@@ -229,7 +276,12 @@ class SyntheticCamera:
             centre = 0.5 * (edges[b] + edges[b + 1])
             sigma = abs(centre) / 4.0  # Gaussian with the blur disk's second moment
             if sigma < 0.3:
+                a = alpha[lr, lc]
+                part = a < 1.0
+                pr, pc = lr[part], lc[part]
+                behind = canvas[pr, pc] * (1.0 - a[part, None])  # along the outline only
                 canvas[lr, lc] = radiance[lr, lc]
+                canvas[pr, pc] += behind
                 continue
             pad = int(np.ceil(3 * sigma)) + 2
             r0, r1 = max(lr.min() - pad, 0), min(lr.max() + pad + 1, H)
@@ -244,8 +296,8 @@ class SyntheticCamera:
             else:
                 cover = lay.astype(np.float32)
             rgba = np.empty((r1 - r0, c1 - c0, 4), np.float32)
-            rgba[:, :, :3] = radiance[r0:r1, c0:c1] * cover[:, :, None]
-            rgba[:, :, 3] = cover
+            rgba[:, :, :3] = radiance[r0:r1, c0:c1] * cover[:, :, None]  # premultiplied already
+            rgba[:, :, 3] = cover * alpha[r0:r1, c0:c1]
             rgba = _gaussian(rgba, sigma)
             region = canvas[r0:r1, c0:c1]
             region *= 1.0 - rgba[:, :, 3:4]
@@ -305,8 +357,7 @@ class SyntheticCamera:
     def all_in_focus(self, x_deg: float, y_deg: float, z_mm: float) -> Capture:
         """Ground truth: the same view with everything in focus and no noise."""
         tr = self.trace(self.camera(x_deg, y_deg, z_mm))
-        lin = self._background.copy()
-        lin[tr.mask] = tr.radiance[tr.mask]
+        lin = self._background * (1.0 - tr.alpha[:, :, None]) + tr.radiance
         return Capture(self.expose(lin, None), tr, z_mm)
 
 

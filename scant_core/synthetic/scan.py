@@ -36,8 +36,10 @@ from .camera import SyntheticCamera
 Progress = Callable[[int, int, str], None]
 
 WRITTEN_WHERE = {
-    "raw images": "raw/<view>/<slice>.tif", "EDOF images": "edof/<view>.tif (+ .depth.png, .json)", "ground-truth EDOF images": "ground_truth/edof/",
-    "ground-truth masks": "ground_truth/masks/", "depth maps": "ground_truth/depth/",
+    "raw images": "raw/<view>/<slice>.tif", "EDOF images": "edof/<view>.tif (+ .depth.png, .json)",
+    "masks": "masks/<view>.png (+ .json)", "cut-outs": "cutouts/<view>.png (RGBA) + .jpg (black)",
+    "ground-truth EDOF images": "ground_truth/edof/",
+    "ground-truth masks": "ground_truth/masks/", "ground-truth labels": "ground_truth/labels/", "depth maps": "ground_truth/depth/",
     "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json",
 }
 
@@ -78,7 +80,8 @@ def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path,
     gt = sc.all_in_focus(xr, yr, zr)
     write_image(paths.gt_edof(view), gt.image)
     # Masks count every pixel the specimen touches, so sub-pixel tarsi are in them.
-    mask, depth = sc.coverage(gt.trace.camera, samples=2)
+    mask, depth, label = sc.coverage(gt.trace.camera, samples=2)
+    write_image(paths.gt_labels(view), np.where(label >= 0, label, 255).astype(np.uint8))
     write_image(paths.gt_mask(view), (mask * 255).astype(np.uint8))
     paths.gt_depth(view).parent.mkdir(parents=True, exist_ok=True)
     np.save(paths.gt_depth(view), depth)
@@ -109,6 +112,8 @@ def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPa
         "depth": "ground_truth/depth/<view>.npy: nearest camera z (mm) in each pixel at the reference slice, "
                  "NaN on background",
         "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers any part of the pixel (2x2 rays)",
+        "labels": "ground_truth/labels/<view>.png: index into specimen.json labels of the nearest surface "
+                  "in each masked pixel, 255 elsewhere",
         "sensor": {"width_mm": config.camera.sensor_width_mm, "height_mm": config.camera.sensor_height_mm,
                    "focal_length_mm": config.camera.focal_length_mm,
                    "focus_distance_mm": config.camera.focus_distance_mm, "aperture_f": config.camera.aperture_f},
@@ -140,13 +145,15 @@ def _prepare(config: ScanConfig, out: Path, overwrite: bool) -> ProjectPaths:
     return paths
 
 
-def _result(config: ScanConfig, paths: ProjectPaths, t0: float) -> SyntheticScanResult:
+def _result(config: ScanConfig, paths: ProjectPaths, t0: float, processed: bool) -> SyntheticScanResult:
     names = [view_name(x, y) for x, y in config.views()]
     n, total = len(names) * len(config.slices()), len(names)
     return SyntheticScanResult(
         root=paths.root, views=names, captures=n, seconds=time.perf_counter() - t0,
-        written={"raw images": n, "EDOF images": total if config.stacking.enabled else 0,
-                 "ground-truth EDOF images": total, "ground-truth masks": total,
+        written={"raw images": n, "EDOF images": total if processed and config.stacking.enabled else 0,
+                 "masks": total if processed and config.masking.enabled else 0,
+                 "cut-outs": total if processed and config.masking.enabled else 0,
+                 "ground-truth EDOF images": total, "ground-truth masks": total, "ground-truth labels": total,
                  "depth maps": total, "meshes": 1, "specimen record": 1},
     )
 
@@ -182,10 +189,11 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
             if progress and e.kind in ("start", "capture"):
                 progress(e.done, total, f"{e.view} {e.slice}" if e.view else "homing")
 
-        from ..pipeline import stacking_stage
+        from ..pipeline import view_stages
 
         rig = SimulatedScannerRig(config.hardware)
-        stages = [ground_truth] + ([stacking_stage(paths.root, config)] if config.stacking.enabled else [])
+        processing = config.stacking.enabled or config.masking.enabled
+        stages = [ground_truth] + ([view_stages(paths.root, config)] if processing else [])
         processor = ViewProcessor(stages, workers=gt_workers, max_pending=4)
         try:
             ScanRunner(config, paths.root, rig.scanner(), rig.camera(config), events=events,
@@ -194,7 +202,7 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
             processor.close()
     sc = SyntheticCamera(config)
     _write_scene_truth(config, sc, paths, [entries[view_name(x, y)] for x, y in config.views()])
-    return _result(config, paths, t0)
+    return _result(config, paths, t0, processed=True)
 
 
 # --------------------------------------------------------------------------- rendering only
@@ -257,4 +265,4 @@ def render_synthetic_scan(config: ScanConfig, out: Path, workers: int = 2, progr
             for fut in cf.as_completed(futures):
                 collect(*fut.result())
     _write_scene_truth(config, sc, paths, [done[i][1] for i in range(len(views))])
-    return _result(config, paths, t0)
+    return _result(config, paths, t0, processed=False)

@@ -1,0 +1,88 @@
+"""The dome behind the specimen: a smooth surface fitted to the image, and distance from it.
+
+The dome is lit evenly but not uniformly (vignetting, a brighter top), so a
+fixed colour range (the reference scanner's 175..215) cuts into dark corners
+or keeps bright ones. A low-order surface per channel, fitted robustly to the
+pixels that agree with it, follows the dome wherever the specimen is not;
+distance from that surface is what "background-like" means everywhere below.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+FIT_SIDE = 192  # the surface is smooth: a small copy holds all of it
+
+
+@dataclass
+class Background:
+    image: np.ndarray  # (H, W, 3) uint8, the fitted dome at full resolution
+    luminance: np.ndarray  # (H, W) uint8, its mean over channels
+    noise: float  # 99.9th percentile of the relative distance on the dome (0..1)
+    fraction: float  # share of the image the fit took as dome
+    inliers_small: np.ndarray  # (h, w) bool, those pixels on the fitting copy
+
+
+def _design(h: int, w: int) -> np.ndarray:
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = (x + 0.5) / w * 2 - 1
+    y = (y + 0.5) / h * 2 - 1
+    r2 = x * x + y * y
+    # Quadratic plus radial fall-off: vignetting and a lit-from-above gradient.
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, r2 * r2], axis=-1).reshape(-1, 7)
+
+
+def fit_background(rgb8: np.ndarray, iterations: int = 6) -> Background:
+    """Fit the dome to an 8-bit RGB image; the specimen is excluded as the outliers it is."""
+    H, W = rgb8.shape[:2]
+    scale = FIT_SIDE / max(H, W)
+    h, w = max(int(round(H * scale)), 8), max(int(round(W * scale)), 8)
+    small = cv2.resize(rgb8, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32).reshape(-1, 3)
+    A = _design(h, w)
+    lum = small.mean(axis=1)
+    med = np.median(lum)
+    # Start from pixels near the median brightness: the dome is most of the frame.
+    inl = np.abs(lum - med) < 0.12 * med
+    if inl.mean() < 0.2:
+        border = np.zeros((h, w), bool)
+        border[:3], border[-3:], border[:, :3], border[:, -3:] = True, True, True, True
+        inl = border.ravel()
+    coef = None
+    for _ in range(iterations):
+        coef, *_ = np.linalg.lstsq(A[inl], small[inl], rcond=None)
+        model = A @ coef
+        rel = np.abs(small - model).max(axis=1) / np.maximum(model.mean(axis=1), 1.0)
+        spread = 1.4826 * np.median(rel[inl])
+        inl = rel < max(4.0 * spread, 0.015)
+    model = np.clip(A @ coef, 0, 255).reshape(h, w, 3).astype(np.float32)
+    full = cv2.resize(model, (W, H), interpolation=cv2.INTER_LINEAR)
+    image = np.clip(full + 0.5, 0, 255).astype(np.uint8)
+    luminance = np.clip(full.mean(axis=2) + 0.5, 1, 255).astype(np.uint8)
+    inliers_small = inl.reshape(h, w)
+    noise = _dome_noise(rgb8, image, luminance, inliers_small)
+    return Background(image, luminance, noise, float(inl.mean()), inliers_small)
+
+
+def relative_distance(rgb8: np.ndarray, bg: Background) -> np.ndarray:
+    """Largest per-channel difference from the dome, relative to the dome's brightness (uint8, 255 = 1.0)."""
+    diff = cv2.absdiff(rgb8, bg.image)
+    d = cv2.max(cv2.max(diff[:, :, 0], diff[:, :, 1]), diff[:, :, 2])
+    return cv2.divide(d, bg.luminance, scale=255.0)
+
+
+def _dome_noise(rgb8, image, luminance, inliers_small) -> float:
+    """How far pure dome pixels stray from the fit, measured at full resolution on a sample."""
+    H, W = rgb8.shape[:2]
+    keep = cv2.erode(inliers_small.astype(np.uint8), np.ones((3, 3), np.uint8))
+    keep = cv2.resize(keep, (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+    step = max(1, int(np.sqrt(H * W / 2e5)))  # about 200 000 pixels
+    sub = (slice(None, None, step), slice(None, None, step))
+    sel = keep[sub]
+    if sel.sum() < 100:
+        return 0.02
+    diff = np.abs(rgb8[sub].astype(np.int16) - image[sub].astype(np.int16)).max(axis=2)
+    rel = diff[sel] / luminance[sub][sel].astype(np.float32)
+    return float(np.percentile(rel, 99.9))

@@ -1,0 +1,242 @@
+"""Background removal that keeps legs and antennae.
+
+1. Fit the dome (:mod:`.background`) and measure every pixel's relative
+   colour distance from it (full resolution, 8-bit arithmetic).
+2. At a working resolution: contrast-enhance (CLAHE), find outline pixels
+   with the edge forest, join them with the clearly-specimen pixels, keep the
+   largest outline (and any other large part) and fill it.
+3. Inside the filled outline, regions that match the dome (the gap between
+   a leg and the body) are background again: thresholding against the
+   fitted dome adapts to its gradient and vignetting.
+4. Back at full resolution: the outline's edge band and every thin
+   structure attached to it are decided pixel by pixel by the distance
+   threshold (hysteresis from the filled outline), so legs a pixel wide
+   survive any downscaling. Specks and pinholes smaller than a share of the
+   image are cleaned last.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .background import Background, fit_background, relative_distance
+from .edges import EdgeForest, edge_features, structured_edges
+
+_FOREST: dict[str, EdgeForest] = {}
+
+
+@dataclass
+class MaskOptions:
+    detector: str = "forest"  # or "structured"
+    structured_model: str | None = None
+    forest_path: Path | None = None  # None: the model shipped with scant
+    clahe_clip: float = 1.0
+    clahe_tiles: int = 7
+    threshold: float | None = None  # relative distance; None: from the dome's noise
+    min_speck_fraction: float = 2e-5
+    min_hole_fraction: float = 2e-5
+    work_px: int = 1280
+    edge_probability: float = 0.5
+    edge_fraction: float = 0.25  # share of the neighbouring contrast an outline pixel must reach
+
+    @classmethod
+    def from_config(cls, masking) -> "MaskOptions":
+        return cls(detector=masking.detector, structured_model=masking.structured_model,
+                   clahe_clip=masking.clahe_clip, clahe_tiles=masking.clahe_tiles,
+                   threshold=None if masking.threshold == "auto" else float(masking.threshold),
+                   min_speck_fraction=masking.min_speck_fraction, min_hole_fraction=masking.min_hole_fraction,
+                   work_px=masking.work_px)
+
+
+@dataclass
+class MaskResult:
+    mask: np.ndarray  # (H, W) uint8, 255 = specimen
+    threshold: float
+    background: Background
+    edges: np.ndarray  # working-resolution outline probability (0..1)
+    warnings: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def coverage(self) -> float:
+        return float(np.count_nonzero(self.mask)) / self.mask.size
+
+    def record(self) -> dict:
+        return {"threshold": round(self.threshold, 5), "dome_noise": round(self.background.noise, 5),
+                "dome_fraction": round(self.background.fraction, 4), "coverage": round(self.coverage, 5),
+                "warnings": self.warnings, "timings_s": {k: round(v, 4) for k, v in self.timings.items()}}
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """8-bit RGB for masking; 16-bit input keeps its top byte, grey becomes three channels."""
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ValueError(f"images must be 8- or 16-bit, not {image.dtype}")
+    return np.ascontiguousarray(image)
+
+
+def _forest(path: Path | None) -> EdgeForest:
+    key = str(path or "")
+    if key not in _FOREST:
+        _FOREST[key] = EdgeForest.load(path) if path else EdgeForest.load()
+    return _FOREST[key]
+
+
+def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskResult:
+    """Mask one image (RGB, 8 or 16 bit): 255 where the specimen (and its pin) is."""
+    opts = options or MaskOptions()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    rgb = to_uint8(image)
+    H, W = rgb.shape[:2]
+    bg = fit_background(rgb)
+    dist = relative_distance(rgb, bg)
+    # Clearly above the dome's own scatter, and never below 3 % (dust, dome texture).
+    thr = opts.threshold if opts.threshold is not None else max(1.25 * bg.noise, 0.03)
+    t_low = int(np.ceil(thr * 255))
+    timings["background"] = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- outline at working resolution
+    t1 = time.perf_counter()
+    scale = min(1.0, opts.work_px / max(H, W))
+    if scale < 1.0:
+        w, h = max(int(round(W * scale)), 16), max(int(round(H * scale)), 16)
+        rgb_w = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        bg_w = cv2.resize(bg.image, (w, h), interpolation=cv2.INTER_AREA)
+        dist_w = cv2.resize(dist, (w, h), interpolation=cv2.INTER_AREA)
+    else:
+        rgb_w, bg_w, dist_w = rgb, bg.image, dist
+    feats, cand = edge_features(rgb_w, bg_w, dist_w, thr, opts.clahe_clip, opts.clahe_tiles)
+    if opts.detector == "structured":
+        edges = structured_edges(rgb_w, opts.structured_model)
+    else:
+        edges = _forest(opts.forest_path).probability(feats, cand)
+    timings["edges"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    strong_w = (feats[:, :, 1] > 2.0).astype(np.uint8)  # twice the threshold, smoothed: surely specimen
+    solid = strong_w | (edges > opts.edge_probability).astype(np.uint8)
+    solid = cv2.morphologyEx(solid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    area_w = solid.shape[0] * solid.shape[1]
+    solid = _keep_large_parts(solid, max(int(opts.min_speck_fraction * area_w), 4))
+    warnings: list[str] = []
+    if not solid.any():
+        warnings.append("no specimen found: the image looks like empty dome")
+        timings["total"] = time.perf_counter() - t0
+        return MaskResult(np.zeros((H, W), np.uint8), thr, bg, edges, warnings, timings)
+    filled = _fill_holes(solid)
+    # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole.
+    dome_like = (filled > 0) & (solid == 0) & (feats[:, :, 1] < 1.0) & (edges < opts.edge_probability)
+    enclosed = _components_at_least(dome_like.astype(np.uint8), max(int(opts.min_hole_fraction * area_w), 2))
+    core_w = (filled > 0) & ~enclosed
+    timings["outline"] = time.perf_counter() - t2
+
+    # ---------------------------------------------------------------- full-resolution decision
+    t3 = time.perf_counter()
+    core = core_w.astype(np.uint8)
+    if scale < 1.0:
+        core = cv2.resize(core, (W, H), interpolation=cv2.INTER_NEAREST)
+    # A pixel is specimen where it stands out from the dome by the threshold and by a share of
+    # the contrast next to it: a quarter-covered pixel at a leg's side passes, the blur halo
+    # beside a dark body (a few percent of its contrast) does not.
+    local = cv2.dilate(dist, np.ones((5, 5), np.uint8))
+    weak = ((dist >= t_low) & (dist.astype(np.float32) >= opts.edge_fraction * local)).astype(np.uint8)
+    # Trust the outline's interior; decide its edge band (width of the downscaling) per pixel.
+    r = int(np.ceil(1.0 / scale)) + 1
+    inner = cv2.erode(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    mask = inner | (weak & cv2.dilate(core, np.ones((3, 3), np.uint8)))
+    # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
+    mask = _grow_into(weak, mask)
+    area = H * W
+    mask = _remove_specks(mask, max(int(opts.min_speck_fraction * area), 4))
+    mask = _fill_small_holes(mask, max(int(opts.min_hole_fraction * area), 4))
+    timings["refine"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+    if bg.fraction < 0.3:
+        warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
+    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings)
+
+
+def _keep_large_parts(binary: np.ndarray, min_px: int) -> np.ndarray:
+    """The largest component and any other at least ``min_px`` and a hundredth of it."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(binary)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.zeros(n, np.uint8)
+    big = areas.max()
+    keep[1:] = (areas >= max(min_px, big // 100)) | (areas == big)
+    return keep[labels]
+
+
+def _fill_holes(binary: np.ndarray) -> np.ndarray:
+    """Fill everything the outline encloses (background not reachable from the border)."""
+    inv = (binary == 0).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    H, W = binary.shape
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    hole = np.ones(n, bool)
+    hole[border] = False
+    hole[0] = False
+    return (binary | hole[labels].astype(np.uint8)).astype(np.uint8)
+
+
+def _components_at_least(binary: np.ndarray, min_px: int) -> np.ndarray:
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=4)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
+    return keep[labels]
+
+
+def _grow_into(weak: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Seed plus every 8-connected component of ``weak`` that touches it."""
+    both = weak | seed
+    n, labels = cv2.connectedComponents(both, connectivity=8)
+    touched = np.zeros(n, bool)
+    touched[np.unique(labels[seed > 0])] = True
+    touched[0] = False
+    return touched[labels].astype(np.uint8)
+
+
+def _remove_specks(binary: np.ndarray, min_px: int) -> np.ndarray:
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    if n <= 2:
+        return binary
+    areas = stats[:, cv2.CC_STAT_AREA]
+    keep = areas >= min_px
+    keep[0] = False
+    keep[1 + int(np.argmax(areas[1:]))] = True
+    return keep[labels].astype(np.uint8)
+
+
+def _fill_small_holes(binary: np.ndarray, max_px: int) -> np.ndarray:
+    inv = (binary == 0).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] < max_px
+    small[0] = False
+    return (binary | small[labels].astype(np.uint8)).astype(np.uint8)
+
+
+def write_cutouts(image: np.ndarray, mask: np.ndarray, png: Path, jpg: Path | None = None,
+                  jpeg_quality: int = 95) -> None:
+    """RGBA cut-out (alpha = mask, colour untouched) and a black-background JPEG."""
+    from ..project import write_image
+
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    image = image[:, :, :3]
+    alpha = mask if image.dtype == np.uint8 else mask.astype(np.uint16) * 257
+    write_image(png, np.dstack([image, alpha]))
+    if jpg is not None:
+        black = np.where(mask[:, :, None] > 0, to_uint8(image), 0).astype(np.uint8)
+        write_image(jpg, black, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])

@@ -1,0 +1,128 @@
+"""Masking on synthetic views the edge forest never saw (seeds outside its training range)."""
+
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from scant_core.evaluate import lost_outside_band, mask_scores
+from scant_core.masking import MaskOptions, mask_image, write_cutouts
+from scant_core.masking.edges import MODEL_PATH, EdgeForest
+from scant_core.masking.train import TrainOptions, random_view, train
+from scant_core.project import read_image
+
+ROOT = Path(__file__).resolve().parents[1]
+TEST_SEED = 7  # random_view seeds 107000.. : not the shipped forest's 100000..
+
+
+@pytest.fixture(scope="module")
+def views():
+    rng = np.random.default_rng(2024)
+    return [random_view(rng, i, TEST_SEED) for i in range(4)]
+
+
+def test_masks_match_ground_truth_on_unseen_specimens(views):
+    for img, truth, labels, names, _ in views:
+        result = mask_image(img)
+        scores = mask_scores(result.mask, truth.astype(np.uint8) * 255, labels, names)
+        assert scores["iou"] > 0.96, scores
+        assert scores["thin_recall"] > 0.9, scores
+        # No specimen pixel farther than 2 px inside the true outline is lost.
+        assert scores["lost_inside"] <= 0.0005 * truth.sum(), scores
+        assert result.mask.shape == truth.shape  # full resolution, aspect ratio kept
+
+
+def _enclosed_dome(truth: np.ndarray, min_px: int = 30) -> np.ndarray:
+    """Dome the specimen surrounds (not reachable from the border), 2 px clear of its edge,
+    in gaps of at least ``min_px`` such pixels (narrower slits are a matter of blur)."""
+    bg = (truth == 0).astype(np.uint8)
+    n, labels = cv2.connectedComponents(bg, connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    enclosed = ~np.isin(labels, border) & (bg > 0)
+    clear = (enclosed & (cv2.distanceTransform(bg, cv2.DIST_L2, 5) > 2.0)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(clear, connectivity=4)
+    return np.isin(labels, [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_px])
+
+
+def test_enclosed_background_between_leg_and_body_is_removed(views):
+    checked = 0
+    for img, truth, *_ in views:
+        gaps = _enclosed_dome(truth)
+        if not gaps.any():
+            continue
+        mask = mask_image(img).mask
+        assert (mask[gaps] == 0).mean() > 0.95
+        checked += gaps.sum()
+    assert checked > 100, "these views should show the dome between legs and body"
+
+
+def test_sixteen_bit_and_alpha_cutouts_keep_the_pixels(tmp_path, views):
+    img, truth, *_ = views[0]
+    img16 = img.astype(np.uint16) * 257
+    m8, m16 = mask_image(img).mask, mask_image(img16).mask
+    assert np.mean(m8 != m16) < 0.001
+    write_cutouts(img16, m16, tmp_path / "c.png", tmp_path / "c.jpg")
+    cut = read_image(tmp_path / "c.png")
+    assert cut.dtype == np.uint16 and cut.shape[2] == 4
+    on = m16 > 0
+    assert np.array_equal(cut[:, :, :3][on], img16[on])  # colour exactly the EDOF's where the mask is set
+    assert np.array_equal(cut[:, :, 3] > 0, on)
+    jpg = read_image(tmp_path / "c.jpg")
+    far = cv2.dilate(on.astype(np.uint8), np.ones((33, 33), np.uint8)) == 0  # a block beyond JPEG ringing
+    assert jpg[far].max() <= 2
+
+
+def test_empty_dome_gives_an_empty_mask_and_a_warning():
+    rng = np.random.default_rng(1)
+    yy = np.linspace(1.05, 0.95, 240)[:, None, None]
+    img = np.clip(np.full((240, 320, 3), 180.0) * yy + rng.normal(0, 2, (240, 320, 3)), 0, 255).astype(np.uint8)
+    result = mask_image(img)
+    assert result.mask.max() == 0
+    assert any("no specimen" in w for w in result.warnings)
+
+
+def test_shipped_forest_loads_and_separates_outline_from_texture(views):
+    forest = EdgeForest.load()
+    assert MODEL_PATH.stat().st_size < 4 * 2**20 and forest.note["samples"] > 10000
+    from scant_core.masking import edge_features, fit_background, relative_distance
+    from scant_core.masking.train import outline_band
+
+    img, truth, *_ = views[1]
+    bg = fit_background(img)
+    feats, cand = edge_features(img, bg.image, relative_distance(img, bg), max(1.25 * bg.noise, 0.03))
+    p = forest.probability(feats, cand)
+    band = outline_band(truth)
+    inside = cv2.erode(truth.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool) & cand
+    assert p[band & cand].mean() > 0.7 and p[inside].mean() < 0.3
+
+
+def test_retraining_is_reproducible_from_a_seed(tmp_path):
+    opts = TrainOptions(seed=3, images=2, samples_per_class=400, trees=5, max_depth=6)
+    a = train(opts, tmp_path / "a" / "edge_forest.yml.gz", log=lambda *_: None)
+    b = train(opts, tmp_path / "b" / "edge_forest.yml.gz", log=lambda *_: None)
+    assert a["samples"] == b["samples"] and a["importance"] == b["importance"]
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 5, (500, 12)).astype(np.float32)
+    fa = EdgeForest.load(tmp_path / "a" / "edge_forest.yml.gz")
+    fb = EdgeForest.load(tmp_path / "b" / "edge_forest.yml.gz")
+    cand = np.ones((500,), bool)
+    np.testing.assert_array_equal(fa.probability(x, cand), fb.probability(x, cand))
+
+
+def test_mask_cli_writes_mask_and_cutout(tmp_path, views):
+    from scant_core.project import write_image
+
+    img, truth, *_ = views[2]
+    src = write_image(tmp_path / "edof.tif", img)
+    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "mask", str(src), "--output", str(tmp_path / "m.png"),
+                          "--cutout", str(tmp_path / "c.png"), "--jpeg"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED).shape == truth.shape
+    assert (tmp_path / "c.png").is_file() and (tmp_path / "c.jpg").is_file()
+    bad = tmp_path / "broken.tif"
+    bad.write_bytes(src.read_bytes()[:500])
+    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "mask", str(bad), "-o", str(tmp_path / "x.png")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and "broken.tif" in run.stdout + run.stderr
