@@ -22,8 +22,9 @@ OUT = Path(__file__).resolve().parent / "img"
 
 def demo_config() -> ScanConfig:
     """The demo's camera settings at the default 1024 x 768."""
-    cfg = demo_config()
-    return cfg
+    from scant_core.cli import demo_config as scan_demo_config
+
+    return scan_demo_config(quick=False, seed=0, scene="arthropod")
 
 
 def label(img: np.ndarray, text: str) -> np.ndarray:
@@ -128,7 +129,73 @@ def stacking_figure() -> Path:
     return path
 
 
+def _errors(mask: np.ndarray, truth: np.ndarray, img: np.ndarray) -> np.ndarray:
+    """The image with missed specimen pixels red and extra pixels blue."""
+    out = (img.astype(np.float32) * 0.6).astype(np.uint8)
+    p, t = mask > 0, truth > 0
+    out[t & ~p] = (255, 0, 0)
+    out[p & ~t] = (0, 90, 255)
+    return out
+
+
+def masking_figure() -> list[Path]:
+    """EDOF, outline probability, mask and cut-out of a stacked view; then the hardest benchmark views."""
+    from scant_core.evaluate import mask_scores
+    from scant_core.masking import mask_image
+    from scant_core.masking.train import random_view
+    from scant_core.stacking import focus_stack
+
+    cfg = demo_config()
+    sc = SyntheticCamera(cfg)
+    x, y = 20.0, 60.0
+    rng = np.random.default_rng(0)
+    stack = [sc.capture(x, y, z, rng).image for z in cfg.slices()]
+    edof = focus_stack(stack).edof
+    res = mask_image(edof)
+    truth, _, _ = sc.coverage(sc.camera(x, y, reference_slice(cfg)), samples=2)
+    edges = cv2.applyColorMap((res.edges * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[:, :, ::-1]
+    edges = cv2.resize(edges, (edof.shape[1], edof.shape[0]), interpolation=cv2.INTER_NEAREST)
+    yy, xx = np.indices(edof.shape[:2])
+    checker = np.where(((yy // 16 + xx // 16) % 2)[:, :, None] == 0, 235, 200).astype(np.uint8)
+    a = (res.mask > 0)[:, :, None]
+    cut = np.where(a, edof, checker)
+    iou = mask_scores(res.mask, truth.astype(np.uint8) * 255)["iou"]
+    tiles = [label(edof, "EDOF (stacked from 11 slices)"), label(edges, "edge forest: P(outline)"),
+             label(np.repeat(res.mask[:, :, None], 3, axis=2), f"mask (IoU {iou:.3f} vs truth)"),
+             label(cut, "RGBA cut-out over a checkerboard")]
+    fig = cv2.resize(np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])]), None, fx=0.5, fy=0.5,
+                     interpolation=cv2.INTER_AREA)
+    main = OUT / "masking.jpg"
+    cv2.imwrite(str(main), fig[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+    # Failure cases: the three lowest-IoU views of a benchmark-like set, errors coloured.
+    rng = np.random.default_rng(31)
+    scored = []
+    for i in range(10):
+        img, t, labels, names, _ = random_view(rng, i, 31)
+        m = mask_image(img).mask
+        scored.append((mask_scores(m, t.astype(np.uint8) * 255)["iou"], img, m, t))
+    scored.sort(key=lambda s: s[0])
+    crops = []
+    for iou, img, m, t in scored[:3]:
+        ys, xs = np.nonzero(t | (m > 0))
+        y0, y1, x0, x1 = max(ys.min() - 10, 0), ys.max() + 10, max(xs.min() - 10, 0), xs.max() + 10
+        tile = _errors(m, t, img)[y0:y1, x0:x1]
+        tile = cv2.resize(tile, (480, int(480 * tile.shape[0] / tile.shape[1])), interpolation=cv2.INTER_NEAREST)
+        crops.append(label(tile[:360] if tile.shape[0] > 360 else np.pad(
+            tile, ((0, 360 - tile.shape[0]), (0, 0), (0, 0)), constant_values=255), f"IoU {iou:.3f}"))
+    fail = OUT / "masking-failures.jpg"
+    cv2.imwrite(str(fail), np.hstack(crops)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return [main, fail]
+
+
 if __name__ == "__main__":
     OUT.mkdir(parents=True, exist_ok=True)
-    for p in (synthetic_stack_figure(), depth_of_field_figure(), stacking_figure()):
-        print("wrote", p)
+    which = set(sys.argv[1:])
+    figures = {"synthetic": synthetic_stack_figure, "dof": depth_of_field_figure, "stacking": stacking_figure,
+               "masking": masking_figure}
+    for name, make in figures.items():
+        if not which or name in which:
+            out = make()
+            for p in out if isinstance(out, list) else [out]:
+                print("wrote", p)

@@ -95,7 +95,14 @@ def test_shipped_forest_loads_and_separates_outline_from_texture(views):
     p = forest.probability(feats, cand)
     band = outline_band(truth)
     inside = cv2.erode(truth.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool) & cand
-    assert p[band & cand].mean() > 0.7 and p[inside].mean() < 0.3
+    outside = ~cv2.dilate(truth.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool) & cand
+    on, off = p[band & cand], p[inside | outside]
+    assert len(on) > 200 and len(off) > 50
+    # Ranking: an outline candidate scores above a non-outline one in most pairs (ROC AUC).
+    from scipy.stats import mannwhitneyu
+
+    auc = mannwhitneyu(on, off).statistic / (len(on) * len(off))
+    assert auc > 0.8 and on.mean() > 0.6, (auc, on.mean(), off.mean())  # chance is 0.5
 
 
 def test_retraining_is_reproducible_from_a_seed(tmp_path):

@@ -57,10 +57,11 @@ def fit_background(rgb8: np.ndarray, iterations: int = 6) -> Background:
         rel = np.abs(small - model).max(axis=1) / np.maximum(model.mean(axis=1), 1.0)
         spread = 1.4826 * np.median(rel[inl])
         inl = rel < max(4.0 * spread, 0.015)
-    model = np.clip(A @ coef, 0, 255).reshape(h, w, 3).astype(np.float32)
-    full = cv2.resize(model, (W, H), interpolation=cv2.INTER_LINEAR)
-    image = np.clip(full + 0.5, 0, 255).astype(np.uint8)
-    luminance = np.clip(full.mean(axis=2) + 0.5, 1, 255).astype(np.uint8)
+    model = np.clip(A @ coef, 0, 255).reshape(h, w, 3)
+    # Upsample in 8 bits: the surface is smooth, and 8-bit resizing is several times faster.
+    image = cv2.resize(np.rint(model).astype(np.uint8), (W, H), interpolation=cv2.INTER_LINEAR)
+    lum_small = np.clip(np.rint(model.mean(axis=2)), 1, 255).astype(np.uint8)
+    luminance = cv2.resize(lum_small, (W, H), interpolation=cv2.INTER_LINEAR)
     inliers_small = inl.reshape(h, w)
     noise = _dome_noise(rgb8, image, luminance, inliers_small)
     return Background(image, luminance, noise, float(inl.mean()), inliers_small)
@@ -76,13 +77,14 @@ def relative_distance(rgb8: np.ndarray, bg: Background) -> np.ndarray:
 def _dome_noise(rgb8, image, luminance, inliers_small) -> float:
     """How far pure dome pixels stray from the fit, measured at full resolution on a sample."""
     H, W = rgb8.shape[:2]
-    keep = cv2.erode(inliers_small.astype(np.uint8), np.ones((3, 3), np.uint8))
-    keep = cv2.resize(keep, (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+    h, w = inliers_small.shape
+    keep = cv2.erode(inliers_small.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     step = max(1, int(np.sqrt(H * W / 2e5)))  # about 200 000 pixels
-    sub = (slice(None, None, step), slice(None, None, step))
-    sel = keep[sub]
+    rows, cols = np.arange(0, H, step), np.arange(0, W, step)
+    sel = keep[(rows * h // H)[:, None], (cols * w // W)[None, :]]
     if sel.sum() < 100:
         return 0.02
+    sub = np.ix_(rows, cols)
     diff = np.abs(rgb8[sub].astype(np.int16) - image[sub].astype(np.int16)).max(axis=2)
     rel = diff[sel] / luminance[sub][sel].astype(np.float32)
     return float(np.percentile(rel, 99.9))

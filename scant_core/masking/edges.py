@@ -29,6 +29,8 @@ FEATURES = (
 )
 # Pixels whose 5 x 5 distance range is below this share of the threshold cannot be outline.
 CANDIDATE_RANGE = 0.6
+# ... and pixels with no dome-like pixel (distance under 1.5 thresholds) within 2 px cannot either.
+DOME_LIKE = 1.5
 
 
 def clahe_grey(rgb8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
@@ -66,7 +68,9 @@ def edge_features(rgb8: np.ndarray, bg_image: np.ndarray, distance: np.ndarray, 
     chroma = (ratio.max(axis=2) - ratio.min(axis=2)) * 255.0 / t
     feats = np.stack([d, d1, d2, g1, g2, rng, log * 10, gg * 10, std * 10, grey, signed, chroma], axis=-1)
     np.clip(feats, -50, 50, out=feats)
-    candidates = rng > CANDIDATE_RANGE
+    # The outline changes the distance and touches the dome; texture deep inside the specimen
+    # only does the first, so it is never classified (most of the cost saved).
+    candidates = (rng > CANDIDATE_RANGE) & (cv2.erode(d, kernel) < DOME_LIKE)
     return feats, candidates
 
 

@@ -138,7 +138,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole.
     dome_like = (filled > 0) & (solid == 0) & (feats[:, :, 1] < 1.0) & (edges < opts.edge_probability)
     enclosed = _components_at_least(dome_like.astype(np.uint8), max(int(opts.min_hole_fraction * area_w), 2))
-    core_w = (filled > 0) & ~enclosed
+    core_w = (filled > 0) & (enclosed == 0)
     timings["outline"] = time.perf_counter() - t2
 
     # ---------------------------------------------------------------- full-resolution decision
@@ -148,16 +148,26 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         core = cv2.resize(core, (W, H), interpolation=cv2.INTER_NEAREST)
     # A pixel is specimen where it stands out from the dome by the threshold and by a share of
     # the contrast next to it: a quarter-covered pixel at a leg's side passes, the blur halo
-    # beside a dark body (a few percent of its contrast) does not.
-    local = cv2.dilate(dist, np.ones((5, 5), np.uint8))
-    weak = ((dist >= t_low) & (dist.astype(np.float32) >= opts.edge_fraction * local)).astype(np.uint8)
+    # beside a dark body (a few percent of its contrast) does not. 8-bit OpenCV throughout:
+    # at 20 MP every full-resolution pass counts.
+    local = cv2.convertScaleAbs(cv2.dilate(dist, np.ones((5, 5), np.uint8)), alpha=opts.edge_fraction)
+    weak = cv2.bitwise_and(cv2.compare(dist, t_low, cv2.CMP_GE), cv2.compare(dist, local, cv2.CMP_GE))
+    weak = cv2.threshold(weak, 0, 1, cv2.THRESH_BINARY)[1]
     # Trust the outline's interior; decide its edge band (width of the downscaling) per pixel.
     r = int(np.ceil(1.0 / scale)) + 1
-    inner = cv2.erode(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-    mask = inner | (weak & cv2.dilate(core, np.ones((3, 3), np.uint8)))
+    inner = cv2.erode(core, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
+    mask = cv2.bitwise_or(inner, cv2.bitwise_and(weak, cv2.dilate(core, np.ones((3, 3), np.uint8))))
+    area = H * W
+    if scale < 1.0:
+        # Slits of dome a pixel wide at the working resolution (between a wing and the body) are
+        # several pixels wide here: dome-like regions inside the outline go, as at step 3.
+        box = _bbox(mask, 2)
+        if box is not None:
+            m, wk = mask[box], weak[box]
+            dome_inside = cv2.bitwise_and(m, 1 - wk)
+            m &= 1 - _components_at_least(dome_inside, max(int(opts.min_hole_fraction * area), 4))
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
     mask = _grow_into(weak, mask)
-    area = H * W
     mask = _remove_specks(mask, max(int(opts.min_speck_fraction * area), 4))
     mask = _fill_small_holes(mask, max(int(opts.min_hole_fraction * area), 4))
     timings["refine"] = time.perf_counter() - t3
@@ -193,19 +203,19 @@ def _fill_holes(binary: np.ndarray) -> np.ndarray:
 
 def _components_at_least(binary: np.ndarray, min_px: int) -> np.ndarray:
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=4)
-    keep = np.zeros(n, bool)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
+    keep = (stats[:, cv2.CC_STAT_AREA] >= min_px).astype(np.uint8)
+    keep[0] = 0
     return keep[labels]
 
 
 def _grow_into(weak: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """Seed plus every 8-connected component of ``weak`` that touches it."""
-    both = weak | seed
-    n, labels = cv2.connectedComponents(both, connectivity=8)
-    touched = np.zeros(n, bool)
-    touched[np.unique(labels[seed > 0])] = True
-    touched[0] = False
-    return touched[labels].astype(np.uint8)
+    both = cv2.bitwise_or(weak, seed)
+    n, labels = cv2.connectedComponents(both, connectivity=8, ltype=cv2.CV_32S)
+    touched = np.zeros(n, np.uint8)
+    touched[labels[seed > 0]] = 1
+    touched[0] = 0
+    return touched[labels]
 
 
 def _remove_specks(binary: np.ndarray, min_px: int) -> np.ndarray:
@@ -213,18 +223,35 @@ def _remove_specks(binary: np.ndarray, min_px: int) -> np.ndarray:
     if n <= 2:
         return binary
     areas = stats[:, cv2.CC_STAT_AREA]
-    keep = areas >= min_px
-    keep[0] = False
-    keep[1 + int(np.argmax(areas[1:]))] = True
-    return keep[labels].astype(np.uint8)
+    keep = (areas >= min_px).astype(np.uint8)
+    keep[0] = 0
+    keep[1 + int(np.argmax(areas[1:]))] = 1
+    return keep[labels]
+
+
+def _bbox(binary: np.ndarray, pad: int):
+    """Slices of the box around the set pixels, ``pad`` wider on every side, or None."""
+    rows = np.flatnonzero(cv2.reduce(binary, 1, cv2.REDUCE_MAX).ravel())
+    cols = np.flatnonzero(cv2.reduce(binary, 0, cv2.REDUCE_MAX).ravel())
+    if not len(rows):
+        return None
+    H, W = binary.shape
+    return (slice(max(rows[0] - pad, 0), min(rows[-1] + pad + 1, H)),
+            slice(max(cols[0] - pad, 0), min(cols[-1] + pad + 1, W)))
 
 
 def _fill_small_holes(binary: np.ndarray, max_px: int) -> np.ndarray:
-    inv = (binary == 0).astype(np.uint8)
+    box = _bbox(binary, 2)  # holes lie inside the specimen's box: label only that
+    if box is None:
+        return binary
+    sub = binary[box]
+    inv = (sub == 0).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
-    small = stats[:, cv2.CC_STAT_AREA] < max_px
-    small[0] = False
-    return (binary | small[labels].astype(np.uint8)).astype(np.uint8)
+    small = (stats[:, cv2.CC_STAT_AREA] < max_px).astype(np.uint8)
+    small[0] = 0
+    out = binary.copy()
+    out[box] = cv2.bitwise_or(sub, small[labels])
+    return out
 
 
 def write_cutouts(image: np.ndarray, mask: np.ndarray, png: Path, jpg: Path | None = None,

@@ -41,7 +41,7 @@ class TrainOptions:
     min_samples: int = 10
 
 
-def random_view(rng: np.random.Generator, index: int, seed: int):
+def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None):
     """One synthetic view: 8-bit RGB image, ground-truth mask and labels, label names, config."""
     from ..synthetic import SyntheticCamera
 
@@ -54,7 +54,10 @@ def random_view(rng: np.random.Generator, index: int, seed: int):
     sim.dome_radiance = float(rng.uniform(0.55, 1.0))
     sim.dome_gradient = float(rng.uniform(-0.08, 0.15))
     cam = cfg.camera
-    cam.width_px, cam.height_px = [(640, 480), (800, 600), (1024, 768)][int(rng.integers(0, 3))]
+    choice = [(640, 480), (800, 600), (1024, 768)][int(rng.integers(0, 3))]
+    cam.width_px, cam.height_px = size or choice
+    if size:  # same field of view at any resolution: the sensor keeps its size
+        cam.sensor_height_mm = cam.sensor_width_mm * size[1] / size[0]
     cam.exposure_us = float(rng.uniform(16000, 42000))
     cam.gamma = float(rng.uniform(0.45, 1.0))
     cam.white_balance.red = float(rng.uniform(0.85, 1.2))
