@@ -267,15 +267,13 @@ def _levels(shape, requested: int | None) -> int:
 
 
 def laplacian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    """Laplacian pyramid, built in place over the Gaussian one (``img`` itself becomes level 0)."""
     g = [img]
     for _ in range(levels - 1):
         g.append(cv2.pyrDown(g[-1]))
-    out = []
     for i in range(levels - 1):
-        up = cv2.pyrUp(g[i + 1], dstsize=(g[i].shape[1], g[i].shape[0]))
-        out.append(g[i] - up)
-    out.append(g[-1])
-    return out
+        g[i] -= cv2.pyrUp(g[i + 1], dstsize=(g[i].shape[1], g[i].shape[0]))
+    return g
 
 
 def gaussian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
@@ -433,40 +431,86 @@ class FocusStacker:
     # ------------------------------------------------------------------ pass 2
 
     def _blend(self, sources, kept, to_ref, gains, idx_ref, shape, dtype) -> np.ndarray:
+        """Pass 2: each kept slice's Laplacian pyramid, weighted by its mask's, added into one pyramid.
+
+        A slice contributes only near its own pixels, so its pyramid is built on the box around
+        its mask grown by the pyramid's reach (4 * 2**levels px), warped straight into that box;
+        boxes start on multiples of 2**levels, so their levels line up with the output's. Slices
+        run two at a time while their boxes together fit one frame, one at a time otherwise:
+        the peak memory is that of about one full-frame pyramid plus the output, whatever the
+        number of slices (the issue's 1.5 GB at 20 MP).
+        """
         opt = self.options
         h, w = shape[:2]
         levels = _levels(shape, opt.pyramid_levels)
-        acc = None
+        unit = 2 ** levels
+        reach = 4 * unit
+        top = 255.0 if dtype == np.uint8 else 65535.0
+        sizes = [(h, w)]
+        for _ in range(levels - 1):
+            sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+        ch = shape[2:] if len(shape) == 3 else ()
+        acc = [np.zeros(sz + ch, np.float32) for sz in sizes]
         lock = threading.Lock()
+        budget = threading.Condition()
+        in_use = [0]
+
+        def box_of(k):
+            rows = np.flatnonzero(cv2.reduce(((idx_ref == k).view(np.uint8)), 1, cv2.REDUCE_MAX).ravel())
+            if not len(rows):
+                return None
+            cols = np.flatnonzero(cv2.reduce(((idx_ref == k).view(np.uint8)), 0, cv2.REDUCE_MAX).ravel())
+            r0 = max((rows[0] - reach) // unit * unit, 0)
+            c0 = max((cols[0] - reach) // unit * unit, 0)
+            return r0, min(rows[-1] + reach + 1, h), c0, min(cols[-1] + reach + 1, w)
 
         def one(k):
-            nonlocal acc
-            img = self._load(sources[k]).astype(np.float32)
-            g, o = gains[k]
-            top = 255.0 if dtype == np.uint8 else 65535.0
-            if (g, o) != (1.0, 0.0):
-                img = img * g + o * top
-            T = to_ref[k]
-            if not np.allclose(T, np.eye(3)):
-                img = cv2.warpAffine(img, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REFLECT)
-            mask = (idx_ref == k).astype(np.float32)
-            if not mask.any():
+            box = box_of(k)
+            if box is None:
                 return
-            lap = laplacian_pyramid(img, levels)
-            gm = gaussian_pyramid(mask, levels)
-            contrib = [lp * (m[..., None] if lp.ndim == 3 else m) for lp, m in zip(lap, gm)]
-            with lock:
-                if acc is None:
-                    acc = contrib
+            r0, r1, c0, c1 = box
+            need = (r1 - r0) * (c1 - c0)
+            with budget:
+                while in_use[0] and in_use[0] + need > h * w:
+                    budget.wait()
+                in_use[0] += need
+            try:
+                src = self._load(sources[k])
+                if np.allclose(to_ref[k], np.eye(3)):
+                    img = src[r0:r1, c0:c1]
                 else:
-                    for a, c in zip(acc, contrib):
-                        a += c
+                    # Warp straight into the box: the transform shifted by the box origin.
+                    T = to_ref[k].copy()
+                    T[0, 2] -= c0
+                    T[1, 2] -= r0
+                    img = cv2.warpAffine(src, T[:2].astype(np.float32), (c1 - c0, r1 - r0), flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REFLECT)
+                del src
+                img = img.astype(np.float32)
+                g, o = gains[k]
+                if (g, o) != (1.0, 0.0):
+                    img *= g
+                    img += o * top
+                mask = (idx_ref[r0:r1, c0:c1] == k).astype(np.float32)
+                lap = laplacian_pyramid(img, levels)
+                del img
+                gm = gaussian_pyramid(mask, levels)
+                del mask
+                for lp, m in zip(lap, gm):
+                    lp *= m[..., None] if lp.ndim == 3 else m
+                with lock:
+                    for l, lp in enumerate(lap):
+                        y, x = r0 >> l, c0 >> l
+                        acc[l][y:y + lp.shape[0], x:x + lp.shape[1]] += lp
+            finally:
+                with budget:
+                    in_use[0] -= need
+                    budget.notify_all()
 
         with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
             list(pool.map(one, kept))
         out = collapse(acc)
-        top = 255 if dtype == np.uint8 else 65535
+        del acc
         return np.clip(np.rint(out), 0, top).astype(dtype)
 
     # ------------------------------------------------------------------ entry

@@ -27,7 +27,7 @@ def test_masks_match_ground_truth_on_unseen_specimens(views):
     for img, truth, labels, names, _ in views:
         result = mask_image(img)
         scores = mask_scores(result.mask, truth.astype(np.uint8) * 255, labels, names)
-        assert scores["iou"] > 0.96, scores
+        assert scores["iou"] > 0.97, scores  # the target
         assert scores["thin_recall"] > 0.9, scores
         # No specimen pixel farther than 2 px inside the true outline is lost.
         assert scores["lost_inside"] <= 0.0005 * truth.sum(), scores
@@ -133,3 +133,18 @@ def test_mask_cli_writes_mask_and_cutout(tmp_path, views):
     run = subprocess.run([str(ROOT / ".venv/bin/scant"), "mask", str(bad), "-o", str(tmp_path / "x.png")],
                          capture_output=True, text=True)
     assert run.returncode == 2 and "broken.tif" in run.stdout + run.stderr
+
+
+def test_structured_detector_without_a_model_file_is_a_clear_error(views, tmp_path):
+    opts = MaskOptions(detector="structured", structured_model=str(tmp_path / "model.yml.gz"))
+    with pytest.raises(FileNotFoundError, match="model.yml.gz: structured-edge model not found"):
+        mask_image(views[0][0], opts)
+
+
+def test_config_masking_options_convert_the_reference_pixel_sizes():
+    from scant_core.config import MaskingOptions
+
+    m = MaskingOptions.model_validate({"min_artifact_white_px": 2250, "threshold_min": 175})
+    assert m.min_speck_fraction == pytest.approx(2250 / 1500**2) and m.detector == "forest"
+    with pytest.raises(ValueError, match="structured_model"):
+        MaskingOptions(detector="structured")

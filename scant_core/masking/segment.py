@@ -28,6 +28,8 @@ from .background import Background, fit_background, relative_distance
 from .edges import EdgeForest, edge_features, structured_edges
 
 _FOREST: dict[str, EdgeForest] = {}
+# Downscaled by 2 or more, the working resolution cannot see slits of dome a few pixels wide.
+SLIT_SCALE = 0.5
 
 
 @dataclass
@@ -158,7 +160,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     inner = cv2.erode(core, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
     mask = cv2.bitwise_or(inner, cv2.bitwise_and(weak, cv2.dilate(core, np.ones((3, 3), np.uint8))))
     area = H * W
-    if scale < 1.0:
+    if scale <= SLIT_SCALE:
         # Slits of dome a pixel wide at the working resolution (between a wing and the body) are
         # several pixels wide here: dome-like regions inside the outline go, as at step 3.
         box = _bbox(mask, 2)

@@ -208,25 +208,38 @@ class SyntheticCamera:
         if len(br):
             n = len(br)
             offsets = np.array([-0.25, 0.25], np.float32)
-            # All four sub-rays of every band pixel in one cast and one shading pass.
+            # All four sub-rays of every band pixel in one cast.
             sr = (br[None, :] + r0 + np.repeat(offsets, 2)[:, None]).ravel()
             scol = (bc[None, :] + c0 + np.tile(offsets, 2)[:, None]).ravel()
             d2, h2 = self._cast(cam, sr, scol)
-            ok2, rad2, zc2, lab2 = self._shade(cam, d2, h2)
-            pix = np.tile(np.arange(n), 4)[ok2]
-            acc = np.zeros((n, 3), np.float32)
-            np.add.at(acc, pix, rad2)
-            count = np.bincount(pix, minlength=n).astype(np.float32)
-            near_z = np.full(n, np.inf, np.float32)
-            np.minimum.at(near_z, pix, zc2)
-            near_label = np.full(n, -1, np.int16)
-            nearest = zc2 <= near_z[pix]
-            near_label[pix[nearest]] = lab2[nearest]
+            pix_all = np.tile(np.arange(n), 4)
+            hit2 = h2["primID"] >= 0
+            count = np.bincount(pix_all[hit2], minlength=n).astype(np.float32)
+            centre = sub[br, bc]
+            # Where the centre ray hit, its colour stands for the pixel and only coverage is new;
+            # where it missed, the sub-rays that hit are shaded (texture is the costly part).
+            lone = ~centre[pix_all] & hit2
             rr, cc = br + r0, bc + c0
-            alpha[rr, cc] = count / 4.0
-            radiance[rr, cc] = acc / 4.0
-            depth[rr, cc] = np.where(count > 0, near_z, np.nan)
-            label[rr, cc] = near_label
+            a = count / 4.0
+            alpha[rr, cc] = a
+            radiance[rr[centre], cc[centre]] *= a[centre, None]
+            if lone.any():
+                keep = np.flatnonzero(lone)
+                d3 = d2[keep]
+                h3 = {k: v[keep] for k, v in h2.items()}
+                ok3, rad3, zc3, lab3 = self._shade(cam, d3, h3)
+                pix = pix_all[keep][ok3]
+                acc = np.zeros((n, 3), np.float32)
+                np.add.at(acc, pix, rad3)
+                near_z = np.full(n, np.inf, np.float32)
+                np.minimum.at(near_z, pix, zc3)
+                near_label = np.full(n, -1, np.int16)
+                nearest = zc3 <= near_z[pix]
+                near_label[pix[nearest]] = lab3[nearest]
+                miss = ~centre & (count > 0)
+                radiance[rr[miss], cc[miss]] = acc[miss] / 4.0
+                depth[rr[miss], cc[miss]] = near_z[miss]
+                label[rr[miss], cc[miss]] = near_label[miss]
         return Trace(cam, alpha > 0, depth, radiance, label, alpha)
 
     # ------------------------------------------------------------------ optics
