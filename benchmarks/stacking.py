@@ -245,7 +245,7 @@ def print_table(rows: list[dict]) -> None:
                       f"{r['rss']:.0f}" if r.get("rss") else "",
                       f"{r['psnr']:.2f}" if "psnr" in r else "", f"{r['ssim']:.4f}" if "ssim" in r else "",
                       f"{r['edge_psnr']:.2f}" if "edge_psnr" in r else "")
-    Console().print(t)
+    Console(width=170).print(t)
 
 
 def main() -> int:
