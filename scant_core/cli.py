@@ -316,6 +316,23 @@ def cmd_process(args) -> int:
     return 1 if summary.failed and not done else 0
 
 
+def cmd_poses(args) -> int:
+    from .poses import PoseError, estimate_poses, export_poses
+
+    root = Path(args.project)
+    try:
+        result = estimate_poses(root)
+        written = export_poses(root, result)
+    except PoseError as exc:
+        return _err(str(exc))
+    for w in result.warnings:
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    console.print(f"{len(result.views)} cameras from the scanner geometry ({result.source} images): "
+                  + ", ".join(str(p.relative_to(root)) for k, p in written.items() if k in ("json", "sfm"))
+                  + ", cameras/colmap/", highlight=False)
+    return 0
+
+
 # ------------------------------------------------------------------ main
 
 
@@ -387,6 +404,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("project")
     pr.add_argument("--force", action="store_true", help="redo views that are already done")
     pr.set_defaults(func=cmd_process)
+
+    po = sub.add_parser("poses", help="camera poses from the scanner geometry: cameras/cameras.json, "
+                        "cameras/cameras.sfm (Meshroom), cameras/colmap/ (COLMAP text model)")
+    po.add_argument("project")
+    po.set_defaults(func=cmd_poses)
 
     d = sub.add_parser("demo", help="render a simulated scan with ground truth into a project folder")
     d.add_argument("--out", default="demo_project")

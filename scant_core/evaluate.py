@@ -1,4 +1,4 @@
-"""Scores against the synthetic scanner's ground truth (masks for now)."""
+"""Scores against the synthetic scanner's ground truth: masks, silhouettes, meshes."""
 
 from __future__ import annotations
 
@@ -57,4 +57,104 @@ def mask_scores(pred: np.ndarray, truth: np.ndarray, labels: np.ndarray | None =
            "lost_inside": lost_outside_band(pred, truth)}
     if labels is not None and label_names is not None:
         out["thin_recall"] = recall(pred, thin_mask(labels, label_names) & (truth > 0))
+    return out
+
+
+# ------------------------------------------------------------------ meshes
+
+
+def silhouette(mesh, camera, samples: int = 2) -> np.ndarray:
+    """Where a mesh covers any part of each pixel (``samples`` x ``samples`` rays), as uint8 0/255.
+
+    Ray casts through trimesh (Embree when embreex is installed), the way the
+    synthetic camera defines its ground-truth masks.
+    """
+    h, w = camera.height, camera.width
+    offs = (np.arange(samples) + 0.5) / samples - 0.5
+    rows, cols = np.mgrid[0:h, 0:w]
+    hit = np.zeros(h * w, bool)
+    origin = camera.center
+    for dy in offs:
+        for dx in offs:
+            d = camera.pixel_rays((rows + dy).ravel().astype(np.float64), (cols + dx).ravel().astype(np.float64))
+            todo = ~hit
+            hit[todo] = mesh.ray.intersects_any(np.broadcast_to(origin, (int(todo.sum()), 3)), d[todo])
+    return (hit.reshape(h, w) * 255).astype(np.uint8)
+
+
+def surface_distances(points: np.ndarray, mesh, candidates: int = 8, density: float = 400.0) -> np.ndarray:
+    """Distance from each point to the nearest point on a mesh's surface (not its vertices).
+
+    The mesh is sampled densely (``density`` points per square unit, at least
+    one per face); the faces of each point's ``candidates`` nearest samples are
+    searched exactly with point-to-triangle distances. Far faster than an
+    R-tree query per point on meshes of 10⁵-10⁶ faces, and exact whenever the
+    closest face is among the candidates (dense sampling makes that the rule).
+    """
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    n = int(min(4_000_000, max(len(mesh.faces) * 2, density * mesh.area)))
+    samples, face = trimesh.sample.sample_surface(mesh, n, seed=1)
+    centroids = mesh.triangles_center
+    pts = np.concatenate([samples, centroids])
+    face = np.concatenate([face, np.arange(len(mesh.faces))])
+    _, nn = cKDTree(pts).query(points, k=candidates, workers=-1)
+    cand = face[nn]  # (N, k)
+    tri = mesh.triangles[cand.ravel()]
+    closest = trimesh.triangles.closest_point(tri, np.repeat(points, candidates, axis=0))
+    d = np.linalg.norm(closest - np.repeat(points, candidates, axis=0), axis=1).reshape(-1, candidates)
+    return d.min(axis=1)
+
+
+def mesh_scores(pred, truth, tau_mm: float, samples: int = 50_000, seed: int = 0,
+                truth_labels: np.ndarray | None = None, label_names: list[str] | None = None,
+                exclude: tuple[str, ...] = ("pin",)) -> dict:
+    """Accuracy, completeness, Chamfer distance and F-score at ``tau_mm`` (point-to-surface).
+
+    Accuracy: mean distance from points sampled on the prediction to the true
+    surface; completeness the other way (DTU). F-score as Tanks and Temples,
+    at one threshold. With per-face labels of the truth, the completeness of
+    thin structures (legs, antennae) is reported per label prefix too, and the
+    ``exclude`` labels (the mounting pin, which the frame cuts and the add-on
+    removes) are left out: their true surface from completeness, and predicted
+    points nearest to them from accuracy.
+    """
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    full = truth
+    if truth_labels is not None and label_names is not None and exclude:
+        drop = np.isin(np.asarray(truth_labels), [label_names.index(n) for n in exclude if n in label_names])
+        if drop.any():
+            truth = trimesh.Trimesh(full.vertices, full.faces[~drop], process=False)
+            truth_labels = np.asarray(truth_labels)[~drop]
+    p_pts, _ = trimesh.sample.sample_surface(pred, samples, seed=int(rng.integers(1 << 31)))
+    t_pts, t_face = trimesh.sample.sample_surface(truth, samples, seed=int(rng.integers(1 << 31)))
+    d_pt = surface_distances(p_pts, truth)
+    if truth is not full:
+        d_pt = d_pt[~(surface_distances(p_pts, full) < d_pt - 1e-6)]  # nearest to the pin: not scored
+    d_tp = surface_distances(t_pts, pred)
+    precision = float(np.mean(d_pt < tau_mm))
+    recall_ = float(np.mean(d_tp < tau_mm))
+    out = {
+        "tau_mm": tau_mm, "accuracy_mm": float(d_pt.mean()), "completeness_mm": float(d_tp.mean()),
+        "chamfer_mm": float((d_pt.mean() + d_tp.mean()) / 2.0), "precision": precision, "recall": recall_,
+        "f_score": 2 * precision * recall_ / (precision + recall_) if precision + recall_ else 0.0,
+        "accuracy_p90_mm": float(np.percentile(d_pt, 90)), "completeness_p90_mm": float(np.percentile(d_tp, 90)),
+        "area_mm2": float(pred.area), "true_area_mm2": float(truth.area),
+        "area_error": float(pred.area / truth.area - 1.0),
+    }
+    if pred.is_watertight and full.is_volume:
+        # Volume includes the pin stub on both sides (a closed surface cannot leave it out).
+        out.update(volume_mm3=float(pred.volume), true_volume_mm3=float(full.volume),
+                   volume_error=float(pred.volume / full.volume - 1.0))
+    if truth_labels is not None and label_names is not None:
+        point_labels = np.asarray(truth_labels)[t_face]
+        parts = {}
+        for i, name in enumerate(label_names):
+            if name.startswith(THIN_PREFIXES) and np.any(point_labels == i):
+                parts[name] = float(np.mean(d_tp[point_labels == i] < tau_mm))
+        out["thin_completeness"] = parts
+        out["thin_completeness_min"] = min(parts.values()) if parts else None
     return out

@@ -1,0 +1,337 @@
+"""Camera poses from the scanner geometry, and their exports (Meshroom, COLMAP, JSON).
+
+Every view's EDOF image is in the frame of its reference slice (the one focused
+nearest the rotation centre), so its camera is the pinhole camera of the gimbal
+and slider positions *recorded* for that capture (``x_actual_deg`` ... in the
+manifest), never the planned ones and never a guess from file order. Images
+are matched to those records through the stack record (``edof/<view>.json``
+names the raw files it fused) or, for ground-truth images, through the view
+name; either way the recorded angles must agree with the image's view name,
+and every view of the manifest must have exactly one image.
+
+``CalibrationCorrection`` holds what pose refinement estimates for the whole
+scan (an error in the X home angle, the camera distance and the focal length);
+the uncorrected geometry is the identity correction.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import ScanConfig, load_config
+from .geometry import R_CAM_FROM_LAB, PinholeCamera, intrinsics, reference_slice, specimen_to_lab
+from .project import Manifest, ProjectPaths, parse_view_name, slice_name, write_json
+
+ANGLE_TOLERANCE_DEG = 0.05  # recorded vs named angle, beyond the axis's own microstep rounding
+
+
+class PoseError(ValueError):
+    """Images and recorded positions that do not match; the message names the files."""
+
+
+@dataclass(frozen=True)
+class CalibrationCorrection:
+    """Corrections to the calibrated geometry, the same for every view of a scan."""
+
+    x_offset_deg: float = 0.0  # added to every recorded X angle (the X home angle's error)
+    distance_scale: float = 1.0  # multiplies the pupil-to-rotation-centre distance
+    focal_scale: float = 1.0  # multiplies the focal length in pixels
+
+    def is_identity(self) -> bool:
+        return self == CalibrationCorrection()
+
+
+@dataclass
+class ViewPose:
+    view: str
+    x_deg: float  # recorded gimbal pitch (before correction)
+    y_deg: float  # recorded yaw
+    z_mm: float  # recorded slider position of the reference slice
+    camera: PinholeCamera
+    image: Path  # relative to the project root
+    mask: Path | None = None
+
+    def record(self) -> dict:
+        return {"view": self.view, "image": str(self.image), "mask": str(self.mask) if self.mask else None,
+                "position": {"x_deg": self.x_deg, "y_deg": self.y_deg, "z_mm": self.z_mm},
+                **self.camera.to_dict()}
+
+
+@dataclass
+class PoseResult:
+    views: list[ViewPose]
+    correction: CalibrationCorrection
+    source: str  # "edof" or "ground_truth/edof"
+    config: ScanConfig | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def cameras(self) -> dict[str, PinholeCamera]:
+        return {v.view: v.camera for v in self.views}
+
+
+def camera_for_position(config: ScanConfig, x_deg: float, y_deg: float, z_mm: float,
+                        correction: CalibrationCorrection = CalibrationCorrection(),
+                        size: tuple[int, int] | None = None) -> PinholeCamera:
+    """The pinhole camera (specimen frame, mm) of recorded axis positions under a correction."""
+    distance = config.hardware.geometry.pupil_distance.at(z_mm) * correction.distance_scale
+    if distance <= 0:
+        raise PoseError(f"pupil distance at z={z_mm:g} mm is {distance:g} mm: check hardware.geometry in scan.yaml")
+    R = R_CAM_FROM_LAB @ specimen_to_lab(x_deg + correction.x_offset_deg, y_deg)
+    K = intrinsics(config.camera)
+    K[0, 0] *= correction.focal_scale
+    K[1, 1] *= correction.focal_scale
+    w, h = size or (config.camera.width_px, config.camera.height_px)
+    K[0, 2], K[1, 2] = w / 2.0, h / 2.0
+    return PinholeCamera(K=K, R=R, t=np.array([0.0, 0.0, distance]), width=w, height=h)
+
+
+def _image_for(paths: ProjectPaths, view: str) -> tuple[Path, str] | None:
+    edof = paths.root / "edof" / f"{view}.tif"
+    if edof.exists():
+        return edof, "edof"
+    gt = paths.gt_edof(view)
+    if gt.exists():
+        return gt, "ground_truth/edof"
+    return None
+
+
+def _mask_for(paths: ProjectPaths, view: str) -> Path | None:
+    for p in (paths.root / "masks" / f"{view}.png", paths.gt_mask(view)):
+        if p.exists():
+            return p
+    return None
+
+
+def _reference_record(paths: ProjectPaths, config: ScanConfig, view: str, records: list[dict],
+                      by_file: dict[str, dict]) -> dict:
+    """The manifest record of the capture whose frame the view's image is in."""
+    stack_record = paths.root / "edof" / f"{view}.json"
+    if stack_record.exists():
+        try:
+            rec = json.loads(stack_record.read_text())
+            source = Path(rec["slices"][rec["reference"]]["source"]).name
+        except (ValueError, KeyError, IndexError, TypeError) as exc:
+            raise PoseError(f"{stack_record}: unreadable stack record ({exc}); rerun `scant process --force`") from None
+        match = [r for r in records if Path(r["file"]).name == source]
+        if not match:
+            raise PoseError(f"{stack_record}: its reference slice {source} is not in manifest.jsonl for view {view}")
+        return match[0]
+    want = slice_name(reference_slice(config))
+    match = [r for r in records if r["slice"] == want]
+    if not match:
+        raise PoseError(f"manifest.jsonl: view {view} has no capture at the reference slice {want}")
+    return match[0]
+
+
+def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCorrection(),
+                   config: ScanConfig | None = None) -> PoseResult:
+    """One camera per view of a project, from the recorded positions and the calibrated geometry."""
+    paths = ProjectPaths(Path(root))
+    if not paths.manifest.exists():
+        raise PoseError(f"{paths.manifest}: missing; a project folder needs the scan's manifest")
+    config = config or load_config(paths.config)
+    manifest = Manifest(paths.manifest).read()
+    by_view: dict[str, list[dict]] = {}
+    for r in manifest:
+        by_view.setdefault(r["view"], []).append(r)
+    by_file = {Path(r["file"]).name: r for r in manifest}
+    if not by_view:
+        raise PoseError(f"{paths.manifest}: no captures recorded")
+    # Images that no recorded view explains are refused too: they would get no camera.
+    strays = sorted(p.name for p in (paths.root / "edof").glob("*.tif") if p.stem not in by_view) \
+        if (paths.root / "edof").is_dir() else []
+    if strays:
+        raise PoseError(f"{paths.root / 'edof'}: {len(strays)} image(s) with no recorded view in manifest.jsonl "
+                        f"({', '.join(strays[:3])}{', ...' if len(strays) > 3 else ''}); remove them or restore "
+                        "the manifest")
+    missing = [v for v in by_view if _image_for(paths, v) is None]
+    if missing:
+        raise PoseError(f"{len(missing)} of {len(by_view)} recorded views have no EDOF image in "
+                        f"{paths.root / 'edof'} ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); "
+                        "run `scant process` first")
+    views, sources, warnings = [], set(), []
+    for view, records in by_view.items():
+        image, source = _image_for(paths, view)
+        sources.add(source)
+        ref = _reference_record(paths, config, view, records, by_file)
+        x = float(ref.get("x_actual_deg", ref["x_deg"]))
+        y = float(ref.get("y_actual_deg", ref["y_deg"]))
+        z = float(ref.get("z_actual_mm", ref["z_mm"]))
+        xn, yn = parse_view_name(view)
+        dy = (y - yn + 180.0) % 360.0 - 180.0
+        hw = config.hardware
+        if (abs(x - xn) > ANGLE_TOLERANCE_DEG + 1.0 / hw.x.microsteps_per_unit
+                or abs(dy) > ANGLE_TOLERANCE_DEG + 1.0 / hw.y.microsteps_per_unit):
+            raise PoseError(f"{image}: named for X={xn:g}, Y={yn:g} but manifest.jsonl records X={x:g}, Y={y:g} "
+                            "for its reference capture; the images and the manifest do not belong together")
+        size = _image_size(image)
+        if size != (config.camera.width_px, config.camera.height_px):
+            raise PoseError(f"{image}: {size[0]} x {size[1]} px, but scan.yaml's camera is "
+                            f"{config.camera.width_px} x {config.camera.height_px}")
+        cam = camera_for_position(config, x, y, z, correction, size)
+        views.append(ViewPose(view, x, y, z, cam, image.relative_to(paths.root),
+                              m.relative_to(paths.root) if (m := _mask_for(paths, view)) else None))
+    if len(sources) > 1:
+        warnings.append("some views use ground-truth EDOF images, others stacked ones")
+    views.sort(key=lambda v: (v.x_deg, v.y_deg))
+    return PoseResult(views, correction, "+".join(sorted(sources)), config, warnings)
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise PoseError(f"{path}: unreadable image; re-run `scant process --force` for its view")
+    return img.shape[1], img.shape[0]
+
+
+# ------------------------------------------------------------------ exports
+
+
+def _pixel_mm(config: ScanConfig) -> float:
+    return config.camera.sensor_width_mm / config.camera.width_px
+
+
+def write_cameras_json(result: PoseResult, path: Path) -> Path:
+    cam = result.config.camera
+    return write_json(path, {
+        "units": "mm",
+        "frame": "specimen: pin along +Z through the rotation centre (origin)",
+        "convention": "OpenCV/COLMAP: x right, y down, z forward; p_cam = R p_world + t; pixel centres at +0.5",
+        "correction": asdict(result.correction),
+        "images": result.source,
+        "sensor": {"width_mm": cam.sensor_width_mm, "height_mm": cam.sensor_height_mm, "serial": cam.serial,
+                   "make": cam.make, "model": cam.model, "focal_length_mm": cam.focal_length_mm},
+        "views": [v.record() for v in result.views],
+    })
+
+
+def write_sfm(result: PoseResult, root: Path, path: Path) -> Path:
+    """Meshroom / AliceVision ``.sfm``: every value a string, poses locked.
+
+    One intrinsic for the whole scan (one body serial), so AliceVision shares it.
+    The focal length is the pinhole one (the lens's image distance at its set
+    focus), in mm on the sensor: fx = focalLength / sensorWidth * width.
+    """
+    cfg = result.config
+    cam = cfg.camera
+    first = result.views[0].camera
+    fx = first.K[0, 0]
+    focal_mm = fx * _pixel_mm(cfg)
+    s = lambda v: repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)  # noqa: E731
+    intrinsic = {
+        "intrinsicId": "1", "width": s(first.width), "height": s(first.height),
+        "sensorWidth": s(cam.sensor_width_mm), "sensorHeight": s(cam.sensor_height_mm),
+        "serialNumber": cam.serial, "type": "pinhole", "initializationMode": "calibrated",
+        "initialFocalLength": s(focal_mm), "focalLength": s(focal_mm), "pixelRatio": "1",
+        "pixelRatioLocked": "true",
+        # An offset from the image centre (AliceVision >= 1.2.1); the geometry's is zero.
+        "principalPoint": [s(first.K[0, 2] - first.width / 2.0), s(first.K[1, 2] - first.height / 2.0)],
+        "distortionInitializationMode": "none", "distortionParams": [], "undistortionOffset": ["0", "0"],
+        "undistortionParams": [], "locked": "true",
+    }
+    views, poses = [], []
+    for i, v in enumerate(result.views, start=1):
+        c = v.camera
+        views.append({
+            "viewId": str(i), "poseId": str(i), "frameId": str(i), "intrinsicId": "1",
+            "path": str((Path(root) / v.image).resolve()), "width": s(c.width), "height": s(c.height),
+            "metadata": {"Make": cam.make, "Model": cam.model, "Exif:BodySerialNumber": cam.serial,
+                         "Exif:FocalLength": s(cam.focal_length_mm), "AliceVision:SensorWidth": s(cam.sensor_width_mm),
+                         "scant:view": v.view},
+        })
+        # World->camera R, column-major (= camera->world, row-major); centre in the world.
+        poses.append({"poseId": str(i), "pose": {"transform": {
+            "rotation": [s(x) for x in c.R.flatten(order="F")], "center": [s(x) for x in c.center]},
+            "locked": "true"}})
+    return write_json(path, {"version": ["1", "2", "8"], "featuresFolders": [], "matchesFolders": [],
+                             "views": views, "intrinsics": [intrinsic], "poses": poses})
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """w, x, y, z (COLMAP's file order), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return -q if q[0] < 0 else q
+
+
+def write_colmap(result: PoseResult, folder: Path) -> dict[str, Path]:
+    """COLMAP text model: one PINHOLE camera, one image per view, no points.
+
+    COLMAP's pixel convention (the top-left pixel's centre at 0.5, 0.5) is this
+    project's, so the intrinsics carry over unchanged. Image names are the file
+    names under the image folder the cameras file records (``edof/``).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    c0 = result.views[0].camera
+    sizes = {(v.camera.width, v.camera.height, *np.round(v.camera.K[[0, 1, 0, 1], [0, 1, 2, 2]], 9))
+             for v in result.views}
+    if len(sizes) > 1:
+        raise PoseError("views have different intrinsics; one COLMAP camera per scan expects one size and focal length")
+    lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+             f"# Number of cameras: 1",
+             f"1 PINHOLE {c0.width} {c0.height} {c0.K[0, 0]!r} {c0.K[1, 1]!r} {c0.K[0, 2]!r} {c0.K[1, 2]!r}"]
+    out = {"cameras": folder / "cameras.txt", "images": folder / "images.txt", "points3D": folder / "points3D.txt"}
+    _write_text(out["cameras"], lines)
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+             f"# Number of images: {len(result.views)}"]
+    for i, v in enumerate(result.views, start=1):
+        q = rotation_to_quaternion(v.camera.R)
+        t = v.camera.t
+        lines.append(f"{i} {' '.join(repr(float(a)) for a in q)} {' '.join(repr(float(a)) for a in t)} 1 "
+                     f"{Path(v.image).name}")
+        lines.append("")
+    _write_text(out["images"], lines)
+    _write_text(out["points3D"], ["# 3D point list with one line of data per point:",
+                                  "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+                                  "# Number of points: 0"])
+    return out
+
+
+def _write_text(path: Path, lines: list[str]) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+
+
+def export_poses(root: Path, result: PoseResult) -> dict[str, Path]:
+    """cameras/cameras.json, cameras/cameras.sfm and cameras/colmap/ for a project."""
+    folder = Path(root) / "cameras"
+    written = {"json": write_cameras_json(result, folder / "cameras.json"),
+               "sfm": write_sfm(result, root, folder / "cameras.sfm")}
+    written.update({f"colmap {k}": p for k, p in write_colmap(result, folder / "colmap").items()})
+    return written
+
+
+def load_cameras_json(path: Path) -> dict[str, PinholeCamera]:
+    """Cameras by view from a cameras.json (this project's or the ground truth's)."""
+    try:
+        data = json.loads(Path(path).read_text())
+        out = {}
+        for v in data["views"]:
+            c = v.get("camera", v)
+            out[v["view"]] = PinholeCamera(K=np.array(c["K"], float), R=np.array(c["R"], float),
+                                           t=np.array(c["t"], float), width=int(c["width"]), height=int(c["height"]))
+        return out
+    except FileNotFoundError:
+        raise PoseError(f"{path}: missing; run `scant poses` first") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise PoseError(f"{path}: not a cameras file ({exc})") from None
+
+
+def angle_between(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Rotation angle (degrees) between two rotation matrices."""
+    from scipy.spatial.transform import Rotation
+
+    # From the rotation vector, not acos of the trace: that loses half the digits near zero.
+    return math.degrees(Rotation.from_matrix(Ra @ Rb.T).magnitude())

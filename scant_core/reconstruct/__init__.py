@@ -1,0 +1,1 @@
+"""Reconstruction on the CPU: visual hull, clean-up, UV atlas and texture, exports."""

@@ -1,0 +1,80 @@
+"""Mesh clean-up with pymeshlab: fragments, non-manifold edges, holes, Taubin smoothing, decimation.
+
+pymeshlab's filters are the well-kept C++ ones MeshLab uses; each step is
+named in the result so a report can say what changed. (pymeshlab and bpy
+both ship Embree: in a process that also imports bpy, import bpy first.)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CleanupOptions:
+    min_component_fraction: float = 0.01  # drop pieces whose diameter is below this fraction of the whole's
+    # (mask specks make blobs of a voxel or two; a tarsus cut off by a narrow joint is far larger)
+    max_hole_edges: int = 200  # close holes up to this many boundary edges
+    taubin_steps: int = 10  # Taubin λ|μ smoothing: removes the voxel staircase without shrinking
+    taubin_lambda: float = 0.5
+    taubin_mu: float = -0.53
+    target_faces: int = 60_000  # decimate to this many faces (0: keep); xatlas time grows with faces
+
+
+@dataclass
+class CleanupResult:
+    vertices: np.ndarray
+    faces: np.ndarray
+    steps: list[dict] = field(default_factory=list)
+    watertight: bool = False
+    seconds: float = 0.0
+
+
+def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions | None = None) -> CleanupResult:
+    import pymeshlab
+    import trimesh
+
+    opt = options or CleanupOptions()
+    t0 = time.perf_counter()
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(vertices, np.float64),
+                               face_matrix=np.asarray(faces, np.int32)))
+    steps = []
+
+    def step(name, fn, **kw):
+        before = ms.current_mesh().face_number()
+        fn(**kw)
+        steps.append({"step": name, "faces_before": before, "faces_after": ms.current_mesh().face_number()})
+
+    step("merge close vertices", ms.meshing_merge_close_vertices)
+    step("remove duplicate faces", ms.meshing_remove_duplicate_faces)
+    step("remove small components", ms.meshing_remove_connected_component_by_diameter,
+         mincomponentdiag=pymeshlab.PercentageValue(opt.min_component_fraction * 100), removeunref=True)
+    step("repair non-manifold edges", ms.meshing_repair_non_manifold_edges)
+    step("repair non-manifold vertices", ms.meshing_repair_non_manifold_vertices)
+    step("close holes", ms.meshing_close_holes, maxholesize=opt.max_hole_edges, newfaceselected=False)
+    if opt.taubin_steps:
+        step("Taubin smoothing", ms.apply_coord_taubin_smoothing, lambda_=opt.taubin_lambda, mu=opt.taubin_mu,
+             stepsmoothnum=opt.taubin_steps)
+    if opt.target_faces and ms.current_mesh().face_number() > opt.target_faces:
+        ms.set_selection_none()  # with any face selected the decimation silently does nothing
+        step("quadric decimation", ms.meshing_decimation_quadric_edge_collapse, targetfacenum=opt.target_faces,
+             preservenormal=True, qualitythr=0.5, planarquadric=True)
+        step("repair non-manifold edges", ms.meshing_repair_non_manifold_edges)
+        step("repair non-manifold vertices", ms.meshing_repair_non_manifold_vertices)
+        step("close holes", ms.meshing_close_holes, maxholesize=opt.max_hole_edges, newfaceselected=False)
+    m = ms.current_mesh()
+    v, f = m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
+    tm = trimesh.Trimesh(v, f, process=False)
+    if not tm.is_watertight:  # tiny holes pymeshlab leaves (e.g. three edges round a pinched vertex)
+        tm = trimesh.Trimesh(v, f, process=True)
+        trimesh.repair.fill_holes(tm)
+        steps.append({"step": "fill remaining holes (trimesh)", "faces_before": len(f), "faces_after": len(tm.faces)})
+        v, f = np.asarray(tm.vertices), np.asarray(tm.faces, np.int64)
+    if tm.is_watertight and tm.volume < 0:
+        f = f[:, ::-1].copy()
+        tm = trimesh.Trimesh(v, f, process=False)
+    return CleanupResult(v, f, steps, bool(tm.is_watertight), time.perf_counter() - t0)

@@ -1,0 +1,216 @@
+"""Visual hull by octree carving with distance transforms of the masks.
+
+Each view's mask becomes a signed distance field in pixels (positive outside
+the specimen). A cubic cell whose centre projects to a pixel farther outside
+than the cell's projected radius is entirely outside the specimen in that view
+and is carved; one deeper inside than its radius in every view is entirely
+inside. Only the cells in between are split, so the work follows the surface
+(about N² cells at N³ resolution), not the volume. The finest cells keep the
+largest per-view signed distance (in millimetres at their depth) as a smooth
+field whose zero level marching cubes turns into the mesh.
+
+A visual hull cannot see concavities, and any specimen pixel a mask misses cuts
+real geometry away in every cell that projects onto it: masks are dilated by
+``dilate_px`` first, which costs a fraction of a pixel of fattening instead.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..geometry import PinholeCamera
+
+
+class ReconstructionError(ValueError):
+    """Inputs that cannot be reconstructed; the message says which and why."""
+
+
+@dataclass
+class HullOptions:
+    resolution: int = 384  # finest cells along the longest side of the specimen's bounding box
+    dilate_px: int = 1
+    # Fraction of views in which a cell may fall outside the image and still be kept (a view that
+    # does not see a cell says nothing about it); cells outside every view are carved.
+    coarse_cells: int = 16  # cells along the side of the first (bounding) grid
+
+
+@dataclass
+class HullResult:
+    vertices: np.ndarray
+    faces: np.ndarray
+    voxel_mm: float
+    bounds: np.ndarray  # 2 x 3, mm
+    timings: dict = field(default_factory=dict)
+    cells: dict = field(default_factory=dict)
+
+
+def signed_distance(mask: np.ndarray, dilate_px: int = 0) -> np.ndarray:
+    """Pixels to the outline, positive outside the mask, negative inside (float32)."""
+    m = (mask > 0).astype(np.uint8)
+    if dilate_px > 0:
+        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1,) * 2))
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    # The outline lies half a pixel between an inside and an outside pixel centre.
+    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
+def sample_bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float image at pixel-index coordinates (any number of points)."""
+    n = len(u)
+    cols = 4096  # cv2.remap maps must stay below 32767 on each side
+    rows = -(-n // cols)
+    mu = np.zeros(rows * cols, np.float32)
+    mv = np.zeros(rows * cols, np.float32)
+    mu[:n], mv[:n] = u, v
+    out = cv2.remap(img, mu.reshape(rows, cols), mv.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n]
+
+
+class _View:
+    def __init__(self, camera: PinholeCamera, mask: np.ndarray, dilate_px: int):
+        if mask.shape[:2] != (camera.height, camera.width):
+            raise ReconstructionError(f"mask is {mask.shape[1]} x {mask.shape[0]} px but its camera is "
+                                      f"{camera.width} x {camera.height}")
+        self.cam = camera
+        self.sdf = signed_distance(mask, dilate_px)
+        self.f = float(camera.K[0, 0])
+        # What a view does not frame is outside: the scanner frames the whole specimen in every
+        # view, and only the pin runs out of the frame (the hull cuts it there).
+        m = mask > 0
+        self.touches_edge = bool(m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+
+    def classify(self, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per cell: signed distance (px) at its centre and its projected radius (px)."""
+        pc = centres @ self.cam.R.T + self.cam.t
+        z = pc[:, 2]
+        u = pc[:, 0] / z * self.f + self.cam.K[0, 2] - 0.5
+        v = pc[:, 1] / z * self.cam.K[1, 1] + self.cam.K[1, 2] - 0.5
+        h, w = self.sdf.shape
+        inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > radius)
+        d = np.full(len(centres), 1e6, np.float32)
+        if inside.any():
+            d[inside] = sample_bilinear(self.sdf, u[inside], v[inside])
+        rad = self.f * radius / np.maximum(z - radius, 1e-6)
+        return d, rad, z
+
+
+def _carve(views: list[_View], centres: np.ndarray, half: float):
+    """Split cells into outside (any view), inside (every view) and unknown."""
+    radius = half * np.sqrt(3.0)
+    outside = np.zeros(len(centres), bool)
+    inside = np.ones(len(centres), bool)
+    for view in views:
+        d, rad, _ = view.classify(centres, radius)
+        outside |= d > rad + 0.75  # + the distance transform's and the bilinear lookup's slack
+        inside &= d < -(rad + 0.75)
+    return outside, inside & ~outside
+
+
+def _children(centres: np.ndarray, half: float) -> np.ndarray:
+    q = half / 2.0
+    offs = np.array([[dx, dy, dz] for dx in (-q, q) for dy in (-q, q) for dz in (-q, q)])
+    return (centres[:, None, :] + offs[None]).reshape(-1, 3)
+
+
+def _scene_cube(views: list[_View]) -> tuple[np.ndarray, float]:
+    """A cube round the rotation centre that holds everything every view frames."""
+    half = 0.0
+    for v in views:
+        c = v.cam
+        dist = float(np.linalg.norm(c.center))
+        half = max(half, 0.5 * np.hypot(c.width, c.height) * dist / v.f)
+    return np.zeros(3), half
+
+
+def _octree(views: list[_View], centre: np.ndarray, half_side: float, cells0: int, levels: int):
+    """Carve down ``levels`` splits; returns the finest unknown cells, the inside cells per level, sizes."""
+    step = 2 * half_side / cells0
+    ax = (np.arange(cells0) + 0.5) * step - half_side
+    centres = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3) + centre
+    half = step / 2.0
+    full: list[tuple[np.ndarray, float]] = []
+    counts = []
+    for lvl in range(levels + 1):
+        outside, inside = _carve(views, centres, half)
+        counts.append((len(centres), int(inside.sum()), int(outside.sum())))
+        if inside.any():
+            full.append((centres[inside], half))
+        unknown = centres[~outside & ~inside]
+        if lvl == levels:
+            return unknown, full, half, counts
+        centres = _children(unknown, half)
+        half /= 2.0
+
+
+def visual_hull(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
+                options: HullOptions | None = None) -> HullResult:
+    """The visual hull of masks seen by calibrated cameras, as a triangle mesh in mm."""
+    from skimage.measure import marching_cubes
+
+    opt = options or HullOptions()
+    if len(cameras) != len(masks):
+        raise ReconstructionError(f"{len(cameras)} cameras but {len(masks)} masks")
+    if len(cameras) < 2:
+        raise ReconstructionError("a visual hull needs at least two views")
+    t0 = time.perf_counter()
+    views = [_View(c, m, opt.dilate_px) for c, m in zip(cameras, masks)]
+    t_sdf = time.perf_counter()
+    # Pass 1: the specimen's bounding box from a coarse carving of the whole framed cube.
+    centre, half_side = _scene_cube(views)
+    unknown, full, half, _ = _octree(views, centre, half_side, opt.coarse_cells, 4)
+    pts = np.concatenate([unknown] + [c for c, _ in full]) if (len(unknown) or full) else np.empty((0, 3))
+    if not len(pts):
+        raise ReconstructionError("the masks leave nothing: every cell is outside some view's mask "
+                                  "(are the masks empty, or the cameras wrong?)")
+    lo, hi = pts.min(0) - 2 * half, pts.max(0) + 2 * half
+    # Pass 2: a cube over that box, split down to the requested resolution.
+    side = float((hi - lo).max())
+    levels = max(1, int(np.ceil(np.log2(opt.resolution / opt.coarse_cells))))
+    n = opt.coarse_cells * 2 ** levels
+    voxel = side / n
+    origin = (lo + hi) / 2.0 - side / 2.0
+    unknown, full, half, counts = _octree(views, origin + side / 2.0, side / 2.0, opt.coarse_cells, levels)
+    t_carve = time.perf_counter()
+    # Dense field on the finest grid (+1 voxel outside, -1 inside), exact values on unknown cells.
+    field_ = np.full((n + 2, n + 2, n + 2), voxel, np.float32)  # one voxel of margin: closed surfaces
+
+    def index(c):
+        return np.floor((c - origin) / voxel).astype(np.int64) + 1
+
+    for centres, h in full:
+        k = int(round(h * 2 / voxel))
+        base = index(centres - (h - voxel / 2.0))
+        if k >= 4:  # few large cells: one block each
+            for b in base:
+                field_[b[0]:b[0] + k, b[1]:b[1] + k, b[2]:b[2] + k] = -voxel
+            continue
+        for dx in range(k):
+            for dy in range(k):
+                for dz in range(k):
+                    i = base + np.array([dx, dy, dz])
+                    field_[i[:, 0], i[:, 1], i[:, 2]] = -voxel
+    if len(unknown):
+        worst = np.full(len(unknown), -np.inf, np.float32)
+        for view in views:
+            d, _, z = view.classify(unknown, 0.0)
+            worst = np.maximum(worst, d * z / view.f)  # px -> mm at the cell's depth
+        i = index(unknown)
+        field_[i[:, 0], i[:, 1], i[:, 2]] = np.clip(worst, -voxel, voxel)
+    t_field = time.perf_counter()
+    if field_.min() >= 0:
+        raise ReconstructionError("the visual hull is empty at this resolution")
+    verts, faces, _, _ = marching_cubes(-field_, level=0.0, spacing=(voxel,) * 3)
+    verts = verts + origin - 0.5 * voxel  # grid index j + 1 samples the centre of cell j
+    faces = faces[:, ::-1].copy()  # marching cubes on occupancy faces inwards
+    t_mc = time.perf_counter()
+    return HullResult(verts.astype(np.float64), faces.astype(np.int64), voxel, np.array([lo, hi]),
+                      {"distance_fields": t_sdf - t0, "carve": t_carve - t_sdf, "field": t_field - t_carve,
+                       "marching_cubes": t_mc - t_field, "total": t_mc - t0},
+                      {"levels": counts, "finest": n})

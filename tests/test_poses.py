@@ -1,0 +1,163 @@
+"""Camera poses from the scanner geometry and their Meshroom / COLMAP / JSON exports."""
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from scant_core.cli import main as scant
+from scant_core.evaluate import iou, silhouette
+from scant_core.meshio import read_labelled_ply
+from scant_core.poses import (CalibrationCorrection, PoseError, angle_between, estimate_poses, export_poses,
+                              load_cameras_json)
+from scant_core.project import Manifest, ProjectPaths
+
+
+@pytest.fixture(scope="module")
+def gt_mesh(small_scan):
+    v, f, _, _ = read_labelled_ply(ProjectPaths(small_scan).gt_mesh)
+    return trimesh.Trimesh(v, f, process=False)
+
+
+@pytest.fixture(scope="module")
+def exported(small_scan):
+    assert scant(["poses", str(small_scan)]) == 0
+    return small_scan / "cameras"
+
+
+def _silhouette_ious(project, mesh, result):
+    paths = ProjectPaths(project)
+    return {v.view: iou(silhouette(mesh, v.camera), cv2.imread(str(paths.gt_mask(v.view)), cv2.IMREAD_GRAYSCALE))
+            for v in result.views}
+
+
+def test_the_true_mesh_seen_through_the_estimated_poses_matches_every_true_mask(small_scan, gt_mesh):
+    result = estimate_poses(small_scan)
+    assert len(result.views) == 24 and result.source == "edof"
+    scores = _silhouette_ious(small_scan, gt_mesh, result)
+    assert min(scores.values()) >= 0.98, scores
+    # The check can fail: a 2 degree error in the X home angle already breaks it.
+    off = estimate_poses(small_scan, CalibrationCorrection(x_offset_deg=2.0))
+    assert min(_silhouette_ious(small_scan, gt_mesh, off).values()) < 0.98
+
+
+def test_views_are_matched_by_recorded_position_not_by_file_order(small_scan):
+    result = estimate_poses(small_scan)
+    manifest = Manifest(ProjectPaths(small_scan).manifest).read()
+    for v in result.views:
+        recs = [r for r in manifest if r["view"] == v.view]
+        assert any(abs(r["x_actual_deg"] - v.x_deg) < 1e-9 and abs(r["z_actual_mm"] - v.z_mm) < 1e-9 for r in recs)
+        assert v.image.stem == v.view
+
+
+def _strings_only(node, where="sfm"):
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _strings_only(v, f"{where}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _strings_only(v, f"{where}[{i}]")
+    else:
+        assert isinstance(node, str), f"{where} is {type(node).__name__}, AliceVision wants strings"
+
+
+def test_sfm_follows_the_alicevision_schema_and_reproduces_the_poses(small_scan, exported):
+    sfm = json.loads((exported / "cameras.sfm").read_text())
+    _strings_only(sfm)
+    assert [int(x) for x in sfm["version"]] >= [1, 2, 1]  # principal point as an offset from the centre
+    assert len(sfm["views"]) == len(sfm["poses"]) == 24 and len(sfm["intrinsics"]) == 1
+    intr = sfm["intrinsics"][0]
+    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    poses = {p["poseId"]: p["pose"] for p in sfm["poses"]}
+    for view in sfm["views"]:
+        assert Path(view["path"]).is_file() and view["intrinsicId"] == intr["intrinsicId"]
+        name = Path(view["path"]).stem
+        cam = truth[name]
+        pose = poses[view["poseId"]]
+        assert pose["locked"] == "true"
+        R = np.array([float(x) for x in pose["transform"]["rotation"]]).reshape(3, 3, order="F")
+        C = np.array([float(x) for x in pose["transform"]["center"]])
+        assert angle_between(R, cam.R) < 1e-6 and np.linalg.norm(C - cam.center) < 1e-6
+        fx = float(intr["focalLength"]) / float(intr["sensorWidth"]) * int(intr["width"])
+        assert fx == pytest.approx(cam.K[0, 0], rel=1e-9)
+        cx = int(intr["width"]) / 2 + float(intr["principalPoint"][0])
+        assert cx == pytest.approx(cam.K[0, 2])
+
+
+PYCOLMAP_READ = """
+import json, sys
+import cv2, PIL.Image  # before pycolmap (platform-notes: import order)
+import pycolmap
+rec = pycolmap.Reconstruction(sys.argv[1])
+out = {}
+for im in rec.images.values():
+    T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+    cam = rec.cameras[im.camera_id]
+    out[im.name] = {"R": T.rotation.matrix().tolist(), "t": list(T.translation), "params": list(cam.params),
+                    "size": [cam.width, cam.height], "model": str(cam.model.name)}
+print(json.dumps(out))
+"""
+
+
+def test_colmap_model_loads_in_pycolmap_with_the_same_poses(small_scan, exported):
+    run = subprocess.run([sys.executable, "-c", PYCOLMAP_READ, str(exported / "colmap")], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    loaded = json.loads(run.stdout)
+    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    assert len(loaded) == 24
+    for name, c in loaded.items():
+        cam = truth[Path(name).stem]
+        assert c["model"] == "PINHOLE" and c["size"] == [cam.width, cam.height]
+        assert np.allclose(c["params"], [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
+        assert angle_between(np.array(c["R"]), cam.R) < 1e-6
+        assert np.allclose(c["t"], cam.t, atol=1e-9)
+
+
+def test_the_json_camera_file_round_trips(small_scan, exported):
+    ours = load_cameras_json(exported / "cameras.json")
+    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    assert ours.keys() == truth.keys()
+    for k in ours:
+        assert np.allclose(ours[k].K, truth[k].K) and np.allclose(ours[k].R, truth[k].R)
+        assert np.allclose(ours[k].t, truth[k].t)
+
+
+@pytest.fixture()
+def copy_of(small_scan, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("raw", "cutouts", "ground_truth"))
+    return dst
+
+
+def test_a_missing_image_is_refused_with_its_view_named(copy_of):
+    victim = sorted((copy_of / "edof").glob("*.tif"))[3]
+    victim.unlink()
+    with pytest.raises(PoseError, match=f"1 of 24 recorded views have no EDOF image.*{re.escape(victim.stem)}"):
+        estimate_poses(copy_of)
+    assert scant(["poses", str(copy_of)]) == 2
+
+
+def test_an_image_with_no_recorded_view_is_refused(copy_of):
+    shutil.copy(next((copy_of / "edof").glob("*.tif")), copy_of / "edof" / "x+010.0_y+000.0.tif")
+    with pytest.raises(PoseError, match=r"x\+010\.0_y\+000\.0\.tif"):
+        estimate_poses(copy_of)
+
+
+def test_images_and_a_manifest_that_disagree_on_positions_are_refused(copy_of):
+    paths = ProjectPaths(copy_of)
+    records = Manifest(paths.manifest).read()
+    view = records[0]["view"]
+    for r in records:
+        if r["view"] == view:
+            r["x_actual_deg"] += 5.0
+    Manifest(paths.manifest).rewrite(records)
+    with pytest.raises(PoseError, match=f"{re.escape(view)}.tif: named for X=.*but manifest.jsonl records"):
+        estimate_poses(copy_of)
