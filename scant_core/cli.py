@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from .config import ConfigError, ScanConfig, dump_config, load_config, save_config
-from .project import ProjectError, write_image
+from .project import ProjectError, ProjectPaths, write_image
 
 console = Console(stderr=True)
 out = Console()
@@ -333,6 +333,60 @@ def cmd_poses(args) -> int:
     return 0
 
 
+def cmd_reconstruct(args) -> int:
+    from .reconstruct.hull import ReconstructionError
+    from .reconstruct.model import ReconstructOptions, reconstruct_project
+
+    root = Path(args.project)
+    opts = ReconstructOptions.from_config(load_config(ProjectPaths(root).config))
+    if args.resolution:
+        opts.hull.resolution = args.resolution
+    if args.faces:
+        opts.cleanup.target_faces = args.faces
+    if args.hull_only:
+        opts.photo = None
+    with Progress(TextColumn("[progress.description]{task.description}"), TimeElapsedColumn(), console=console) as bar:
+        task = bar.add_task("reconstructing", total=None)
+        try:
+            result = reconstruct_project(root, opts, progress=lambda s: bar.update(task, description=s))
+        except ReconstructionError as exc:
+            return _err(str(exc))
+    console.print(f"wrote {root / 'model'}/specimen.glb, .obj (+ .mtl, .png), .ply: {result.summary()}",
+                  highlight=False)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from .evaluate import evaluate_project
+
+    out_ = evaluate_project(Path(args.project))
+    if args.json:
+        print(json.dumps(out_, indent=1))
+        return 0
+    t = Table(title=f"{args.project} against its ground truth (model/evaluation.json)")
+    t.add_column("measure")
+    t.add_column("value", justify="right")
+    m = out_.get("mesh")
+    if m:
+        t.add_row(f"F-score at {m['tau_mm']:.3f} mm (0.5 % of length)", f"{m['f_score']:.3f}")
+        t.add_row("accuracy / completeness (mean, mm)", f"{m['accuracy_mm']:.3f} / {m['completeness_mm']:.3f}")
+        t.add_row("Chamfer distance (mm)", f"{m['chamfer_mm']:.3f}")
+        if "volume_error" in m:
+            t.add_row("volume error", f"{m['volume_error']:+.1%}")
+        t.add_row("area error", f"{m['area_error']:+.1%}")
+        if m.get("thin_completeness_min") is not None:
+            t.add_row("thinnest part's completeness (legs, antennae)", f"{m['thin_completeness_min']:.3f}")
+    c = out_.get("cameras")
+    if c:
+        t.add_row("camera centre error, max (mm / % of distance)",
+                  f"{c['centre_error_mm_max']:.4f} / {c['centre_error_pct_max']:.3f} %")
+        t.add_row("camera rotation error, max (deg)", f"{c['rotation_error_deg_max']:.4f}")
+    console.print(t)
+    return 0
+
+
 # ------------------------------------------------------------------ main
 
 
@@ -409,6 +463,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "cameras/cameras.sfm (Meshroom), cameras/colmap/ (COLMAP text model)")
     po.add_argument("project")
     po.set_defaults(func=cmd_poses)
+
+    rc = sub.add_parser("reconstruct", help="build a textured mesh from masks and cameras: model/specimen.glb, "
+                        ".obj (+ .mtl, .png), .ply in mm, and model/reconstruction.json")
+    rc.add_argument("project")
+    rc.add_argument("--resolution", type=int, help="visual-hull cells along the longest side (scan.yaml: 384)")
+    rc.add_argument("--faces", type=int, help="faces of the final mesh (scan.yaml: 60000)")
+    rc.add_argument("--hull-only", action="store_true", help="skip the photo-consistency step")
+    rc.set_defaults(func=cmd_reconstruct)
+
+    ev = sub.add_parser("evaluate", help="score model/ and cameras/ of a synthetic project against ground_truth/; "
+                        "writes model/evaluation.json")
+    ev.add_argument("project")
+    ev.add_argument("--json", action="store_true", help="print the scores as JSON")
+    ev.set_defaults(func=cmd_evaluate)
 
     d = sub.add_parser("demo", help="render a simulated scan with ground truth into a project folder")
     d.add_argument("--out", default="demo_project")

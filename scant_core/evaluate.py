@@ -158,3 +158,53 @@ def mesh_scores(pred, truth, tau_mm: float, samples: int = 50_000, seed: int = 0
         out["thin_completeness"] = parts
         out["thin_completeness_min"] = min(parts.values()) if parts else None
     return out
+
+
+# ------------------------------------------------------------------ a project against its ground truth
+
+
+def camera_errors(estimated: dict, truth: dict) -> dict:
+    """Camera-centre error (mm and % of the distance) and rotation error (deg) per scan."""
+    from .poses import angle_between
+
+    common = sorted(set(estimated) & set(truth))
+    centre = np.array([np.linalg.norm(estimated[k].center - truth[k].center) for k in common])
+    rel = centre / np.array([np.linalg.norm(truth[k].center) for k in common])
+    rot = np.array([angle_between(estimated[k].R, truth[k].R) for k in common])
+    return {"views": len(common), "centre_error_mm_mean": float(centre.mean()), "centre_error_mm_max": float(centre.max()),
+            "centre_error_pct_max": float(100 * rel.max()), "rotation_error_deg_mean": float(rot.mean()),
+            "rotation_error_deg_max": float(rot.max())}
+
+
+def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
+    """Model and cameras of a synthetic project against ground_truth/; writes model/evaluation.json."""
+    import json
+    from pathlib import Path
+
+    import trimesh
+
+    from .meshio import read_labelled_ply
+    from .poses import load_cameras_json
+    from .project import ProjectError, ProjectPaths, write_json
+
+    paths = ProjectPaths(Path(root))
+    if not paths.gt_mesh.exists():
+        raise ProjectError(f"{paths.ground_truth}: no ground truth (only synthetic scans have one)")
+    out: dict = {}
+    cams = paths.root / "cameras" / "cameras.json"
+    if cams.exists():
+        out["cameras"] = camera_errors(load_cameras_json(cams), load_cameras_json(paths.gt_cameras))
+    model = paths.root / "model" / "specimen.ply"
+    if model.exists():
+        v, f, labels, names = read_labelled_ply(paths.gt_mesh)
+        truth = trimesh.Trimesh(v, f, process=False)
+        pred = trimesh.load(model, process=False, force="mesh")
+        pred = trimesh.Trimesh(pred.vertices, pred.faces, process=True)  # merge the UV-seam copies
+        length = float(json.loads(paths.gt_specimen.read_text()).get("length_mm") or truth.extents.max())
+        out["mesh"] = mesh_scores(pred, truth, tau_fraction * length, truth_labels=labels, label_names=names)
+        out["mesh"]["specimen_length_mm"] = length
+        out["mesh"]["watertight"] = bool(pred.is_watertight)
+    if not out:
+        raise ProjectError(f"{paths.root}: nothing to evaluate yet; run `scant poses` and `scant reconstruct`")
+    write_json(paths.root / "model" / "evaluation.json", out)
+    return out

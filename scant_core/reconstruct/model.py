@@ -1,0 +1,165 @@
+"""`scant reconstruct`: masks and poses to a textured mesh in model/, on the CPU.
+
+Stages: visual hull (octree carving) → clean-up → photo-consistency → final
+clean-up and decimation → UV atlas and texture baked from the EDOF images →
+model/specimen.{glb,obj,ply} in millimetres, plus model/reconstruction.json
+recording what each stage did and how long it took.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from ..config import ScanConfig, load_config
+from ..geometry import PinholeCamera
+from ..project import ProjectError, ProjectPaths, read_image, write_json
+from .cleanup import CleanupOptions, clean_mesh
+from .hull import HullOptions, ReconstructionError, visual_hull
+from .photo import PhotoOptions, PhotoView, refine_surface
+
+
+@dataclass
+class ReconstructOptions:
+    hull: HullOptions = field(default_factory=HullOptions)
+    # Decimated to the final face count *before* the photo step, which only moves vertices: the
+    # closed, manifold topology of the cleaned hull is then what the model keeps (decimating a
+    # photo-refined surface made non-manifold folds).
+    cleanup: CleanupOptions = field(default_factory=CleanupOptions)
+    photo: PhotoOptions | None = field(default_factory=PhotoOptions)  # None: the visual hull only
+    final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
+    texture_px: int = 2048
+
+    @classmethod
+    def from_config(cls, config: ScanConfig) -> "ReconstructOptions":
+        rc = config.reconstruction
+        return cls(hull=HullOptions(resolution=rc.resolution, dilate_px=rc.mask_dilate_px),
+                   photo=PhotoOptions(rounds=rc.photo_rounds) if rc.photo_rounds else None,
+                   cleanup=CleanupOptions(target_faces=rc.faces), texture_px=rc.texture_px)
+
+
+@dataclass
+class ReconstructionResult:
+    written: dict[str, Path]
+    vertices: int
+    faces: int
+    watertight: bool
+    views: int
+    timings: dict
+    record: dict
+
+    def summary(self) -> str:
+        return (f"{self.faces} faces from {self.views} views, {'watertight' if self.watertight else 'NOT watertight'}, "
+                f"{self.timings['total']:.0f} s")
+
+
+@dataclass
+class _ViewInput:
+    name: str
+    camera: PinholeCamera
+    image: Path
+    mask: Path
+
+
+def _views(paths: ProjectPaths) -> list[_ViewInput]:
+    cams = paths.root / "cameras" / "cameras.json"
+    if not cams.exists():
+        from ..poses import estimate_poses, export_poses
+
+        export_poses(paths.root, estimate_poses(paths.root))
+    try:
+        data = json.loads(cams.read_text())
+        out = []
+        for v in data["views"]:
+            cam = PinholeCamera(K=np.array(v["K"], float), R=np.array(v["R"], float), t=np.array(v["t"], float),
+                                width=int(v["width"]), height=int(v["height"]))
+            if not v.get("mask"):
+                raise ReconstructionError(f"{cams}: view {v['view']} has no mask; run `scant process` first")
+            out.append(_ViewInput(v["view"], cam, paths.root / v["image"], paths.root / v["mask"]))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ReconstructionError(f"{cams}: not a cameras file ({exc}); rerun `scant poses`") from None
+    if len(out) < 2:
+        raise ReconstructionError(f"{cams}: {len(out)} view(s); a reconstruction needs at least two")
+    return out
+
+
+def _read_mask(path: Path, cam: PinholeCamera) -> np.ndarray:
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ReconstructionError(f"{path}: unreadable mask; rerun `scant process --force` for its view")
+    if m.shape != (cam.height, cam.width):
+        raise ReconstructionError(f"{path}: {m.shape[1]} x {m.shape[0]} px, its camera {cam.width} x {cam.height}")
+    return m > 127
+
+
+def _rgb8(img: np.ndarray) -> np.ndarray:
+    return img if img.dtype == np.uint8 else (img.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+
+
+def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
+                        progress: Callable[[str], None] | None = None) -> ReconstructionResult:
+    """Build model/specimen.{glb,obj,ply} for a project whose views have masks and cameras."""
+    from .texture import TextureOptions, TextureView, bake_texture, write_model
+
+    paths = ProjectPaths(Path(root))
+    say = progress or (lambda s: None)
+    if options is None:
+        options = ReconstructOptions.from_config(load_config(paths.config))
+    t0 = time.perf_counter()
+    timings = {}
+    views = _views(paths)
+    masks = [_read_mask(v.mask, v.camera) for v in views]
+    say(f"visual hull from {len(views)} views")
+    hull = visual_hull([v.camera for v in views], masks, options.hull)
+    timings["hull"] = hull.timings["total"]
+    t = time.perf_counter()
+    clean = clean_mesh(hull.vertices, hull.faces, options.cleanup)
+    timings["cleanup"] = time.perf_counter() - t
+    record = {"views": len(views), "hull": {"voxel_mm": hull.voxel_mm, "faces": len(hull.faces),
+                                            "bounds_mm": hull.bounds.tolist(), "timings_s": hull.timings},
+              "cleanup": clean.steps}
+    verts, faces = clean.vertices, clean.faces
+    images = None
+    if options.photo is not None and options.photo.rounds:
+        say("photo-consistency")
+        t = time.perf_counter()
+        images = [_rgb8(read_image(v.image)) for v in views]
+        pviews = [PhotoView(v.camera, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0,
+                            cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+                  for v, img, m in zip(views, images, masks)]
+        photo = refine_surface(verts, faces, pviews, options.photo)
+        verts, faces = photo.vertices, photo.faces
+        record["photo"] = photo.rounds
+        timings["photo"] = time.perf_counter() - t
+        del pviews
+    say("final clean-up")
+    t = time.perf_counter()
+    final = clean_mesh(verts, faces, options.final)
+    record["final"] = final.steps
+    timings["final"] = time.perf_counter() - t
+    say("UV atlas and texture")
+    t = time.perf_counter()
+    if images is None:
+        images = [_rgb8(read_image(v.image)) for v in views]
+    tviews = [TextureView(v.camera, img, m, v.name) for v, img, m in zip(views, images, masks)]
+    textured = bake_texture(final.vertices, final.faces, tviews, TextureOptions(size=options.texture_px))
+    timings["texture"] = time.perf_counter() - t
+    written = write_model(textured, paths.root / "model")
+    timings["total"] = time.perf_counter() - t0
+    record.update(faces=len(final.faces), vertices=len(final.vertices), watertight=final.watertight,
+                  texture={"size": options.texture_px, "coverage": textured.coverage}, units="mm",
+                  timings_s={k: round(v, 2) for k, v in timings.items()},
+                  options=json.loads(json.dumps(asdict(options), default=str)))
+    written["record"] = write_json(paths.root / "model" / "reconstruction.json", record)
+    return ReconstructionResult(written, len(final.vertices), len(final.faces), final.watertight, len(views),
+                                timings, record)
+
+
+__all__ = ["ReconstructOptions", "ReconstructionResult", "ReconstructionError", "reconstruct_project",
+           "ProjectError"]
