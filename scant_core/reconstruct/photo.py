@@ -66,7 +66,7 @@ class PhotoView:
 def _tangents(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
     t1 = np.cross(n, a)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)  # zero normals: unusable anyway
     return t1, np.cross(n, t1)
 
 
@@ -153,7 +153,8 @@ def refine_surface(vertices: np.ndarray, faces: np.ndarray, views: Sequence[Phot
         cos = _visibility(mesh, verts, normals, views, opt.min_cos, eps=0.5 * edge)
         order = np.argsort(-cos, axis=1)[:, :opt.views_per_vertex]
         chosen_cos = np.take_along_axis(cos, order, 1)
-        usable = (chosen_cos[:, 1] > 0)  # a reference and at least one other view
+        # A reference and at least one other view, and a normal (isolated vertices have none).
+        usable = (chosen_cos[:, 1] > 0) & (np.linalg.norm(normals, axis=1) > 0.5)
         depths = np.linspace(-outward, search, opt.steps)  # positive = inward
         # Never move a vertex past half the hull's own thickness there (legs, wings would fold).
         thick = np.full(len(verts), search)
