@@ -92,6 +92,7 @@ def demo_config(quick: bool, seed: int, scene: str) -> ScanConfig:
         cfg.scan.x = {"min_deg": -20.0, "max_deg": 20.0, "step_deg": 40.0}
         cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": 90.0}
         cfg.scan.z = {"min_mm": -62.0, "max_mm": -38.0, "step_mm": 4.8}
+        cfg.reconstruction = {"resolution": 256, "faces": 20000, "texture_px": 1024, "photo_rounds": 2}
     return ScanConfig.model_validate(cfg.model_dump())
 
 
@@ -114,6 +115,7 @@ def cmd_demo(args) -> int:
             bar.update(task, completed=done, description=what)
 
         result = simulate_scan(cfg, out_dir, progress=progress, overwrite=args.overwrite, gt_workers=args.workers)
+        model = _demo_model(out_dir, bar, task)
     t = Table(title=f"wrote {result.root} in {result.seconds:.1f} s")
     t.add_column("what")
     t.add_column("count", justify="right")
@@ -123,8 +125,26 @@ def cmd_demo(args) -> int:
     t.add_row("manifest", str(result.captures), "manifest.jsonl")
     t.add_row("config", "1", "scan.yaml")
     t.add_row("cameras", str(len(result.views)), "ground_truth/cameras.json")
+    if model:
+        t.add_row("estimated cameras", str(len(result.views)), "cameras/cameras.json, .sfm, colmap/")
+        t.add_row("textured model", model["summary"], "model/specimen.glb, .obj, .ply")
+        m = model["evaluation"]["mesh"]
+        t.add_row("model vs truth", f"F {m['f_score']:.2f} at {m['tau_mm']:.2f} mm", "model/evaluation.json")
     console.print(t)
     return 0
+
+
+def _demo_model(root: Path, bar, task) -> dict | None:
+    """The demo's last stages: cameras, a textured model and its evaluation against the truth."""
+    from .evaluate import evaluate_project
+    from .poses import estimate_poses, export_poses
+    from .reconstruct.model import reconstruct_project
+
+    bar.update(task, description="cameras")
+    export_poses(root, estimate_poses(root))
+    result = reconstruct_project(root, progress=lambda s: bar.update(task, description=s))
+    bar.update(task, description="evaluating the model")
+    return {"summary": result.summary(), "evaluation": evaluate_project(root)}
 
 
 # ------------------------------------------------------------------ hardware

@@ -176,3 +176,17 @@ def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
         assert rec["source"] == f"edof/{v}.tif"
     tags = read_metadata(out / "edof" / f"{v}.tif")
     assert tags["IFD0:Make"] == cfg.camera.make and tags["ExifIFD:SerialNumber"] == cfg.camera.serial
+
+
+def test_demo_ends_with_cameras_a_textured_model_and_its_evaluation(project):
+    root, _ = project
+    for name in ("cameras/cameras.json", "cameras/cameras.sfm", "cameras/colmap/images.txt", "model/specimen.glb",
+                 "model/specimen.obj", "model/specimen.png", "model/specimen.ply", "model/evaluation.json"):
+        assert (root / name).is_file(), name
+    ev = json.loads((root / "model" / "evaluation.json").read_text())
+    # Eight views of the quick demo make a coarse model; it must still be the specimen, in mm.
+    assert ev["mesh"]["f_score"] > 0.3 and ev["mesh"]["watertight"]
+    assert ev["cameras"]["centre_error_mm_max"] < 1e-6
+    glb = trimesh.load(root / "model" / "specimen.glb", force="mesh")
+    truth = trimesh.Trimesh(*read_labelled_ply(root / "ground_truth" / "specimen.ply")[:2], process=False)
+    assert abs(glb.extents[0] / truth.extents[0] - 1) < 0.15
