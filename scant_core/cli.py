@@ -341,13 +341,26 @@ def cmd_poses(args) -> int:
 
     root = Path(args.project)
     try:
-        result = estimate_poses(root)
+        if args.refine:
+            from .refine import refine_poses, write_refinement
+
+            with console.status("refining poses: SIFT in the masks, gimbal-neighbour matches, adjustment"):
+                result, info = refine_poses(root)
+            write_refinement(root, info)
+            c = info.correction
+            console.print(f"refined from {info.points} points ({info.observations} observations): reprojection "
+                          f"{info.reprojection_before_px:.2f} -> {info.reprojection_after_px:.2f} px; X offset "
+                          f"{c.x_offset_deg:+.3f} deg, distance x{c.distance_scale:.4f}, focal length "
+                          f"x{c.focal_scale:.4f} (cameras/refinement.json)", highlight=False)
+        else:
+            result = estimate_poses(root)
         written = export_poses(root, result)
     except PoseError as exc:
         return _err(str(exc))
     for w in result.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
-    console.print(f"{len(result.views)} cameras from the scanner geometry ({result.source} images): "
+    console.print(f"{len(result.views)} cameras from the {'refined ' if args.refine else ''}scanner geometry "
+                  f"({result.source} images): "
                   + ", ".join(str(p.relative_to(root)) for k, p in written.items() if k in ("json", "sfm"))
                   + ", cameras/colmap/", highlight=False)
     return 0
@@ -482,6 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     po = sub.add_parser("poses", help="camera poses from the scanner geometry: cameras/cameras.json, "
                         "cameras/cameras.sfm (Meshroom), cameras/colmap/ (COLMAP text model)")
     po.add_argument("project")
+    po.add_argument("--refine", action="store_true", help="estimate the X offset, camera distance and focal length "
+                    "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json")
     po.set_defaults(func=cmd_poses)
 
     rc = sub.add_parser("reconstruct", help="build a textured mesh from masks and cameras: model/specimen.glb, "

@@ -20,7 +20,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384), slices=3):
+def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384), slices=5):
     """A small synthetic scan with enough views for a visual hull (3 x 8 views by default)."""
     from scant_core.cli import demo_config
     from scant_core.config import ScanConfig
@@ -29,7 +29,7 @@ def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384),
     cfg.camera.width_px, cfg.camera.height_px = size
     cfg.scan.x = {"min_deg": views_x[0], "max_deg": views_x[1], "step_deg": views_x[2]}
     cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": step_y}
-    cfg.scan.z = {"min_mm": -56.0, "max_mm": -44.0, "step_mm": 12.0 / max(1, slices - 1)}
+    cfg.scan.z = {"min_mm": -58.0, "max_mm": -42.0, "step_mm": 16.0 / max(1, slices - 1)}
     return ScanConfig.model_validate(cfg.model_dump())
 
 

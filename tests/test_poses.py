@@ -161,3 +161,32 @@ def test_images_and_a_manifest_that_disagree_on_positions_are_refused(copy_of):
     Manifest(paths.manifest).rewrite(records)
     with pytest.raises(PoseError, match=f"{re.escape(view)}.tif: named for X=.*but manifest.jsonl records"):
         estimate_poses(copy_of)
+
+
+def test_refinement_recovers_a_perturbed_x_offset_and_camera_distance(small_scan):
+    from scant_core.evaluate import camera_errors
+    from scant_core.refine import refine_poses
+
+    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    prior = CalibrationCorrection(x_offset_deg=2.0, distance_scale=1.02)
+    before = camera_errors(estimate_poses(small_scan, prior).cameras(), truth)
+    refined, info = refine_poses(small_scan, prior=prior)
+    after = camera_errors(refined.cameras(), truth)
+    assert before["centre_error_pct_max"] > 2.0 and before["rotation_error_deg_max"] > 1.9
+    assert after["centre_error_pct_max"] < 0.2, (info.record(), after)  # the target
+    assert after["rotation_error_deg_max"] < 0.05
+    assert info.reprojection_after_px < 0.5 < info.reprojection_before_px
+    assert info.points > 200 and info.scale_points > 100
+
+
+def test_scant_poses_refine_writes_the_refinement_and_refined_cameras(small_scan, tmp_path):
+    dst = tmp_path / "p"
+    shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("cutouts", "model"))
+    assert scant(["poses", str(dst), "--refine"]) == 0
+    rec = json.loads((dst / "cameras" / "refinement.json").read_text())
+    assert rec["reprojection_after_px"] <= rec["reprojection_before_px"] * 1.01  # robust loss, not RMS
+    # Unperturbed geometry: the corrections are small, and the exported cameras carry them.
+    c = rec["correction"]
+    assert abs(c["x_offset_deg"]) < 0.05 and abs(c["distance_scale"] - 1) < 0.002
+    cams = json.loads((dst / "cameras" / "cameras.json").read_text())
+    assert cams["correction"] == c

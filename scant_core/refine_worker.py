@@ -1,0 +1,105 @@
+"""The pycolmap half of pose refinement, run as its own process (``python -m scant_core.refine_worker JOB``).
+
+pycolmap imported before cv2/Pillow breaks every later PNG write in that
+process (platform-notes), so it never shares a process with the rest of
+scant: this script imports cv2 and Pillow first, does SIFT inside the masks,
+matches only the listed pairs (gimbal neighbours), triangulates from the
+prior poses and writes the tracks to an .npz for refine.py.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap; see above)
+import numpy as np
+import PIL.Image  # noqa: F401
+
+import pycolmap  # noqa: E402
+
+
+def _write_model(folder: Path, camera_id: int, cam: dict, images: list[dict], ids: dict[str, int]) -> None:
+    from scipy.spatial.transform import Rotation
+
+    folder.mkdir(parents=True, exist_ok=True)
+    K = np.array(cam["K"])
+    (folder / "cameras.txt").write_text(
+        f"{camera_id} PINHOLE {cam['width']} {cam['height']} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n")
+    lines = []
+    for im in images:
+        x, y, z, w = Rotation.from_matrix(np.array(im["R"])).as_quat()
+        t = im["t"]
+        lines += [f"{ids[im['name']]} {w!r} {x!r} {y!r} {z!r} {t[0]!r} {t[1]!r} {t[2]!r} {camera_id} {im['name']}", ""]
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    (folder / "points3D.txt").write_text("")
+
+
+def run(job: dict) -> dict:
+    work = Path(job["workdir"])
+    image_dir, mask_dir, db = work / "images", work / "masks", work / "database.db"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    mask_dir.mkdir(parents=True, exist_ok=True)
+    if db.exists():
+        db.unlink()
+    names = []
+    for im in job["images"]:
+        img = cv2.imread(im["image"], cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise SystemExit(f"{im['image']}: unreadable image")
+        if img.dtype != np.uint8:
+            img = (img.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(image_dir / im["name"]), img)
+        mask = cv2.imread(im["mask"], cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise SystemExit(f"{im['mask']}: unreadable mask")
+        cv2.imwrite(str(mask_dir / f"{im['name']}.png"), np.where(mask > 127, 255, 0).astype(np.uint8))
+        names.append(im["name"])
+    cam = job["camera"]
+    K = np.array(cam["K"])
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = job.get("threads", 2)
+    extraction.sift.max_num_features = job.get("max_features", 4000)
+    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
+    pairs = work / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in job["pairs"]))
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = job.get("threads", 2)
+    pycolmap.match_image_pairs(db, matching_options=matching,
+                               pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs),
+                               device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(db) as d:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+        camera_id = d.read_all_cameras()[0].camera_id
+        n_keypoints = {name: d.num_keypoints_for_image(i) for name, i in ids.items()}
+    _write_model(work / "prior", camera_id, cam, job["images"], ids)
+    prior = pycolmap.Reconstruction(work / "prior")
+    out_dir = work / "triangulated"
+    out_dir.mkdir(exist_ok=True)
+    rec = pycolmap.triangulate_points(prior, db, image_dir, out_dir)
+    index = {im["name"]: k for k, im in enumerate(job["images"])}
+    by_id = {i: index[name] for name, i in ids.items()}
+    points, obs_point, obs_image, obs_xy = [], [], [], []
+    for p_idx, (pid, p) in enumerate(rec.points3D.items()):
+        points.append(p.xyz)
+        for el in p.track.elements:
+            image = rec.images[el.image_id]
+            obs_point.append(p_idx)
+            obs_image.append(by_id[el.image_id])
+            obs_xy.append(image.points2D[el.point2D_idx].xy)
+    np.savez(job["output"], points=np.array(points, np.float64).reshape(-1, 3), obs_point=np.array(obs_point, np.int64),
+             obs_image=np.array(obs_image, np.int64), obs_xy=np.array(obs_xy, np.float64).reshape(-1, 2))
+    return {"points": len(points), "observations": len(obs_point), "keypoints": n_keypoints,
+            "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()), "pairs": len(job["pairs"])}
+
+
+if __name__ == "__main__":
+    job = json.loads(Path(sys.argv[1]).read_text())
+    print(json.dumps(run(job)))
