@@ -189,11 +189,82 @@ def masking_figure() -> list[Path]:
     return [main, fail]
 
 
+def _virtual_camera(distance: float, width: int, height: int, fov_mm: float, pitch: float = 35.0, yaw: float = 30.0):
+    """A camera far from the scene, looking at the rotation centre (for overview pictures)."""
+    from scant_core.geometry import R_CAM_FROM_LAB, PinholeCamera, specimen_to_lab
+
+    f = width * distance / fov_mm
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    return PinholeCamera(K=K, R=R_CAM_FROM_LAB @ specimen_to_lab(pitch, yaw), t=np.array([0, 0, distance]),
+                         width=width, height=height)
+
+
+def reconstruction_figures() -> list[Path]:
+    """Hull, refined mesh and textured model next to the truth; camera centres before and after refinement."""
+    import tempfile
+
+    import trimesh
+
+    from scant_core.meshio import read_labelled_ply
+    from scant_core.poses import CalibrationCorrection, estimate_poses, export_poses, load_cameras_json
+    from scant_core.project import read_image
+    from scant_core.reconstruct.model import ReconstructOptions, reconstruct_project
+    from scant_core.reconstruct.preview import render_mesh
+    from scant_core.refine import refine_poses
+    from scant_core.synthetic.scan import simulate_scan
+
+    root = Path(tempfile.mkdtemp(prefix="scant-fig-")) / "project"
+    simulate_scan(demo_config(), root, gt_workers=2)
+    export_poses(root, estimate_poses(root))
+    truth_cams = load_cameras_json(root / "ground_truth" / "cameras.json")
+    view = "x+030.0_y+045.0"
+    cam = truth_cams[view]
+    v, f, _, _ = read_labelled_ply(root / "ground_truth" / "specimen.ply")
+    tiles = [label(read_image(root / "ground_truth" / "edof" / f"{view}.png"), "ground truth: all in focus"),
+             label(render_mesh(v, f, cam), "ground truth mesh")]
+    opts = ReconstructOptions.from_config(demo_config())
+    opts.photo = None
+    reconstruct_project(root, opts)
+    hull = trimesh.load(root / "model" / "specimen.ply", process=False, force="mesh")
+    tiles.append(label(render_mesh(hull.vertices, hull.faces, cam), "visual hull (carved, cleaned)"))
+    reconstruct_project(root)
+    ev = __import__("scant_core.evaluate", fromlist=["evaluate_project"]).evaluate_project(root)["mesh"]
+    model = trimesh.load(root / "model" / "specimen.glb", force="mesh")
+    tiles.append(label(render_mesh(model.vertices, model.faces, cam),
+                       f"+ photo-consistency (F {ev['f_score']:.2f} at {ev['tau_mm']:.1f} mm)"))
+    tex = np.asarray(model.visual.material.baseColorTexture.convert("RGB"))
+    tiles.append(label(render_mesh(model.vertices, model.faces, cam, model.visual.uv, tex), "textured model"))
+    other = truth_cams["x-030.0_y+225.0"]
+    tiles.append(label(render_mesh(model.vertices, model.faces, other, model.visual.uv, tex),
+                       "textured model, from behind and below"))
+    fig = cv2.resize(np.vstack([np.hstack(tiles[:3]), np.hstack(tiles[3:])]), None, fx=0.5, fy=0.5,
+                     interpolation=cv2.INTER_AREA)
+    main = OUT / "reconstruction.jpg"
+    cv2.imwrite(str(main), fig[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+    # Camera centres: truth, a perturbed calibration (X +2 deg, distance +2 %), and refined from it.
+    prior = CalibrationCorrection(x_offset_deg=2.0, distance_scale=1.02)
+    before = estimate_poses(root, prior).cameras()
+    after, info = refine_poses(root, prior=prior)
+    after = after.cameras()
+    vc = _virtual_camera(1200.0, 900, 700, 330.0)
+    img = render_mesh(v * 3.0, f, vc)  # the specimen, three times enlarged, for orientation
+    for cams, colour, r in ((truth_cams, (0, 0, 0), 7), (before, (220, 40, 40), 4), (after, (30, 160, 60), 3)):
+        for c in cams.values():
+            uv, _ = vc.project(c.center[None])
+            cv2.circle(img, (int(uv[0, 0]), int(uv[0, 1])), r, colour, 1 if colour == (0, 0, 0) else -1, cv2.LINE_AA)
+    img = label(img, f"camera centres: truth (rings), X +2 deg & distance +2 % (red), refined (green, "
+                     f"{info.reprojection_before_px:.2f} -> {info.reprojection_after_px:.2f} px)")
+    cams_fig = OUT / "cameras.jpg"
+    cv2.imwrite(str(cams_fig), img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return [main, cams_fig]
+
+
 if __name__ == "__main__":
     OUT.mkdir(parents=True, exist_ok=True)
     which = set(sys.argv[1:])
     figures = {"synthetic": synthetic_stack_figure, "dof": depth_of_field_figure, "stacking": stacking_figure,
-               "masking": masking_figure}
+               "masking": masking_figure, "reconstruction": reconstruction_figures}
     for name, make in figures.items():
         if not which or name in which:
             out = make()
