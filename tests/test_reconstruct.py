@@ -136,3 +136,26 @@ def test_bad_inputs_are_clear_errors(small_scan, tmp_path, inputs):
     victim = sorted((dst / "masks").glob("*.png"))[0]
     victim.write_bytes(b"not a png")
     assert scant(["reconstruct", str(dst), "--hull-only"]) == 2
+
+
+def test_gauge_steps_are_measured_by_plane_fits_on_the_tread_tops():
+    from scant_core.evaluate import gauge_steps
+    from scant_core.synthetic.specimen import make_gauge_blocks
+
+    sp = make_gauge_blocks()
+    truth = trimesh.Trimesh(sp.vertices, sp.faces, process=False)
+    exact = gauge_steps(truth, truth, sp.labels, sp.label_names, sp.info["steps_mm"])
+    assert [round(s["measured_mm"], 9) for s in exact] == [0.5, 0.1, 0.05]
+    # A remeshed, noisy copy (10 um surface noise, a 0.05 deg tilt): the plane fits average the noise out.
+    noisy = truth.subdivide_to_size(0.1)
+    rng = np.random.default_rng(0)
+    noisy.vertices += rng.normal(0, 0.010, noisy.vertices.shape)
+    noisy.apply_transform(trimesh.transformations.rotation_matrix(np.radians(0.05), [1, 0, 0]))
+    steps = gauge_steps(noisy, truth, sp.labels, sp.label_names, sp.info["steps_mm"])
+    assert all(abs(s["error_um"]) < 3 for s in steps), steps
+    # ... and a mesh without the step (the tread lowered) is measured as such.
+    flat = truth.copy()
+    tread = sp.label_names.index("tread_3")
+    top = np.unique(truth.faces[np.asarray(sp.labels) == tread])
+    flat.vertices[top, 2] -= 0.05
+    assert abs(gauge_steps(flat, truth, sp.labels, sp.label_names, sp.info["steps_mm"])[2]["measured_mm"]) < 1e-6
