@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -73,7 +74,9 @@ def main() -> int:
     root = tmp / "project"
     t = time.perf_counter()
     if args.project:
-        shutil.copytree(args.project, root, ignore=shutil.ignore_patterns("model", "cameras", "report"))
+        # Hard links: a 2 MP scan's raw slices are gigabytes, and nothing here rewrites them.
+        shutil.copytree(args.project, root, ignore=shutil.ignore_patterns("model", "cameras", "report"),
+                        copy_function=os.link)
     else:
         from scant_core.synthetic.scan import simulate_scan
 
