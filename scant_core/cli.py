@@ -342,10 +342,10 @@ def cmd_poses(args) -> int:
     root = Path(args.project)
     try:
         if args.refine:
-            from .refine import refine_poses, write_refinement
+            from .refine import RefineOptions, refine_poses, write_refinement
 
             with console.status("refining poses: SIFT in the masks, gimbal-neighbour matches, adjustment"):
-                result, info = refine_poses(root)
+                result, info = refine_poses(root, RefineOptions(refine_focal=args.refine_focal))
             write_refinement(root, info)
             c = info.correction
             console.print(f"refined from {info.points} points ({info.observations} observations): reprojection "
@@ -497,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("project")
     po.add_argument("--refine", action="store_true", help="estimate the X offset, camera distance and focal length "
                     "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json")
+    po.add_argument("--refine-focal", action="store_true", help="with --refine, estimate the focal length too "
+                    "(weakly determined at narrow fields of view; see docs/reconstruction.md)")
     po.set_defaults(func=cmd_poses)
 
     rc = sub.add_parser("reconstruct", help="build a textured mesh from masks and cameras: model/specimen.glb, "
