@@ -49,6 +49,7 @@ class RefineOptions:
     refine_distance: bool = True  # from where each feature is sharpest in its raw focus stack
     loss_scale_px: float = 1.0  # Huber threshold of the reprojection residuals
     timeout_s: float = 1800.0
+    passes: int = 2  # adjustment rounds; each after the first re-triangulates from the refined poses
 
 
 @dataclass
@@ -89,13 +90,15 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
     return pairs
 
 
-def _run_worker(root: Path, result: PoseResult, pairs, options: RefineOptions, work: Path) -> tuple[dict, dict]:
+def _run_worker(root: Path, result: PoseResult, pairs, options: RefineOptions, work: Path,
+                triangulate_only: bool = False) -> tuple[dict, dict]:
     names = [f"{v.view}.png" for v in result.views]
     for v in result.views:
         if v.mask is None:
             raise PoseError(f"view {v.view} has no mask: run `scant process` before refining poses")
     job = {"workdir": str(work), "output": str(work / "tracks.npz"), "max_features": options.max_features,
            "camera": result.views[0].camera.to_dict(), "pairs": [[names[a], names[b]] for a, b in pairs],
+           "triangulate_only": triangulate_only,
            "images": [{"name": n, "image": str(root / v.image), "mask": str(root / v.mask), "R": v.camera.R.tolist(),
                        "t": v.camera.t.tolist()} for n, v in zip(names, result.views)]}
     (work / "job.json").write_text(json.dumps(job))
@@ -210,44 +213,58 @@ def _focus_depths(root: Path, config: ScanConfig, result: PoseResult, obs_image,
     return depth
 
 
-def refine_poses(root: Path, options: RefineOptions | None = None,
-                 prior: CalibrationCorrection = CalibrationCorrection()) -> tuple[PoseResult, RefineResult]:
-    """Refined poses for a project, and what was estimated (see the module docstring)."""
+def _adjust(result: PoseResult, prior: CalibrationCorrection, tracks: dict, opt: RefineOptions):
+    """One scanner-model adjustment on fixed tracks: (x offset, focal scale, residuals before, after)."""
     from scipy.optimize import least_squares
 
-    opt = options or RefineOptions()
-    root = Path(root)
-    t0 = time.perf_counter()
-    result = estimate_poses(root, prior)
-    config = result.config
-    pairs = neighbour_pairs(result, opt)
-    with tempfile.TemporaryDirectory(prefix="scant-refine-") as tmp:
-        info, tr = _run_worker(root, result, pairs, opt, Path(tmp))
-    t_colmap = time.perf_counter()
-    points, obs_point, obs_image, obs_xy = tr["points"], tr["obs_point"], tr["obs_image"], tr["obs_xy"]
-    if len(points) < 20:
-        raise PoseError(f"pose refinement found only {len(points)} points in {len(result.views)} views: too little "
-                        "texture inside the masks, or the prior poses are far off")
-    warnings = []
+    points, obs_point, obs_image, obs_xy = tracks["points"], tracks["obs_point"], tracks["obs_image"], tracks["obs_xy"]
     # COLMAP pixel coordinates: the top-left pixel's centre at 0.5 - this project's convention too.
     x0 = np.zeros(2 if opt.refine_focal else 1)
     args = (len(points), obs_point, obs_image, obs_xy, result, prior, opt.refine_focal)
     r0 = _residuals(x0, *args)  # the same measure before and after: points triangulated linearly
     sol = least_squares(_residuals, x0, args=args, loss="huber", f_scale=opt.loss_scale_px,
                         x_scale=np.array([0.5, 0.005])[: len(x0)], diff_step=1e-6, method="trf", max_nfev=200)
-    r1 = sol.fun
+    return float(sol.x[0]), (float(np.exp(sol.x[1])) if opt.refine_focal else 1.0), r0, sol.fun
+
+
+def refine_poses(root: Path, options: RefineOptions | None = None,
+                 prior: CalibrationCorrection = CalibrationCorrection()) -> tuple[PoseResult, RefineResult]:
+    """Refined poses for a project, and what was estimated (see the module docstring)."""
+    opt = options or RefineOptions()
+    root = Path(root)
+    t0 = time.perf_counter()
+    result = estimate_poses(root, prior)
+    config = result.config
+    pairs = neighbour_pairs(result, opt)
     rms = lambda r: float(np.sqrt(np.mean(r[: len(r) // 2] ** 2 + r[len(r) // 2:] ** 2)))  # noqa: E731
-    x_off = float(sol.x[0])
-    f_scale = float(np.exp(sol.x[1])) if opt.refine_focal else 1.0
-    Rr, tr_, Kr = _cameras(sol.x, result, prior, opt.refine_focal)
+    current = prior
+    t_colmap = 0.0
+    with tempfile.TemporaryDirectory(prefix="scant-refine-") as tmp:
+        for n in range(opt.passes):
+            t = time.perf_counter()
+            # Pass 2 on: the same features and matches, triangulated again from the refined poses, so
+            # that the tracks do not depend on how far off the prior was.
+            info, tracks = _run_worker(root, result, pairs, opt, Path(tmp), triangulate_only=n > 0)
+            t_colmap += time.perf_counter() - t
+            if len(tracks["points"]) < 20:
+                raise PoseError(f"pose refinement found only {len(tracks['points'])} points in {len(result.views)} "
+                                "views: too little texture inside the masks, or the prior poses are far off")
+            x_off, f_scale, r0, r1 = _adjust(result, current, tracks, opt)
+            if n == 0:
+                first_r0 = r0
+            current = CalibrationCorrection(current.x_offset_deg + x_off, current.distance_scale,
+                                            current.focal_scale * f_scale)
+            result = estimate_poses(root, current, config)
+    points, obs_point, obs_image, obs_xy = tracks["points"], tracks["obs_point"], tracks["obs_image"], tracks["obs_xy"]
+    warnings = []
+    Rr, tr_, Kr = _cameras(np.zeros(2), result, current, False)
+    Kr = result.views[0].camera.K
     X = triangulate(Rr, tr_, Kr, obs_point, obs_image, obs_xy, len(points))
-    # Scale from the stacks' depth maps.
+    # Scale from the focus stacks.
     dist_scale, n_scale = 1.0, 0
     if opt.refine_distance:
         focus = _focus_depths(root, config, result, obs_image, obs_xy)
-        R = _rotations(result, prior.x_offset_deg + x_off)
-        t = np.array([[0.0, 0.0, v.camera.t[2]] for v in result.views])
-        z_cam = np.einsum("nij,nj->ni", R[obs_image], X[obs_point])[:, 2] + t[obs_image, 2]
+        z_cam = np.einsum("nij,nj->ni", Rr[obs_image], X[obs_point])[:, 2] + tr_[obs_image, 2]
         ok = np.isfinite(focus) & (z_cam > 0)
         # Inliers of the reprojection only.
         res = np.hypot(r1[: len(r1) // 2], r1[len(r1) // 2:])
@@ -264,14 +281,13 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
             warnings.append(f"camera distance not refined: {n_scale} features with a focus depth (needs the "
                             "raw focus stacks in raw/)")
     # The refined correction composes with the prior (x offsets add, scales multiply).
-    corr = CalibrationCorrection(x_offset_deg=prior.x_offset_deg + x_off,
-                                 distance_scale=prior.distance_scale * dist_scale,
-                                 focal_scale=prior.focal_scale * f_scale)
+    corr = CalibrationCorrection(x_offset_deg=current.x_offset_deg,
+                                 distance_scale=current.distance_scale * dist_scale,
+                                 focal_scale=current.focal_scale)
     refined = estimate_poses(root, corr, config)
     refined.warnings += warnings
-    return refined, RefineResult(corr, prior, len(points), len(obs_point), rms(r0), rms(r1), n_scale,
-                                 {"pycolmap": t_colmap - t0, "adjustment": time.perf_counter() - t_colmap},
-                                 warnings)
+    return refined, RefineResult(corr, prior, len(points), len(obs_point), rms(first_r0), rms(r1), n_scale,
+                                 {"pycolmap": t_colmap, "total": time.perf_counter() - t0}, warnings)
 
 
 def write_refinement(root: Path, result: RefineResult) -> Path:

@@ -10,6 +10,7 @@ prior poses and writes the tracks to an .npz for refine.py.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -41,6 +42,8 @@ def run(job: dict) -> dict:
     image_dir, mask_dir, db = work / "images", work / "masks", work / "database.db"
     image_dir.mkdir(parents=True, exist_ok=True)
     mask_dir.mkdir(parents=True, exist_ok=True)
+    if job.get("triangulate_only") and db.exists():
+        return _triangulate(job, work, image_dir, db)
     if db.exists():
         db.unlink()
     names = []
@@ -75,6 +78,12 @@ def run(job: dict) -> dict:
     pycolmap.match_image_pairs(db, matching_options=matching,
                                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs),
                                device=pycolmap.Device.cpu)
+    return _triangulate(job, work, image_dir, db)
+
+
+def _triangulate(job: dict, work: Path, image_dir: Path, db: Path) -> dict:
+    """Points from the job's poses and the database's matches; tracks to the job's output file."""
+    cam = job["camera"]
     with pycolmap.Database.open(db) as d:
         ids = {im.name: im.image_id for im in d.read_all_images()}
         camera_id = d.read_all_cameras()[0].camera_id
@@ -82,7 +91,9 @@ def run(job: dict) -> dict:
     _write_model(work / "prior", camera_id, cam, job["images"], ids)
     prior = pycolmap.Reconstruction(work / "prior")
     out_dir = work / "triangulated"
-    out_dir.mkdir(exist_ok=True)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir()
     rec = pycolmap.triangulate_points(prior, db, image_dir, out_dir)
     index = {im["name"]: k for k, im in enumerate(job["images"])}
     by_id = {i: index[name] for name, i in ids.items()}
