@@ -63,9 +63,18 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
         ms.set_selection_none()  # with any face selected the decimation silently does nothing
         step("quadric decimation", ms.meshing_decimation_quadric_edge_collapse, targetfacenum=opt.target_faces,
              preservenormal=True, qualitythr=0.5, planarquadric=True)
-        step("repair non-manifold edges", ms.meshing_repair_non_manifold_edges)
-        step("repair non-manifold vertices", ms.meshing_repair_non_manifold_vertices)
-        step("close holes", ms.meshing_close_holes, maxholesize=opt.max_hole_edges, newfaceselected=False)
+    # Decimation (and a hull's pinched spots) can leave non-manifold edges; removing them opens holes,
+    # and a hole whose fill would self-intersect is left open by default. Repeat until closed.
+    for attempt in range(4):
+        topo = ms.get_topological_measures()
+        if topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0 \
+                and topo["boundary_edges"] == 0:
+            break
+        step(f"repair non-manifold edges ({attempt + 1})", ms.meshing_repair_non_manifold_edges)
+        step(f"repair non-manifold vertices ({attempt + 1})", ms.meshing_repair_non_manifold_vertices)
+        step(f"close holes ({attempt + 1})", ms.meshing_close_holes, maxholesize=opt.max_hole_edges * (attempt + 1),
+             newfaceselected=False, selfintersection=attempt == 0)
+        step(f"remove unreferenced vertices ({attempt + 1})", ms.meshing_remove_unreferenced_vertices)
     m = ms.current_mesh()
     v, f = m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
     tm = trimesh.Trimesh(v, f, process=False)
