@@ -18,6 +18,7 @@ hardware, stacked and masked by scant itself):
     .venv/bin/python benchmarks/reconstruction.py                    # renders the scan (~30 min)
     .venv/bin/python benchmarks/reconstruction.py --project /tmp/s72 # reuse a processed scan
     .venv/bin/python benchmarks/reconstruction.py --views quick      # 24 views at 1024 x 768
+    .venv/bin/python benchmarks/reconstruction.py --views quick --scene gauge_blocks
 """
 
 from __future__ import annotations
@@ -38,11 +39,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from stacking import run_measured  # noqa: E402
 
 
-def scan_config(kind: str):
+def scan_config(kind: str, scene: str = "arthropod"):
     from scant_core.cli import demo_config
     from scant_core.config import ScanConfig
 
-    cfg = demo_config(False, 0, "arthropod")
+    cfg = demo_config(False, 0, scene)
     if kind == "72":
         cfg.camera.width_px, cfg.camera.height_px = 1728, 1152
         cfg.scan.x = {"min_deg": -40.0, "max_deg": 50.0, "step_deg": 30.0}
@@ -62,6 +63,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--project", help="a processed synthetic scan to use (copied; the original is not changed)")
     ap.add_argument("--views", choices=["72", "quick"], default="72")
+    ap.add_argument("--scene", choices=["arthropod", "gauge_blocks"], default="arthropod",
+                    help="gauge_blocks: also the step heights (0.5, 0.1, 0.05 mm) measured on the model")
     args = ap.parse_args()
     from rich.console import Console
     from rich.table import Table
@@ -80,7 +83,7 @@ def main() -> int:
     else:
         from scant_core.synthetic.scan import simulate_scan
 
-        simulate_scan(scan_config(args.views), root, gt_workers=2)
+        simulate_scan(scan_config(args.views, args.scene), root, gt_workers=2)
     print(f"scan ready in {time.perf_counter() - t:.0f} s: {root}", file=sys.stderr)
     n_views = len(estimate_poses(root).views)
     py = [sys.executable, "-m", "scant_core.cli"]
@@ -127,6 +130,15 @@ def main() -> int:
                f"{after['rotation_error_deg_max']:.4f}", f"{info.reprojection_after_px:.2f}")
     console.print(t2)
     console.print(f"correction found: {info.correction}")
+    if ours.get("gauge_steps"):
+        t3 = Table(title="gauge blocks: step heights by plane fits on the tread tops (reference paper, Table 5)")
+        for c in ("step", "true mm", "scant mm", "error um", "relative error", "hull only mm", "hull error um"):
+            t3.add_column(c, justify="right")
+        for s_, h_ in zip(ours["gauge_steps"], hull.get("gauge_steps") or [{}] * 3):
+            t3.add_row(str(s_["step"]), f"{s_['true_mm']:.3f}", f"{s_['measured_mm']:.4f}", f"{s_['error_um']:+.1f}",
+                       f"{s_['relative_error']:+.1%}", f"{h_.get('measured_mm', float('nan')):.4f}",
+                       f"{h_.get('error_um', float('nan')):+.1f}")
+        console.print(t3)
     print(json.dumps({"rows": [{"method": r[0], "poses_s": r[1], "reconstruct_s": r[2], "rss_mb": r[3],
                                 "mesh": r[4]} for r in rows],
                       "refinement": {"before": before, "after": after, "info": info.record()}}, default=str),

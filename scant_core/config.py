@@ -411,11 +411,11 @@ class ReconstructionOptions(_Model):
     """What `scant reconstruct` builds (see docs/reconstruction.md)."""
 
     resolution: Annotated[int, Field(ge=32, le=1024)] = Field(
-        384, description="Visual-hull cells along the specimen's longest side.")
+        384, description="Visual-hull cells along the specimen's longest side (rounded up to 16 x 2^k: 384 -> 512).")
     mask_dilate_px: Annotated[int, Field(ge=0, le=10)] = Field(
         1, description="Masks are grown by this much first: a missed pixel would cut real geometry away.")
     photo_rounds: Annotated[int, Field(ge=0, le=10)] = Field(
-        3, description="Photo-consistency rounds after the hull (0: the visual hull only).")
+        4, description="Photo-consistency rounds after the hull (0: the visual hull only).")
     faces: Annotated[int, Field(ge=1000, le=2_000_000)] = Field(
         60_000, description="Faces of the final mesh (decimated); the UV atlas time grows with it.")
     texture_px: Annotated[int, Field(ge=256, le=16384)] = Field(2048, description="Texture atlas side.")

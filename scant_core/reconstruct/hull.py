@@ -32,7 +32,7 @@ class ReconstructionError(ValueError):
 
 @dataclass
 class HullOptions:
-    resolution: int = 384  # finest cells along the longest side of the specimen's bounding box
+    resolution: int = 384  # finest cells along the box's longest side, rounded up to coarse_cells * 2^k (512)
     dilate_px: int = 1
     # Fraction of views in which a cell may fall outside the image and still be kept (a view that
     # does not see a cell says nothing about it); cells outside every view are carved.

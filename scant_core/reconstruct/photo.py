@@ -33,7 +33,7 @@ from .hull import sample_bilinear
 
 @dataclass
 class PhotoOptions:
-    rounds: int = 3
+    rounds: int = 4
     search_mm: float | None = None  # inward search per round; None: 4 % of the bounding-box diagonal
     outward_mm: float | None = None  # outward allowance (the hull is fattened by mask dilation); None: 1 voxel-ish
     steps: int = 25  # candidate depths per round
@@ -44,7 +44,9 @@ class PhotoOptions:
     min_ncc: float = 0.5  # best mean NCC a depth needs to count
     min_margin: float = 0.15  # ... and how far it must stand above the score at the current surface
     smoothing_iterations: int = 30
-    max_thickness_fraction: float = 0.4  # of the hull's thickness along the inward normal
+    # Of the hull's thickness along the inward normal (measured on 72 and 24 views: 0.45 and four rounds
+    # beat 0.4 and three, F 0.795 -> 0.799 and volume +3.2 -> +2.2 % at 72 views)
+    max_thickness_fraction: float = 0.45
     chunk: int = 2048  # vertices per vectorised batch
 
 
