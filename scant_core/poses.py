@@ -107,8 +107,7 @@ def _mask_for(paths: ProjectPaths, view: str) -> Path | None:
     return None
 
 
-def _reference_record(paths: ProjectPaths, config: ScanConfig, view: str, records: list[dict],
-                      by_file: dict[str, dict]) -> dict:
+def _reference_record(paths: ProjectPaths, config: ScanConfig, view: str, records: list[dict]) -> dict:
     """The manifest record of the capture whose frame the view's image is in."""
     stack_record = paths.root / "edof" / f"{view}.json"
     if stack_record.exists():
@@ -139,7 +138,6 @@ def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCo
     by_view: dict[str, list[dict]] = {}
     for r in manifest:
         by_view.setdefault(r["view"], []).append(r)
-    by_file = {Path(r["file"]).name: r for r in manifest}
     if not by_view:
         raise PoseError(f"{paths.manifest}: no captures recorded")
     # Images that no recorded view explains are refused too: they would get no camera.
@@ -158,7 +156,7 @@ def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCo
     for view, records in by_view.items():
         image, source = _image_for(paths, view)
         sources.add(source)
-        ref = _reference_record(paths, config, view, records, by_file)
+        ref = _reference_record(paths, config, view, records)
         x = float(ref.get("x_actual_deg", ref["x_deg"]))
         y = float(ref.get("y_actual_deg", ref["y_deg"]))
         z = float(ref.get("z_actual_mm", ref["z_mm"]))
@@ -278,7 +276,7 @@ def write_colmap(result: PoseResult, folder: Path) -> dict[str, Path]:
     if len(sizes) > 1:
         raise PoseError("views have different intrinsics; one COLMAP camera per scan expects one size and focal length")
     lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-             f"# Number of cameras: 1",
+             "# Number of cameras: 1",
              f"1 PINHOLE {c0.width} {c0.height} {c0.K[0, 0]!r} {c0.K[1, 1]!r} {c0.K[0, 2]!r} {c0.K[1, 2]!r}"]
     out = {"cameras": folder / "cameras.txt", "images": folder / "images.txt", "points3D": folder / "points3D.txt"}
     _write_text(out["cameras"], lines)

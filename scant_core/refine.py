@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import ScanConfig
 from .geometry import R_CAM_FROM_LAB, rot_x, rot_z
-from .poses import CalibrationCorrection, PoseError, PoseResult, camera_for_position, estimate_poses
+from .poses import CalibrationCorrection, PoseError, PoseResult, estimate_poses
 from .project import ProjectPaths, write_json
 
 
@@ -244,7 +244,7 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
             t = time.perf_counter()
             # Pass 2 on: the same features and matches, triangulated again from the refined poses, so
             # that the tracks do not depend on how far off the prior was.
-            info, tracks = _run_worker(root, result, pairs, opt, Path(tmp), triangulate_only=n > 0)
+            _, tracks = _run_worker(root, result, pairs, opt, Path(tmp), triangulate_only=n > 0)
             t_colmap += time.perf_counter() - t
             if len(tracks["points"]) < 20:
                 raise PoseError(f"pose refinement found only {len(tracks['points'])} points in {len(result.views)} "
@@ -257,8 +257,7 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
             result = estimate_poses(root, current, config)
     points, obs_point, obs_image, obs_xy = tracks["points"], tracks["obs_point"], tracks["obs_image"], tracks["obs_xy"]
     warnings = []
-    Rr, tr_, Kr = _cameras(np.zeros(2), result, current, False)
-    Kr = result.views[0].camera.K
+    Rr, tr_, Kr = _cameras(np.zeros(2), result, current, False)  # the poses in force, nothing added
     X = triangulate(Rr, tr_, Kr, obs_point, obs_image, obs_xy, len(points))
     # Scale from the focus stacks.
     dist_scale, n_scale = 1.0, 0

@@ -15,8 +15,7 @@ import trimesh
 from scant_core.cli import main as scant
 from scant_core.evaluate import iou, silhouette
 from scant_core.meshio import read_labelled_ply
-from scant_core.poses import (CalibrationCorrection, PoseError, angle_between, estimate_poses, export_poses,
-                              load_cameras_json)
+from scant_core.poses import CalibrationCorrection, PoseError, angle_between, estimate_poses, load_cameras_json
 from scant_core.project import Manifest, ProjectPaths
 
 

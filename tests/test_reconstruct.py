@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from scant_core.cli import main as scant
-from scant_core.evaluate import evaluate_project, mesh_scores
+from scant_core.evaluate import mesh_scores
 from scant_core.meshio import read_labelled_ply
 from scant_core.poses import estimate_poses
 from scant_core.project import ProjectPaths

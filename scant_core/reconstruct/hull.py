@@ -34,8 +34,6 @@ class ReconstructionError(ValueError):
 class HullOptions:
     resolution: int = 384  # finest cells along the box's longest side, rounded up to coarse_cells * 2^k (512)
     dilate_px: int = 1
-    # Fraction of views in which a cell may fall outside the image and still be kept (a view that
-    # does not see a cell says nothing about it); cells outside every view are carved.
     coarse_cells: int = 16  # cells along the side of the first (bounding) grid
 
 
@@ -81,10 +79,8 @@ class _View:
         self.cam = camera
         self.sdf = signed_distance(mask, dilate_px)
         self.f = float(camera.K[0, 0])
-        # What a view does not frame is outside: the scanner frames the whole specimen in every
-        # view, and only the pin runs out of the frame (the hull cuts it there).
-        m = mask > 0
-        self.touches_edge = bool(m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+        # What a view does not frame counts as outside (see classify): the scanner frames the whole
+        # specimen in every view, and only the pin runs out of the frame (the hull cuts it there).
 
     def classify(self, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Per cell: signed distance (px) at its centre and its projected radius (px)."""

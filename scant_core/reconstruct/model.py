@@ -19,7 +19,7 @@ import numpy as np
 
 from ..config import ScanConfig, load_config
 from ..geometry import PinholeCamera
-from ..project import ProjectError, ProjectPaths, read_image, write_json
+from ..project import ProjectPaths, read_image, write_json
 from .cleanup import CleanupOptions, clean_mesh
 from .hull import HullOptions, ReconstructionError, visual_hull
 from .photo import PhotoOptions, PhotoView, refine_surface
@@ -161,5 +161,4 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
                                 timings, record)
 
 
-__all__ = ["ReconstructOptions", "ReconstructionResult", "ReconstructionError", "reconstruct_project",
-           "ProjectError"]
+__all__ = ["ReconstructOptions", "ReconstructionResult", "ReconstructionError", "reconstruct_project"]

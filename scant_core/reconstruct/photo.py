@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Sequence
 
-import cv2
 import numpy as np
 
 from ..geometry import PinholeCamera
