@@ -200,11 +200,11 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
         truth = trimesh.Trimesh(v, f, process=False)
         pred = trimesh.load(model, process=False, force="mesh")
         pred = trimesh.Trimesh(pred.vertices, pred.faces, process=True)  # merge the UV-seam copies
-        length = float(json.loads(paths.gt_specimen.read_text()).get("length_mm") or truth.extents.max())
+        info = json.loads(paths.gt_specimen.read_text())
+        length = float(info.get("length_mm") or truth.extents.max())
         out["mesh"] = mesh_scores(pred, truth, tau_fraction * length, truth_labels=labels, label_names=names)
         out["mesh"]["specimen_length_mm"] = length
         out["mesh"]["watertight"] = bool(pred.is_watertight)
-        info = json.loads(paths.gt_specimen.read_text())
         if info.get("kind") == "gauge_blocks":
             out["gauge_steps"] = gauge_steps(pred, truth, labels, names, info["steps_mm"])
     if not out:

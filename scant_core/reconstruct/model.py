@@ -68,22 +68,23 @@ class _ViewInput:
 
 
 def _views(paths: ProjectPaths) -> list[_ViewInput]:
-    cams = paths.root / "cameras" / "cameras.json"
-    if not cams.exists():
-        from ..poses import estimate_poses, export_poses
+    from ..poses import PoseError, estimate_poses, export_poses, load_cameras_json
 
-        export_poses(paths.root, estimate_poses(paths.root))
+    cams = paths.root / "cameras" / "cameras.json"
     try:
-        data = json.loads(cams.read_text())
-        out = []
-        for v in data["views"]:
-            cam = PinholeCamera(K=np.array(v["K"], float), R=np.array(v["R"], float), t=np.array(v["t"], float),
-                                width=int(v["width"]), height=int(v["height"]))
-            if not v.get("mask"):
-                raise ReconstructionError(f"{cams}: view {v['view']} has no mask; run `scant process` first")
-            out.append(_ViewInput(v["view"], cam, paths.root / v["image"], paths.root / v["mask"]))
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ReconstructionError(f"{cams}: not a cameras file ({exc}); rerun `scant poses`") from None
+        if not cams.exists():
+            export_poses(paths.root, estimate_poses(paths.root))
+        cameras = load_cameras_json(cams)
+        entries = {v["view"]: v for v in json.loads(cams.read_text())["views"]}
+    except PoseError as exc:
+        raise ReconstructionError(str(exc)) from None
+    out = []
+    for name, cam in cameras.items():
+        v = entries[name]
+        if not v.get("mask") or not v.get("image"):
+            raise ReconstructionError(f"{cams}: view {name} has no image or mask; run `scant process`, then "
+                                      "`scant poses`")
+        out.append(_ViewInput(name, cam, paths.root / v["image"], paths.root / v["mask"]))
     if len(out) < 2:
         raise ReconstructionError(f"{cams}: {len(out)} view(s); a reconstruction needs at least two")
     return out
