@@ -41,3 +41,12 @@ def small_scan(tmp_path_factory):
     out = tmp_path_factory.mktemp("small_scan") / "project"
     simulate_scan(small_scan_config(), out, gt_workers=2)
     return out
+
+
+@pytest.fixture(scope="session")
+def small_model(small_scan):
+    """The small scan with poses and a reconstructed model (``model/``), shared by the tests."""
+    from scant_core.cli import main as scant
+
+    assert scant(["reconstruct", str(small_scan), "--faces", "30000"]) == 0
+    return small_scan

@@ -31,9 +31,8 @@ def inputs(small_scan):
 
 
 @pytest.fixture(scope="module")
-def reconstructed(small_scan):
-    assert scant(["reconstruct", str(small_scan), "--faces", "30000"]) == 0
-    return small_scan / "model"
+def reconstructed(small_model):
+    return small_model / "model"
 
 
 def test_hull_contains_the_specimen_and_fits_it_closely(small_scan, inputs, truth):

@@ -1,5 +1,5 @@
 """Operators: one module per task; each module lists its classes in CLASSES."""
 
-from . import project
+from . import postprocess, project
 
-CLASSES = [*project.CLASSES]
+CLASSES = [*project.CLASSES, *postprocess.CLASSES]

@@ -73,6 +73,19 @@ class Specimen:
     def label_of(self, name: str) -> int:
         return self.label_names.index(name)
 
+    def solid(self, exclude: tuple[str, ...] = ()) -> trimesh.Trimesh:
+        """One watertight surface: the boolean union of the parts (less ``exclude``), via manifold3d.
+
+        The specimen is built from overlapping closed parts (the pin runs
+        through the thorax, legs enter the body); a scan reconstructs their
+        union, so this is the ideal reconstruction to test post-processing on.
+        """
+        keep = ~np.isin(self.labels, [self.label_of(n) for n in exclude if n in self.label_names])
+        whole = trimesh.Trimesh(self.vertices, self.faces[keep], process=False)
+        whole.merge_vertices()  # a gauge block's top and sides are separate labelled parts of one box
+        parts = whole.split(only_watertight=False)
+        return trimesh.boolean.union(list(parts), engine="manifold")
+
 
 # --------------------------------------------------------------------------- primitives
 

@@ -1,0 +1,209 @@
+"""The scanner's illumination recreated around a scan camera, for inspection renders and turntables.
+
+The dome is built in the camera's frame, as on the scanner, where the camera
+and dome are fixed and the gimbal turns the specimen; placed with a view's
+camera it lights the model as that view's capture was lit. Two grey matte
+half-domes (upper and lower, a gap between them) centred on the rotation
+centre, a port in the dome where the camera looks in, and in each half an
+LED ring (emissive) inside a translucent diffuser ring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import bmesh
+import bpy
+import numpy as np
+from mathutils import Matrix, Vector
+
+from .mesh import PostprocessError
+
+COLLECTION = "scanner lighting"
+
+
+@dataclass
+class DomeOptions:
+    radius_fraction: float = 0.6  # dome radius over the camera distance (the camera sits outside the dome)
+    gap_fraction: float = 0.01  # gap between the half-domes, over the dome radius
+    port_deg: float = 9.0  # half-angle of the camera port, seen from the dome centre
+    grey: float = 0.6  # the domes' matte albedo
+    ring_latitude_deg: float = 35.0
+    led_strength: float = 5.0  # emission strength of the diffusers
+    samples: int = 32
+
+
+def _material(name: str, kind: str, value) -> bpy.types.Material:
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    if kind == "matte":
+        sh = nt.nodes.new("ShaderNodeBsdfDiffuse")
+        sh.inputs["Color"].default_value = (value, value, value, 1.0)
+    elif kind == "diffuser":
+        # What leaves a diffuser is what lights the specimen, so the diffuser carries the emission
+        # (Cycles samples emissive meshes directly; LEDs hidden inside a translucent shell would be
+        # found only by chance and render as noise). ``value`` is the emission strength.
+        sh = nt.nodes.new("ShaderNodeMixShader")
+        sh.inputs["Fac"].default_value = 0.8
+        tr = nt.nodes.new("ShaderNodeBsdfTranslucent")
+        tr.inputs["Color"].default_value = (0.9, 0.9, 0.9, 1.0)
+        em = nt.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (1.0, 0.97, 0.92, 1.0)  # neutral-warm white LEDs
+        em.inputs["Strength"].default_value = value
+        nt.links.new(tr.outputs[0], sh.inputs[1])
+        nt.links.new(em.outputs[0], sh.inputs[2])
+    else:  # the LED strip inside the diffuser: white, faintly lit
+        sh = nt.nodes.new("ShaderNodeEmission")
+        sh.inputs["Strength"].default_value = value
+    nt.links.new(sh.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def _half_dome(name: str, radius: float, upper: bool, gap: float, port_deg: float, camera_dir: np.ndarray):
+    bm = bmesh.new()
+    bmesh.ops.create_uvsphere(bm, u_segments=64, v_segments=32, radius=radius)
+    port = math.cos(math.radians(port_deg))
+    doomed = []
+    for f in bm.faces:
+        c = np.array(f.calc_center_median())
+        if (c[1] < gap / 2) if upper else (c[1] > -gap / 2):  # camera frame: +Y is up
+            doomed.append(f)
+        elif c @ camera_dir / radius > port:
+            doomed.append(f)
+    bmesh.ops.delete(bm, geom=doomed, context="FACES")
+    me = bpy.data.meshes.new(name)
+    bm.to_mesh(me)
+    bm.free()
+    return bpy.data.objects.new(name, me)
+
+
+def _torus(name: str, major: float, minor: float, y: float, segments: int = 96, sides: int = 12):
+    u = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    w = np.linspace(0, 2 * np.pi, sides, endpoint=False)
+    U, Wg = np.meshgrid(u, w, indexing="ij")
+    r = major + minor * np.cos(Wg)
+    verts = np.stack([r * np.cos(U), y + minor * np.sin(Wg), r * np.sin(U)], axis=-1).reshape(-1, 3)
+    faces = []
+    for i in range(segments):
+        for j in range(sides):
+            a, b = i * sides + j, ((i + 1) % segments) * sides + j
+            c, d = ((i + 1) % segments) * sides + (j + 1) % sides, i * sides + (j + 1) % sides
+            faces.append((a, b, c, d))
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(verts.tolist(), [], faces)
+    return bpy.data.objects.new(name, me)
+
+
+def build_scanner_lighting(camera_obj, options: DomeOptions | None = None) -> list:
+    """Dome, LED rings and diffusers around the rotation centre, fixed to ``camera_obj``'s frame."""
+    if camera_obj is None or camera_obj.type != "CAMERA":
+        raise PostprocessError("no scan camera: import the scan's cameras and pick a view first")
+    o = options or DomeOptions()
+    old = bpy.data.collections.get(COLLECTION)
+    if old is not None:
+        for ob in list(old.objects):
+            bpy.data.objects.remove(ob)
+        bpy.data.collections.remove(old)
+    coll = bpy.data.collections.new(COLLECTION)
+    bpy.context.scene.collection.children.link(coll)
+    cam_m = camera_obj.matrix_world.copy()
+    centre_world = Vector((0.0, 0.0, 0.0))  # the rotation centre: the specimen frame's origin
+    dist = (cam_m.translation - centre_world).length
+    R = o.radius_fraction * dist
+    # The rig's frame: the camera's axes, origin at the rotation centre; camera direction is +Z there.
+    rig = Matrix.Translation(centre_world) @ cam_m.to_3x3().to_4x4()
+    to_camera = np.array([0.0, 0.0, 1.0])  # camera local -Z looks at the centre, so the camera is at +Z
+    grey = _material("scant dome grey", "matte", o.grey)
+    led = _material("scant LED", "led", 1.0)
+    diffuser = _material("scant diffuser", "diffuser", o.led_strength)
+    made = []
+    for upper in (True, False):
+        tag = "upper" if upper else "lower"
+        dome = _half_dome(f"dome {tag}", R, upper, o.gap_fraction * R, o.port_deg, to_camera)
+        dome.data.materials.append(grey)
+        made.append(dome)
+        lat = math.radians(o.ring_latitude_deg)
+        y = (1 if upper else -1) * 0.93 * R * math.sin(lat)
+        major = 0.93 * R * math.cos(lat)
+        ring = _torus(f"LED ring {tag}", major, 0.006 * R, y)
+        ring.data.materials.append(led)
+        shell = _torus(f"diffuser {tag}", major, 0.02 * R, y)
+        shell.data.materials.append(diffuser)
+        made += [ring, shell]
+    for ob in made:
+        ob.matrix_world = rig
+        coll.objects.link(ob)
+        ob["scant_lighting"] = True
+    world = bpy.data.worlds.get("scant dark") or bpy.data.worlds.new("scant dark")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    bpy.context.scene.world = world
+    return made
+
+
+def render_inspection(camera_obj, path: Path, samples: int = 32, matte: bool = False,
+                      resolution_percentage: int = 100, threads: int = 0, denoise: bool = True) -> Path:
+    """Render the scene through ``camera_obj`` with Cycles on the CPU into ``path`` (PNG, RGBA).
+
+    ``matte``: the dome is hidden from camera rays (it still lights) and the
+    film is transparent, so alpha is the specimen's silhouette.
+    """
+    scene = bpy.context.scene
+    scene.camera = camera_obj
+    r = scene.render
+    r.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.cycles.use_denoising = denoise and not matte  # a matte is measured, not looked at
+    if threads:
+        r.threads_mode, r.threads = "FIXED", threads
+    r.resolution_percentage = resolution_percentage
+    r.film_transparent = matte
+    for ob in bpy.data.objects:
+        if ob.get("scant_lighting"):
+            ob.visible_camera = not matte
+    r.image_settings.file_format = "PNG"
+    r.image_settings.color_mode = "RGBA"
+    scene.view_settings.view_transform = "Standard"
+    path = Path(bpy.path.abspath(str(path)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    r.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    for ob in bpy.data.objects:
+        if ob.get("scant_lighting"):
+            ob.visible_camera = True
+    if not path.exists():
+        raise PostprocessError(f"{path}: the render was not written (disk full or read-only?)")
+    return path
+
+
+def setup_turntable(objects, frames: int = 120, name: str = "turntable") -> bpy.types.Object:
+    """Parent ``objects`` to an empty on the yaw axis that turns once, linearly, over ``frames``."""
+    if not objects:
+        raise PostprocessError("select the specimen (and its wing planes) to turn")
+    scene = bpy.context.scene
+    empty = bpy.data.objects.get(name) or bpy.data.objects.new(name, None)
+    if empty.name not in scene.collection.objects:
+        scene.collection.objects.link(empty)
+    empty.location = (0.0, 0.0, 0.0)
+    for ob in objects:
+        if ob is not empty and ob.parent is None:
+            ob.parent = empty
+    prefs = bpy.context.preferences.edit
+    old = prefs.keyframe_new_interpolation_type
+    prefs.keyframe_new_interpolation_type = "LINEAR"  # a steady turn: no ease in or out
+    try:
+        empty.rotation_euler = (0.0, 0.0, 0.0)
+        empty.keyframe_insert("rotation_euler", index=2, frame=1)
+        empty.rotation_euler = (0.0, 0.0, 2 * math.pi)
+        empty.keyframe_insert("rotation_euler", index=2, frame=frames + 1)
+    finally:
+        prefs.keyframe_new_interpolation_type = old
+    scene.frame_start, scene.frame_end = 1, frames  # frame frames+1 equals frame 1: a seamless loop
+    return empty

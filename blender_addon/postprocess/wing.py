@@ -1,0 +1,165 @@
+"""Wing planes: a wing the reconstruction cannot hold (membranes a few µm thick) as a textured plane.
+
+From one view's cut-out, the wing's pixels are cropped into an RGBA image;
+a plane perpendicular to that view's optical axis is placed at the wing's
+depth (the nearest reconstructed surface behind those pixels, else the focus
+distance) with its corners on the rays through the crop's corners, so seen
+from the source camera the plane covers exactly the wing's pixels. Its
+material takes colour and alpha from the image and renders the membrane's
+transparency.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import bmesh
+import bpy
+import numpy as np
+
+from .mesh import PostprocessError, mesh_arrays
+
+
+@dataclass
+class WingPlane:
+    obj: object
+    image_path: Path
+    crop: tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1/y1 exclusive)
+    depth_mm: float
+    removed_vertices: int = 0
+
+
+def _camera(project: Path, view: str):
+    from scant_core.poses import load_cameras_json
+
+    cams = load_cameras_json(project / "cameras" / "cameras.json")
+    if view not in cams:
+        raise PostprocessError(f"no camera for view {view!r} in {project / 'cameras' / 'cameras.json'}")
+    return cams[view]
+
+
+def _wing_depth(cam, region: np.ndarray, crop, mesh_obj) -> float | None:
+    """Median over the wing's pixels of the nearest mesh vertex depth (a coarse z-buffer)."""
+    if mesh_obj is None:
+        return None
+    v, _ = mesh_arrays(mesh_obj)
+    M = np.array(mesh_obj.matrix_world)
+    uv, z = cam.project(v @ M[:3, :3].T + M[:3, 3])
+    x0, y0, x1, y1 = crop
+    c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (z > 0) & (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
+    ok[ok] &= region[r[ok] - y0, c[ok] - x0]
+    if ok.sum() < 3:
+        return None
+    zbuf = np.full(region.shape, np.inf)
+    np.minimum.at(zbuf, (r[ok] - y0, c[ok] - x0), z[ok])
+    return float(np.median(zbuf[np.isfinite(zbuf)]))
+
+
+def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = None,
+                      crop: tuple[int, int, int, int] | None = None, mesh_obj=None,
+                      remove_vertices: bool = False, name: str = "wing", pad: int = 2) -> WingPlane:
+    """Make a textured, transparent wing plane from ``view``'s cut-out.
+
+    Give either ``wing_mask`` (bool image, the wing's pixels) or ``crop``
+    (x0, y0, x1, y1: the cut-out's alpha inside it is the wing). With
+    ``remove_vertices``, mesh vertices behind the wing's pixels within a thin
+    band around the plane (the fragmented membrane) are deleted.
+    """
+    import cv2
+
+    project = Path(bpy.path.abspath(str(project)))
+    cam = _camera(project, view)
+    path = project / "cutouts" / f"{view}.png"
+    rgba = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if rgba is None or rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise PostprocessError(f"{path}: missing or not an RGBA cut-out; run `scant process {project}` first")
+    H, W = rgba.shape[:2]
+    if wing_mask is not None:
+        wing_mask = np.asarray(wing_mask, bool)
+        if wing_mask.shape != (H, W):
+            raise PostprocessError(f"wing mask is {wing_mask.shape[::-1]} but {path} is {W}x{H}")
+        rows, cols = np.nonzero(wing_mask)
+        if not len(rows):
+            raise PostprocessError(f"the wing mask for view {view} is empty")
+        crop = (max(0, cols.min() - pad), max(0, rows.min() - pad), min(W, cols.max() + 1 + pad), min(H, rows.max() + 1 + pad))
+    elif crop is None:
+        raise PostprocessError("give the wing's pixels: a mask or a crop rectangle (x0, y0, x1, y1)")
+    x0, y0, x1, y1 = (int(c) for c in crop)
+    if not (0 <= x0 < x1 <= W and 0 <= y0 < y1 <= H):
+        raise PostprocessError(f"crop {crop} lies outside the {W}x{H} image of view {view}")
+    tile = rgba[y0:y1, x0:x1].copy()
+    region = tile[:, :, 3] > 0 if wing_mask is None else wing_mask[y0:y1, x0:x1] & (tile[:, :, 3] > 0)
+    tile[:, :, 3] = np.where(region, tile[:, :, 3], 0)
+    out_dir = project / "wings"
+    out_dir.mkdir(exist_ok=True)
+    image_path = out_dir / f"{view}_{name}.png"
+    tmp = image_path.with_name(f".{image_path.stem}.partial.png")
+    if not cv2.imwrite(str(tmp), tile):
+        raise PostprocessError(f"{tmp}: could not write the wing image (disk full or read-only?)")
+    tmp.replace(image_path)
+
+    depth = _wing_depth(cam, region, (x0, y0, x1, y1), mesh_obj)
+    if depth is None:
+        depth = float(cam.t[2])  # the rotation centre's depth: the focus plane
+    Kinv = np.linalg.inv(cam.K)
+    corners_px = [(x0, y1), (x1, y1), (x1, y0), (x0, y0)]  # bottom-left first, counter-clockwise in the image
+    corners = [cam.R.T @ (depth * (Kinv @ np.array([u, v, 1.0])) - cam.t) for u, v in corners_px]
+    uvs = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]  # image row 0 is the texture's top
+
+    me = bpy.data.meshes.new(f"{name} {view}")
+    me.from_pydata([tuple(map(float, c)) for c in corners], [], [(0, 1, 2, 3)])
+    uv = me.uv_layers.new(name="UVMap")
+    for loop in me.loops:
+        uv.data[loop.index].uv = uvs[loop.vertex_index]
+    obj = bpy.data.objects.new(f"{name} {view}", me)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.data.materials.append(_wing_material(f"{name} {view}", image_path))
+    obj["scant_view"] = view
+
+    removed = 0
+    if remove_vertices and mesh_obj is not None:
+        removed = _remove_behind(mesh_obj, cam, region, (x0, y0, x1, y1), depth)
+    return WingPlane(obj, image_path, (x0, y0, x1, y1), depth, removed)
+
+
+def _wing_material(name: str, image_path: Path):
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    bsdf = nt.nodes["Principled BSDF"]
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    tex.image = bpy.data.images.load(str(image_path), check_existing=False)
+    tex.image.alpha_mode = "STRAIGHT"
+    tex.interpolation = "Closest"  # one texel per source pixel: the edge stays where the mask put it
+    nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    nt.links.new(tex.outputs["Alpha"], bsdf.inputs["Alpha"])
+    bsdf.inputs["Roughness"].default_value = 0.6
+    # EEVEE needs a transparent render method; Cycles uses the Alpha input as it is.
+    mat.surface_render_method = "BLENDED"
+    mat.use_backface_culling = False
+    return mat
+
+
+def _remove_behind(mesh_obj, cam, region: np.ndarray, crop, depth: float, band_fraction: float = 0.04) -> int:
+    """Delete vertices that project into the wing's pixels within a thin band around its depth."""
+    v, _ = mesh_arrays(mesh_obj)
+    M = np.array(mesh_obj.matrix_world)
+    uv, z = cam.project(v @ M[:3, :3].T + M[:3, 3])
+    x0, y0, x1, y1 = crop
+    c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
+    inside[inside] &= region[r[inside] - y0, c[inside] - x0]
+    band = band_fraction * depth * max(x1 - x0, y1 - y0) / cam.K[0, 0] + 0.05
+    doomed = np.flatnonzero(inside & (np.abs(z - depth) < band))
+    if not len(doomed):
+        return 0
+    bm = bmesh.new()
+    bm.from_mesh(mesh_obj.data)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=[bm.verts[i] for i in doomed], context="VERTS")
+    bm.to_mesh(mesh_obj.data)
+    bm.free()
+    mesh_obj.data.update()
+    return len(doomed)

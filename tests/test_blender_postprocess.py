@@ -1,0 +1,285 @@
+"""Post-processing in real bpy: pin removal, hole filling, smoothing, measurement, rigging, wing planes,
+scanner lighting. Each operator is a thin layer over a plain function; both are exercised here."""
+
+import json
+from pathlib import Path
+
+import bpy
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from scant_core.meshio import read_labelled_ply
+from scant_core.synthetic.specimen import make_arthropod, make_gauge_blocks
+
+
+@pytest.fixture
+def addon():
+    import blender_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    blender_addon.register()
+    yield blender_addon
+    blender_addon.unregister()
+
+
+def mesh_object(name, vertices, faces):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(vertices).tolist(), [], np.asarray(faces).tolist())
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    return obj
+
+
+def select_vertices(obj, flags):
+    """Select exactly these vertices (and no edge or face), as in edit mode's vertex select."""
+    import bmesh
+
+    # Through bmesh: in bpy 5.0, Mesh.edges.foreach_set("select", ...) crashes the process.
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    for el in (*bm.faces, *bm.edges):
+        el.select = False
+    for v, f in zip(bm.verts, flags):
+        v.select = bool(f)
+    bm.to_mesh(obj.data)
+    bm.free()
+
+
+@pytest.fixture(scope="module")
+def specimen():
+    sp = make_arthropod(seed=3)
+    return sp, sp.solid(), sp.solid(exclude=("pin",))
+
+
+def test_pin_removal_and_hole_filling_on_the_specimen_with_its_pin(addon, specimen):
+    from blender_addon.postprocess import mesh as pm
+
+    sp, with_pin, body = specimen
+    pin_r = 0.25
+    obj = mesh_object("specimen", with_pin.vertices, with_pin.faces)
+    assert bpy.ops.scant.remove_pin() == {"FINISHED"}
+    assert "pin (radius 0.25" in bpy.context.scene.scant.status
+    assert pm.is_watertight(obj)
+    v, f = pm.mesh_arrays(obj)
+    out = trimesh.Trimesh(v, f, process=False)
+    assert out.is_watertight and out.body_count == 1
+    # The volume is the specimen's (the pin outside the body is gone, the body kept).
+    assert abs(out.volume / body.volume - 1) < 0.02
+    assert abs(out.volume / body.volume - 1) < 0.2 * abs(with_pin.volume / body.volume - 1)
+    # No vertex inside the pin's cylinder lies outside the body (beyond the cut's stub).
+    r = np.hypot(v[:, 0], v[:, 1])
+    sd = trimesh.proximity.signed_distance(body, v[r < pin_r])  # > 0 inside
+    assert sd.min() > -0.05
+    # Nothing of the specimen went: the surface of the body is still all there, outside the pin radius.
+    pts, face = trimesh.sample.sample_surface(body, 20000, seed=1)
+    keep = np.hypot(pts[:, 0], pts[:, 1]) > 1.2 * pin_r
+    d = trimesh.proximity.closest_point(out, pts[keep])[1]
+    assert d.max() < 0.005  # 5 µm: a re-triangulated sliver at the cut, nothing removed
+    # ... and every vertex removed lay on the pin (within its radius, or its head on the axis).
+    res_pts = np.array(with_pin.vertices)[trimesh.proximity.closest_point(out, with_pin.vertices)[1] > 1e-4]
+    assert len(res_pts) > 50
+    assert np.all(np.hypot(res_pts[:, 0], res_pts[:, 1]) < 2.3 * pin_r)
+
+
+def test_pin_removal_on_a_reconstruction(addon, small_model):
+    """On a real visual-hull model of the small scan: the pin goes, the body stays, the mesh stays closed."""
+    from blender_addon.postprocess import mesh as pm
+    from blender_addon.postprocess import scene as sc
+
+    obj = sc.import_model(small_model)
+    v0, _ = pm.mesh_arrays(obj)
+    res = pm.remove_pin(obj)
+    assert len(res.pin.cuts) >= 1 and res.removed_vertices > 20
+    assert pm.is_watertight(obj) or pm.fill_holes(obj) >= 0 and pm.is_watertight(obj)
+    gv, gf, gl, names = read_labelled_ply(small_model / "ground_truth" / "specimen.ply")
+    truth = trimesh.Trimesh(gv, gf, process=False)
+    _, dist, tri = trimesh.proximity.closest_point(truth, res.removed_points)
+    # Removed vertices are the pin's: nearest the true pin, or right at the axis.
+    near_pin = np.asarray(gl)[tri] == names.index("pin")
+    r = np.hypot(res.removed_points[:, 0], res.removed_points[:, 1])
+    assert np.all(near_pin | (r < 1.2 * res.pin.radius_mm))
+
+
+def test_no_pin_is_a_clear_error(addon):
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=3.0)
+    mesh_object("ball", sphere.vertices, sphere.faces)
+    with pytest.raises(RuntimeError, match="no pin found"):
+        bpy.ops.scant.remove_pin()
+    assert "no pin found" in bpy.context.scene.scant.status
+
+
+def test_operators_without_a_mesh_report_instead_of_crashing(addon):
+    with pytest.raises(RuntimeError, match="select a mesh"):
+        bpy.ops.scant.smooth()
+    with pytest.raises(RuntimeError, match="select a mesh"):
+        bpy.ops.scant.measure()
+    bpy.context.scene.scant.view = "x+000.0_y+000.0"
+    with pytest.raises(RuntimeError, match="no scan cameras"):
+        bpy.ops.scant.scanner_lighting()
+
+
+def test_fill_holes_closes_cut_and_smoothing_keeps_volume(addon):
+    from blender_addon.postprocess import mesh as pm
+
+    rng = np.random.default_rng(0)
+    s = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    v = s.vertices * (1 + 0.02 * rng.standard_normal((len(s.vertices), 1)))
+    keep = ~((s.triangles_center[:, 2] > 4.0) | (s.triangles_center[:, 0] > 4.2))  # two holes
+    obj = mesh_object("noisy", v, s.faces[keep])
+    assert not pm.is_watertight(obj)
+    assert bpy.ops.scant.fill_holes() == {"FINISHED"}
+    assert pm.is_watertight(obj)
+    # Smoothing: a noisy closed sphere loses its noise, not its volume.
+    closed = mesh_object("noisy closed", v, s.faces)
+    bpy.context.view_layer.objects.active = closed
+    vol0 = trimesh.Trimesh(v, s.faces).volume
+    rough0 = np.std(np.linalg.norm(v, axis=1))
+    for method in ("taubin", "laplacian"):
+        bpy.context.scene.scant.smooth_method = method
+        assert bpy.ops.scant.smooth() == {"FINISHED"}
+        v1, f1 = pm.mesh_arrays(closed)
+        assert abs(trimesh.Trimesh(v1, f1).volume / vol0 - 1) < 0.02  # no shrinkage
+        assert np.std(np.linalg.norm(v1, axis=1)) < 0.5 * rough0  # the noise is smoothed
+
+
+def test_smoothing_a_selection_moves_only_it(addon):
+    from blender_addon.postprocess import mesh as pm
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    rng = np.random.default_rng(1)
+    obj = mesh_object("sel", s.vertices + 0.1 * rng.standard_normal(s.vertices.shape), s.faces)
+    sel = s.vertices[:, 2] > 2.0
+    select_vertices(obj, sel)
+    v0, _ = pm.mesh_arrays(obj)
+    pm.smooth(obj, "taubin", 5, 0.5, selected_only=True)
+    v1, _ = pm.mesh_arrays(obj)
+    moved = np.linalg.norm(v1 - v0, axis=1) > 1e-9
+    assert moved[sel].mean() > 0.9 and not moved[~sel].any()
+
+
+def test_area_volume_and_distance_match_trimesh_in_any_unit_scale(addon, specimen, tmp_path):
+    from blender_addon.postprocess import measure
+
+    _, _, body = specimen
+    obj = mesh_object("body", body.vertices, body.faces)
+    s = bpy.context.scene
+    s.unit_settings.scale_length = 0.001  # 1 unit = 1 mm
+    area, vol = measure.area_and_volume(obj)
+    assert area == pytest.approx(body.area, rel=1e-6) and vol == pytest.approx(body.volume, rel=1e-6)
+    # The same specimen modelled in centimetres (0.1 units per mm, 1 unit = 1 cm) measures the same.
+    obj2 = mesh_object("body_cm", body.vertices / 10.0, body.faces)
+    s.unit_settings.scale_length = 0.01
+    a2, v2 = measure.area_and_volume(obj2)
+    assert a2 == pytest.approx(body.area, rel=1e-6) and v2 == pytest.approx(body.volume, rel=1e-6)
+    # An object scale counts too.
+    obj2.scale = (2.0, 2.0, 2.0)
+    bpy.context.view_layer.update()
+    assert measure.area_and_volume(obj2)[1] == pytest.approx(8 * body.volume, rel=1e-6)
+    s.unit_settings.scale_length = 0.001
+    # Distance between two picked vertices, and the CSV named for the specimen.
+    i, j = int(np.argmin(body.vertices[:, 0])), int(np.argmax(body.vertices[:, 0]))
+    pick = np.zeros(len(body.vertices), bool)
+    pick[[i, j]] = True
+    select_vertices(obj, pick)
+    assert measure.picked_distance(obj) == pytest.approx(np.linalg.norm(body.vertices[i] - body.vertices[j]))
+    s.scant.project_dir, s.scant.project_name = str(tmp_path), "weevil_0042"
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.scant.measure() == {"FINISHED"}
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "measurements.csv")))
+    got = {r["quantity"]: float(r["value"]) for r in rows}
+    assert {r["specimen"] for r in rows} == {"weevil_0042"}
+    assert got["volume"] == pytest.approx(body.volume, rel=1e-4)
+    assert got["distance"] == pytest.approx(np.ptp(body.vertices[[i, j]], axis=0)[0], rel=0.2)
+
+
+def test_gauge_table_reports_the_three_steps(addon, tmp_path):
+    """The gauge scene's true surface (as an ideal reconstruction) measures the nominal steps."""
+    from blender_addon.postprocess import measure
+    from scant_core.meshio import write_labelled_ply
+
+    gb = make_gauge_blocks()
+    project = tmp_path / "gb"
+    write_labelled_ply(project / "ground_truth" / "specimen.ply", gb.vertices, gb.faces, gb.labels, gb.label_names)
+    (project / "ground_truth" / "specimen.json").write_text(json.dumps({"labels": gb.label_names, **gb.info}))
+    solid = gb.solid()
+    v, f = trimesh.remesh.subdivide_to_size(solid.vertices, solid.faces, 0.12)
+    rng = np.random.default_rng(0)
+    v = v + rng.normal(0, 0.002, v.shape)  # 2 µm of surface noise
+    obj = mesh_object("gauge", v, f)
+    from blender_addon.postprocess.scene import use_millimetres
+
+    use_millimetres(bpy.context.scene)  # as importing a scan does; the fresh scene's unit is the metre
+    s = bpy.context.scene.scant
+    s.project_dir = str(project)
+    assert bpy.ops.scant.gauge_table() == {"FINISHED"}
+    rows, table = measure.gauge_table(obj, project)
+    assert [r.nominal_mm for r in rows] == [0.5, 0.1, 0.05]
+    for r in rows:
+        assert abs(r.error_um) < 1.0 and 0.001 < r.std_mm < 0.004
+    assert "nominal mm" in table and len(table.splitlines()) == 4
+    assert "scant gauge steps" in bpy.data.texts
+    # Vertex groups marked by hand give the same table.
+    heights = gb.info["tread_heights_mm"]
+    for i, h in enumerate(heights):
+        g = obj.vertex_groups.new(name=f"gauge_{i}")
+        lo, hi = -1.5 + 2.0 * i + 0.3, -1.5 + 2.0 * (i + 1) - 0.3
+        idx = np.flatnonzero((v[:, 0] > lo) & (v[:, 0] < hi) & (np.abs(v[:, 1]) < 1.7) & (np.abs(v[:, 2] - (h - 1.5)) < 0.01))
+        g.add(idx.tolist(), 1.0, "REPLACE")
+    rows2, _ = measure.gauge_table(obj, None, [0.5, 0.1, 0.05])
+    for a, b in zip(rows, rows2):
+        assert b.mean_mm == pytest.approx(a.mean_mm, abs=0.002)
+
+
+def test_rig_moves_each_segment_rigidly(addon, specimen, tmp_path):
+    from blender_addon.postprocess import rig
+    from scant_core.meshio import write_labelled_ply
+
+    sp, _, body = specimen
+    project = tmp_path / "p"
+    write_labelled_ply(project / "ground_truth" / "specimen.ply", sp.vertices, sp.faces, sp.labels, sp.label_names)
+    (project / "ground_truth" / "specimen.json").write_text(json.dumps({"labels": sp.label_names, **sp.info}))
+    obj = mesh_object("body", body.vertices, body.faces)
+    bpy.context.scene.scant.project_dir = str(project)
+    assert bpy.ops.scant.rig_specimen() == {"FINISHED"}
+    arm = obj.parent
+    assert arm is not None and arm.type == "ARMATURE" and len(arm.data.bones) == 3 + 18 + 4
+    groups = {g.index: g.name for g in obj.vertex_groups}
+    owner = np.array([groups[max(v.groups, key=lambda e: e.weight).group] if len(v.groups) else "" for v in obj.data.vertices])
+    assert all(len(v.groups) == 1 for v in obj.data.vertices)  # rigid: one bone each, weight 1
+    rest = rig.posed_vertices(obj)
+    # Bend the left hind knee by 40°: tibia and tarsus turn rigidly about it, the rest stays still.
+    pb = arm.pose.bones["leg_hind_left_tibia"]
+    pb.rotation_mode = "XYZ"
+    pb.rotation_euler = (np.radians(40), 0, 0)
+    bpy.context.view_layer.update()
+    posed = rig.posed_vertices(obj)
+    moved = np.linalg.norm(posed - rest, axis=1) > 1e-4
+    for seg in ("leg_hind_left_tibia", "leg_hind_left_tarsus"):
+        sel = owner == seg
+        assert sel.sum() > 10 and moved[sel].all()
+        a, b = rest[sel], posed[sel]
+        da = np.linalg.norm(a[:, None] - a[None], axis=-1)
+        db = np.linalg.norm(b[:, None] - b[None], axis=-1)
+        assert np.abs(da - db).max() < 1e-4  # distances within the segment preserved
+    still = ~np.isin(owner, ["leg_hind_left_tibia", "leg_hind_left_tarsus"])
+    assert not moved[still].any()
+    pb.rotation_euler = (0, 0, 0)
+    # Straighten the abdomen: it was bent down a little; afterwards it lies along the body axis.
+    bpy.context.scene.scant.bone = "abdomen"
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.scant.straighten() == {"FINISHED"}
+    bpy.context.view_layer.update()
+    pm = arm.pose.bones["abdomen"].matrix
+    head, tail = np.array(pm.translation), np.array(arm.pose.bones["abdomen"].tail)
+    thorax = arm.data.bones["thorax"]
+    axis = np.array(thorax.tail_local - thorax.head_local)
+    direction = (tail - head) / np.linalg.norm(tail - head)
+    assert direction @ (-axis / np.linalg.norm(axis)) > 0.9999
+    moved = np.linalg.norm(rig.posed_vertices(obj) - rest, axis=1) > 1e-4
+    assert moved[owner == "abdomen"].mean() > 0.99 and not moved[owner == "head"].any()
