@@ -283,3 +283,78 @@ def test_rig_moves_each_segment_rigidly(addon, specimen, tmp_path):
     assert direction @ (-axis / np.linalg.norm(axis)) > 0.9999
     moved = np.linalg.norm(rig.posed_vertices(obj) - rest, axis=1) > 1e-4
     assert moved[owner == "abdomen"].mean() > 0.99 and not moved[owner == "head"].any()
+
+
+def _gt_object(project):
+    v, f, _, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
+    return mesh_object("truth", v, f)
+
+
+def test_wing_plane_is_transparent_off_the_wing_and_covers_it_in_its_view(addon, small_model, tmp_path):
+    from blender_addon.postprocess import lighting, scene as sc, wing
+
+    project = small_model
+    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
+    wl = names.index("wing_left")
+    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
+               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
+    view = best.stem
+    wing_mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    assert wing_mask.sum() > 200
+    cams = {c["scant_view"]: c for c in sc.import_cameras(project, link_images=False)}
+    res = wing.create_wing_plane(project, view, wing_mask=wing_mask)
+    # The plane's corners lie on the rays through the crop's corners (it covers the crop exactly).
+    from scant_core.poses import load_cameras_json
+
+    cam = load_cameras_json(project / "cameras" / "cameras.json")[view]
+    corners = np.array([tuple(v.co) for v in res.obj.data.vertices])
+    uv, z = cam.project(corners)
+    x0, y0, x1, y1 = res.crop
+    assert np.abs(uv - [[x0, y1], [x1, y1], [x1, y0], [x0, y0]]).max() < 1e-4 and np.allclose(z, res.depth_mm)  # float32 vertices
+    mat = res.obj.data.materials[0]
+    links = {(l.from_socket.name, l.to_socket.name) for l in mat.node_tree.links}
+    assert ("Alpha", "Alpha") in links and mat.surface_render_method == "BLENDED"
+    # Rendered alone from its source camera, the plane is opaque exactly on the wing.
+    out = lighting.render_inspection(cams[view], tmp_path / "wing.png", samples=4, matte=True)
+    alpha = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)[:, :, 3] > 127
+    cut = cv2.imread(str(project / "cutouts" / f"{view}.png"), cv2.IMREAD_UNCHANGED)[:, :, 3] > 0
+    want = wing_mask & cut
+    iou = (alpha & want).sum() / (alpha | want).sum()
+    assert iou > 0.95, iou
+    assert not alpha[y0:y1, x0:x1][~want[y0:y1, x0:x1]].mean() > 0.01  # transparent off the wing
+
+
+def test_scanner_lighting_render_matches_the_view(addon, small_model, tmp_path):
+    from blender_addon.postprocess import lighting, scene as sc
+
+    project = small_model
+    _gt_object(project)
+    cams = sc.import_cameras(project, link_images=False)
+    cam = cams[len(cams) // 2]
+    view = cam["scant_view"]
+    bpy.context.scene.scant.view = view
+    assert bpy.ops.scant.scanner_lighting() == {"FINISHED"}
+    domes = [o for o in bpy.data.objects if o.name.startswith("dome ")]
+    rings = [o for o in bpy.data.objects if o.name.startswith(("LED ring", "diffuser"))]
+    assert len(domes) == 2 and len(rings) == 4
+    record = next(v for v in json.loads((project / "cameras" / "cameras.json").read_text())["views"] if v["view"] == view)
+    sensor = json.loads((project / "cameras" / "cameras.json").read_text())["sensor"]["width_mm"]
+    assert cam.data.lens == pytest.approx(record["K"][0][0] * sensor / record["width"], rel=1e-6)
+    assert (bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y) == (record["width"], record["height"])
+    out = lighting.render_inspection(cam, tmp_path / "matte.png", samples=8, matte=True)
+    alpha = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)[:, :, 3]
+    gt = cv2.imread(str(project / "ground_truth" / "masks" / f"{view}.png"), cv2.IMREAD_GRAYSCALE) > 127
+    a = alpha > 64  # the truth marks pixels covered in any part
+    assert a.shape == gt.shape
+    assert (a & gt).sum() / (a | gt).sum() >= 0.95
+    # The lit render: the dome shows behind the specimen, grey and neither black nor blown out.
+    lit = lighting.render_inspection(cam, tmp_path / "lit.png", samples=4, resolution_percentage=25, denoise=False)
+    img = cv2.imread(str(lit), cv2.IMREAD_UNCHANGED)
+    corner = img[:5, :5, :3].astype(float).mean()
+    assert 60 < corner < 250
+    # A turntable turns the specimen once, steadily.
+    empty = lighting.setup_turntable([bpy.data.objects["truth"]], frames=40)
+    s = bpy.context.scene
+    s.frame_set(21)
+    assert empty.rotation_euler[2] == pytest.approx(np.pi, rel=1e-3)
+    s.frame_set(1)
