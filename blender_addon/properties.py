@@ -4,7 +4,7 @@ import bpy
 
 BACKENDS = [("simulated", "Simulated", "The synthetic scanner (no hardware)"),
             ("gphoto2", "DSLR (gphoto2)", "A camera libgphoto2 drives over USB"),
-            ("uvc", "UVC", "A USB video-class camera (OpenCV)"),
+            ("opencv", "UVC (OpenCV)", "A USB video-class camera through OpenCV"),
             ("spinnaker", "FLIR Spinnaker", "A FLIR machine-vision camera (rotpy)")]
 
 

@@ -1,5 +1,5 @@
 """Operators: one module per task; each module lists its classes in CLASSES."""
 
-from . import postprocess, project
+from . import postprocess, project, scanning
 
-CLASSES = [*project.CLASSES, *postprocess.CLASSES]
+CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES]

@@ -1,5 +1,5 @@
-"""Panels: layout only; every button calls an operator."""
+"""Panels: layout only; every button calls an operator. One sidebar tab, "scant"."""
 
-from . import project
+from . import postprocess, project, scanner
 
-CLASSES = [*project.CLASSES]
+CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES]

@@ -6,6 +6,7 @@ class VIEW3D_PT_scant_project(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "scant"
+    bl_order = 0
 
     def draw(self, context):
         settings = context.scene.scant
