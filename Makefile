@@ -10,7 +10,7 @@ DEMO_OUT ?= demo_project
 SYSTEM_PACKAGES := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libice6 \
                    libgl1 libxext6 libxcb1 libegl1 libegl-mesa0 libgl1-mesa-dri libimage-exiftool-perl
 
-.PHONY: demo demo-quick test test-all benchmarks system-packages clean
+.PHONY: demo demo-quick test test-all benchmarks addon system-packages clean
 
 demo: $(STAMP)
 	$(BIN)/scant demo --out $(DEMO_OUT) --overwrite $(DEMO_FLAGS)
@@ -24,6 +24,11 @@ test: $(STAMP)
 # The slow, benchmark-sized tests as well.
 test-all: $(STAMP)
 	SCANT_SLOW=1 $(BIN)/python -m pytest -q
+
+# The Blender extension zip (add-on + scant_core + dependency wheels for Linux x86-64) in dist/;
+# install it in Blender with Edit > Preferences > Get Extensions > Install from Disk.
+addon: $(STAMP)
+	$(BIN)/python tools/build_addon.py --out dist
 
 benchmarks: $(STAMP)
 	$(BIN)/python benchmarks/bench_synthetic_render.py

@@ -57,3 +57,62 @@ def test_extension_manifest_validates():
     run = subprocess.run([sys.executable, str(tool), "validate", str(addon_dir)], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "Success" in run.stdout
+
+
+INSTALL_SCRIPT = r"""
+import json, sys
+import bpy, addon_utils
+zip_path = sys.argv[-1]
+out = {}
+out["install"] = sorted(bpy.ops.extensions.package_install_files(
+    filepath=zip_path, repo="user_default", enable_on_install=True))
+mod = "bl_ext.user_default.scant"
+out["enabled"] = mod in bpy.context.preferences.addons
+import scant_core
+out["core"] = scant_core.__file__
+pkg = sys.modules[mod]
+names = [c.__name__ for c in pkg.CLASSES]
+out["classes"] = len(names)
+out["registered"] = all(hasattr(bpy.types, n) for n in names if not n.endswith("_PG_settings"))
+out["pointer"] = hasattr(bpy.context.scene, "scant")
+try:
+    bpy.ops.scant.remove_pin()
+except RuntimeError as exc:
+    out["error"] = str(exc).strip().splitlines()[-1]
+addon_utils.disable(mod, default_set=True)
+out["unregistered"] = not any(hasattr(bpy.types, n) for n in names)
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_extension_zip_installs_enables_and_unregisters_through_blender(tmp_path):
+    """`make addon`'s zip, installed by Blender's extension system in a clean user folder."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    build = subprocess.run([sys.executable, str(root / "tools" / "build_addon.py"), "--no-deps", "--out",
+                            str(tmp_path / "dist")], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stdout + build.stderr
+    zip_path = next((tmp_path / "dist").glob("scant-*.zip"))
+    import zipfile
+
+    names = zipfile.ZipFile(zip_path).namelist()
+    assert "blender_manifest.toml" in names and any(n.startswith("wheels/scant-") for n in names)
+    assert not any("numpy" in n for n in names)  # Blender's own numpy
+    script = tmp_path / "install.py"
+    script.write_text(INSTALL_SCRIPT)
+    env = {**os.environ, "HOME": str(tmp_path / "home")}
+    run = subprocess.run([sys.executable, str(script), str(zip_path)], capture_output=True, text=True,
+                         timeout=300, env=env, cwd=tmp_path)
+    line = next((ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    assert line, run.stdout[-2000:] + run.stderr[-2000:]
+    out = json.loads(line[7:])
+    assert out["install"] == ["FINISHED"] and out["enabled"] and out["pointer"]
+    # scant_core came from the extension's own wheel, installed by Blender, not from this checkout.
+    assert str(tmp_path / "home") in out["core"]
+    assert out["classes"] > 25 and out["registered"] and out["unregistered"]
+    assert "no pin found" in out["error"]  # the startup cube: a clear one-line error, not a traceback
