@@ -358,3 +358,65 @@ def test_scanner_lighting_render_matches_the_view(addon, small_model, tmp_path):
     s.frame_set(21)
     assert empty.rotation_euler[2] == pytest.approx(np.pi, rel=1e-3)
     s.frame_set(1)
+
+
+def test_import_brings_the_model_in_mm_with_texture_and_matching_cameras(addon, small_model):
+    from blender_addon.postprocess import mesh as pm
+
+    s = bpy.context.scene
+    s.scant.project_dir = str(small_model)
+    assert bpy.ops.scant.import_scan() == {"FINISHED"}
+    obj = bpy.data.objects["specimen"]
+    # Millimetres, the scan's frame: the vertices are the PLY's, unchanged, and the mesh is closed.
+    ply = trimesh.load(small_model / "model" / "specimen.ply", process=False)
+    v, f = pm.mesh_arrays(obj)
+    assert s.unit_settings.scale_length == pytest.approx(0.001) and s.unit_settings.length_unit == "MILLIMETERS"
+    assert np.allclose(v.min(0), ply.bounds[0], atol=1e-4) and np.allclose(v.max(0), ply.bounds[1], atol=1e-4)
+    assert pm.is_watertight(obj)
+    tex = [n for m in obj.data.materials for n in m.node_tree.nodes if n.type == "TEX_IMAGE"]
+    assert tex and tex[0].image.size[0] > 0 and obj.data.uv_layers
+    # Cameras: one per view, same focal length, sensor, resolution and pose; EDOF linked.
+    from scant_core.poses import load_cameras_json
+
+    cams = load_cameras_json(small_model / "cameras" / "cameras.json")
+    objs = [o for o in bpy.data.objects if o.type == "CAMERA"]
+    assert len(objs) == len(cams)
+    pts = np.asarray(ply.vertices)[::50]
+    for o in objs:
+        c = cams[o["scant_view"]]
+        assert o.data.sensor_width == pytest.approx(13.1, rel=1e-6)
+        assert o.data.lens == pytest.approx(c.K[0, 0] * o.data.sensor_width / c.width, rel=1e-6)
+        assert o.data.background_images[0].image.filepath.endswith(f"{o['scant_view']}.tif")
+        # A point projects to the same pixel through Blender's camera as through the scan's.
+        from bpy_extras.object_utils import world_to_camera_view
+        from mathutils import Vector
+
+        uv, _ = c.project(pts)
+        for p, want in zip(pts[:20], uv[:20]):
+            ndc = world_to_camera_view(s, o, Vector(p))
+            got = (ndc.x * c.width, (1 - ndc.y) * c.height)
+            assert np.allclose(got, want, atol=1e-3)
+    assert (s.render.resolution_x, s.render.resolution_y) == (c.width, c.height)
+
+
+def test_wing_fragments_can_be_removed(addon, small_model):
+    from blender_addon.postprocess import scene as sc, wing
+
+    project = small_model
+    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
+    wl = names.index("wing_left")
+    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
+               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
+    mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    obj = _gt_object(project)
+    n0 = len(obj.data.vertices)
+    gv, gf, gl, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
+    wing_verts = np.unique(gf[np.asarray(gl) == wl])
+    res = wing.create_wing_plane(project, best.stem, wing_mask=mask, mesh_obj=obj, remove_vertices=True)
+    assert res.removed_vertices > 0 and len(obj.data.vertices) == n0 - res.removed_vertices
+    # Only the wing went: what is left of the wing's vertices is what the view does not see of it.
+    from blender_addon.postprocess.mesh import mesh_arrays
+
+    left = trimesh.Trimesh(*mesh_arrays(obj), process=False)
+    d = trimesh.proximity.closest_point(left, gv[np.setdiff1d(np.arange(len(gv)), wing_verts)][::7])[1]
+    assert np.mean(d < 1e-6) > 0.97

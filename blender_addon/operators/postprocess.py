@@ -5,27 +5,7 @@ from pathlib import Path
 import bpy
 
 from ..postprocess import lighting, measure, mesh, rig, scene, wing
-
-
-class _ScantOperator:
-    """Runs ``run(context)``; a scant error becomes a one-line report and CANCELLED, not a traceback."""
-
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        from scant_core.postprocess.pin import PinNotFoundError
-
-        settings = context.scene.scant
-        try:
-            message = self.run(context, settings)
-        except (mesh.PostprocessError, PinNotFoundError, ValueError, OSError) as exc:
-            settings.status = str(exc).splitlines()[0]
-            self.report({"ERROR"}, settings.status)
-            return {"CANCELLED"}
-        settings.status = message or ""
-        if message:
-            self.report({"INFO"}, message)
-        return {"FINISHED"}
+from .base import ScantOperator
 
 
 def _project(settings) -> Path:
@@ -34,7 +14,7 @@ def _project(settings) -> Path:
     return Path(bpy.path.abspath(settings.project_dir))
 
 
-class SCANT_OT_import_scan(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
     """Import the project's model (mm, textured) and its scan cameras with their EDOF images"""
 
     bl_idname = "scant.import_scan"
@@ -53,7 +33,7 @@ class SCANT_OT_import_scan(_ScantOperator, bpy.types.Operator):
         return f"imported {obj.name} ({len(obj.data.vertices)} vertices) and {len(cams)} cameras"
 
 
-class SCANT_OT_remove_pin(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_remove_pin(ScantOperator, bpy.types.Operator):
     """Find the mounting pin along the yaw axis, cut it where it enters the body, delete it, close the cut"""
 
     bl_idname = "scant.remove_pin"
@@ -68,7 +48,7 @@ class SCANT_OT_remove_pin(_ScantOperator, bpy.types.Operator):
                 f"{res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed")
 
 
-class SCANT_OT_fill_holes(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_fill_holes(ScantOperator, bpy.types.Operator):
     """Close every hole of the active mesh"""
 
     bl_idname = "scant.fill_holes"
@@ -80,7 +60,7 @@ class SCANT_OT_fill_holes(_ScantOperator, bpy.types.Operator):
         return f"{n} hole(s) filled; watertight: {'yes' if mesh.is_watertight(obj) else 'no'}"
 
 
-class SCANT_OT_smooth(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_smooth(ScantOperator, bpy.types.Operator):
     """Smooth the active mesh (or its selected vertices) without shrinking it"""
 
     bl_idname = "scant.smooth"
@@ -92,7 +72,7 @@ class SCANT_OT_smooth(_ScantOperator, bpy.types.Operator):
         return f"{s.smooth_method} smoothing: {n} vertices, {s.smooth_iterations} iterations"
 
 
-class SCANT_OT_wing_plane(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
     """Make a transparent, textured plane for a wing from the chosen view's cut-out (crop x0 y0 x1 y1)"""
 
     bl_idname = "scant.wing_plane"
@@ -109,7 +89,7 @@ class SCANT_OT_wing_plane(_ScantOperator, bpy.types.Operator):
             f", {res.removed_vertices} wing vertices removed" if s.wing_remove else "")
 
 
-class SCANT_OT_rig_specimen(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_rig_specimen(ScantOperator, bpy.types.Operator):
     """Rig the specimen: bind it to the selected armature, or build one from a synthetic scan's joints"""
 
     bl_idname = "scant.rig_specimen"
@@ -125,7 +105,7 @@ class SCANT_OT_rig_specimen(_ScantOperator, bpy.types.Operator):
         return f"{arm.name}: {len(counts)} bones, every vertex bound to one"
 
 
-class SCANT_OT_straighten(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_straighten(ScantOperator, bpy.types.Operator):
     """Pose the named bone along its parent's axis (straighten a curled abdomen)"""
 
     bl_idname = "scant.straighten"
@@ -138,7 +118,7 @@ class SCANT_OT_straighten(_ScantOperator, bpy.types.Operator):
         return f"{s.bone} posed straight"
 
 
-class SCANT_OT_measure(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
     """Area, volume (and the distance between two selected vertices) in mm; appended to measurements.csv"""
 
     bl_idname = "scant.measure"
@@ -157,7 +137,7 @@ class SCANT_OT_measure(_ScantOperator, bpy.types.Operator):
         return msg
 
 
-class SCANT_OT_gauge_table(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
     """Step heights of a gauge-block model by plane fits on the tread tops, as a table"""
 
     bl_idname = "scant.gauge_table"
@@ -179,7 +159,7 @@ class SCANT_OT_gauge_table(_ScantOperator, bpy.types.Operator):
         return f"{len(rows)} steps measured, worst error {worst:.1f} µm (table in the text 'scant gauge steps')"
 
 
-class SCANT_OT_scanner_lighting(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_scanner_lighting(ScantOperator, bpy.types.Operator):
     """Recreate the dome, LED rings and diffusers around the chosen view's camera"""
 
     bl_idname = "scant.scanner_lighting"
@@ -192,7 +172,7 @@ class SCANT_OT_scanner_lighting(_ScantOperator, bpy.types.Operator):
         return f"scanner lighting: {len(made)} objects around {cam.name}"
 
 
-class SCANT_OT_render_inspection(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_render_inspection(ScantOperator, bpy.types.Operator):
     """Render the chosen view with Cycles under the recreated scanner lighting"""
 
     bl_idname = "scant.render_inspection"
@@ -206,7 +186,7 @@ class SCANT_OT_render_inspection(_ScantOperator, bpy.types.Operator):
         return f"rendered {s.view} to {path}"
 
 
-class SCANT_OT_turntable(_ScantOperator, bpy.types.Operator):
+class SCANT_OT_turntable(ScantOperator, bpy.types.Operator):
     """Turn the selected objects once about the yaw axis over the set number of frames"""
 
     bl_idname = "scant.turntable"

@@ -6,36 +6,14 @@ import bpy
 import numpy as np
 
 from .. import session
+from .base import ScantOperator, scant_errors
 
 LIVE_IMAGE = "scant live view"
 HISTOGRAM_IMAGE = "scant histogram"
 
 
-def _errors():
-    from scant_core.config import ConfigError
-    from scant_core.hardware.cameras.base import CameraError
-    from scant_core.hardware.scanner import ScannerError
-    from scant_core.hardware.tic import TicError
-    from scant_core.scanning import ScanError
-
-    return (ConfigError, CameraError, ScannerError, TicError, ScanError, OSError, ValueError)
-
-
-class _HardwareOperator:
-    bl_options = {"REGISTER"}
-
-    def execute(self, context):
-        s = context.scene.scant
-        try:
-            message = self.run(context, s)
-        except _errors() as exc:
-            s.status = str(exc).splitlines()[0]
-            self.report({"ERROR"}, s.status)
-            return {"CANCELLED"}
-        if message:
-            s.status = message
-            self.report({"INFO"}, message)
-        return {"FINISHED"}
+class _HardwareOperator(ScantOperator):
+    bl_options = {"REGISTER"}  # moving motors and taking pictures cannot be undone
 
 
 def _show_positions(s, dev) -> None:
@@ -165,7 +143,7 @@ class SCANT_OT_live_view(_HardwareOperator, bpy.types.Operator):
                     return None
                 try:
                     refresh_live_view(st)
-                except _errors() as exc:
+                except scant_errors() as exc:
                     st.live, st.status = False, str(exc).splitlines()[0]
                     return None
                 for area in bpy.context.screen.areas if bpy.context.screen else []:

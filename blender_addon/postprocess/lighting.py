@@ -3,7 +3,7 @@
 The dome is built in the camera's frame, as on the scanner, where the camera
 and dome are fixed and the gimbal turns the specimen; placed with a view's
 camera it lights the model as that view's capture was lit. Two grey matte
-half-domes (upper and lower, a gap between them) centred on the rotation
+half-domes (upper and lower, meeting at the camera's horizon) centred on the rotation
 centre, a port in the dome where the camera looks in, and in each half an
 LED ring (emissive) inside a translucent diffuser ring.
 """
@@ -27,7 +27,7 @@ COLLECTION = "scanner lighting"
 @dataclass
 class DomeOptions:
     radius_fraction: float = 0.6  # dome radius over the camera distance (the camera sits outside the dome)
-    gap_fraction: float = 0.01  # gap between the half-domes, over the dome radius
+    gap_fraction: float = 0.0  # gap between the half-domes, over the dome radius (a dark seam when > 0)
     port_deg: float = 9.0  # half-angle of the camera port, seen from the dome centre
     grey: float = 0.6  # the domes' matte albedo
     ring_latitude_deg: float = 35.0
@@ -37,7 +37,8 @@ class DomeOptions:
 
 def _material(name: str, kind: str, value) -> bpy.types.Material:
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):  # always on (and deprecated) from 5.0
+        mat.use_nodes = True
     nt = mat.node_tree
     for n in list(nt.nodes):
         nt.nodes.remove(n)
@@ -68,15 +69,20 @@ def _material(name: str, kind: str, value) -> bpy.types.Material:
 def _half_dome(name: str, radius: float, upper: bool, gap: float, port_deg: float, camera_dir: np.ndarray):
     bm = bmesh.new()
     bmesh.ops.create_uvsphere(bm, u_segments=64, v_segments=32, radius=radius)
+    # Poles on the split axis (camera up): the cut then follows the equator ring, and the thin
+    # pole triangles are not left straddling the view axis behind the specimen.
+    bmesh.ops.rotate(bm, verts=bm.verts, cent=(0.0, 0.0, 0.0), matrix=Matrix.Rotation(math.pi / 2, 3, "X"))
     port = math.cos(math.radians(port_deg))
     doomed = []
     for f in bm.faces:
         c = np.array(f.calc_center_median())
-        if (c[1] < gap / 2) if upper else (c[1] > -gap / 2):  # camera frame: +Y is up
+        if (c[1] < 0) if upper else (c[1] > 0):  # camera frame: +Y is up
             doomed.append(f)
         elif c @ camera_dir / radius > port:
             doomed.append(f)
     bmesh.ops.delete(bm, geom=doomed, context="FACES")
+    # The halves stand ``gap`` apart, as the scanner's two shells do where they meet.
+    bmesh.ops.translate(bm, verts=bm.verts, vec=(0.0, (gap if upper else -gap) / 2, 0.0))
     me = bpy.data.meshes.new(name)
     bm.to_mesh(me)
     bm.free()
@@ -141,7 +147,8 @@ def build_scanner_lighting(camera_obj, options: DomeOptions | None = None) -> li
         coll.objects.link(ob)
         ob["scant_lighting"] = True
     world = bpy.data.worlds.get("scant dark") or bpy.data.worlds.new("scant dark")
-    world.use_nodes = True
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
     bpy.context.scene.world = world
     return made

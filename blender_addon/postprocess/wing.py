@@ -87,7 +87,9 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
     elif crop is None:
         raise PostprocessError("give the wing's pixels: a mask or a crop rectangle (x0, y0, x1, y1)")
     x0, y0, x1, y1 = (int(c) for c in crop)
-    if not (0 <= x0 < x1 <= W and 0 <= y0 < y1 <= H):
+    if not (x0 < x1 and y0 < y1):
+        raise PostprocessError(f"the wing crop {tuple(crop)} is empty: set x0 < x1 and y0 < y1 around the wing")
+    if not (0 <= x0 and x1 <= W and 0 <= y0 and y1 <= H):
         raise PostprocessError(f"crop {crop} lies outside the {W}x{H} image of view {view}")
     tile = rgba[y0:y1, x0:x1].copy()
     region = tile[:, :, 3] > 0 if wing_mask is None else wing_mask[y0:y1, x0:x1] & (tile[:, :, 3] > 0)
@@ -126,7 +128,8 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
 
 def _wing_material(name: str, image_path: Path):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):  # always on (and deprecated) from 5.0
+        mat.use_nodes = True
     nt = mat.node_tree
     bsdf = nt.nodes["Principled BSDF"]
     tex = nt.nodes.new("ShaderNodeTexImage")

@@ -107,10 +107,24 @@ def _profile(mesh, p0: np.ndarray, a: np.ndarray, heights: np.ndarray, rays: int
     hit[ray_idx] = loc
     dist = dist.reshape(len(heights), rays)
     exiting = exiting.reshape(len(heights), rays)
-    inside = exiting.all(axis=1) & np.isfinite(dist).all(axis=1)
-    width = np.where(inside, dist.max(axis=1), np.nan)
+    hits = np.isfinite(dist)
+    # Inside where most rays hit and leave: a photo-consistency fold or a stray inner face may turn
+    # one ray the wrong way without making the point outside.
+    inside = (hits.mean(axis=1) >= 0.75) & (exiting.sum(axis=1) >= 0.6 * rays)
+    ninety = np.sort(dist, axis=1)[:, int(0.9 * (rays - 1))]  # misses are inf and sort last
+    width = np.where(inside, ninety, np.nan)
     centre = hit.reshape(len(heights), rays, 3).mean(axis=1)
     return width, centre, inside
+
+
+def _close_gaps(flags: np.ndarray, blocker: np.ndarray, max_gap: int) -> np.ndarray:
+    """Fill runs of at most ``max_gap`` False values between True ones, unless a blocker lies there."""
+    out = flags.copy()
+    idx = np.flatnonzero(flags)
+    for a, b in zip(idx[:-1], idx[1:]):
+        if 1 < b - a <= max_gap + 1 and not blocker[a + 1:b].any():
+            out[a + 1:b] = True
+    return out
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
@@ -149,13 +163,17 @@ def find_pin(vertices: np.ndarray, faces: np.ndarray, options: PinOptions | None
         p0 = mean - ((mean - p0) @ a) * a
     thin = inside & (width < o.max_radius_mm)
     wide = inside & ~thin
+    # A reconstructed pin is a little wavy: where the axis grazes its side a cross-section reads as
+    # outside. Short such gaps (never wide ones) are part of the pin.
+    thin = _close_gaps(thin, wide, max(1, int(np.ceil(0.3 / step))))
+    wide = _close_gaps(wide, thin, max(1, int(np.ceil(0.5 / step))))  # the body, likewise
     min_len = max(2, int(np.ceil(o.min_run_mm / step)))
     runs = [(s, e) for s, e in _runs(thin) if e - s >= min_len]
     if not runs or not wide.any():
         raise PinNotFoundError(
             f"no pin found: no thin tube (radius under {o.max_radius_mm} mm) along the axis through "
             f"{tuple(np.round(p0, 2))} enters the mesh; check the model is in the scan's frame or raise max_radius_mm")
-    radius = float(np.median(width[np.concatenate([np.arange(s, e) for s, e in runs])]))
+    radius = float(np.nanmedian(width[np.concatenate([np.arange(s, e) for s, e in runs])]))
     # The body is the longest wide run; a pin head or a bead of glue is a short one.
     body = max(_runs(wide), key=lambda r: r[1] - r[0])
     gap = max(2, int(np.ceil(0.5 / step)))
@@ -175,7 +193,7 @@ def find_pin(vertices: np.ndarray, faces: np.ndarray, options: PinOptions | None
             continue
         k = idx[free[0]]
         shaft = width[idx[free[0]:]]
-        shaft = shaft[shaft < o.widen * radius]
+        shaft = shaft[np.isfinite(shaft) & (shaft < o.widen * radius)]
         # Refine between the last wide cross-section and the first free one, so the stub left on
         # the body is a fraction of a step long.
         fine = np.linspace(heights[k] - direction * step, heights[k], 9)
