@@ -5,10 +5,12 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.scant-installed
 DEMO_OUT ?= demo_project
 
-# Libraries bpy links (X11/GL), Mesa EGL for EEVEE, exiftool for camera metadata;
+# Libraries bpy links (X11/GL), Mesa EGL for EEVEE, exiftool for camera metadata, Chromium (the
+# report's rendering test);
 # see docs/dependencies.md.
 SYSTEM_PACKAGES := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libice6 \
-                   libgl1 libxext6 libxcb1 libegl1 libegl-mesa0 libgl1-mesa-dri libimage-exiftool-perl
+                   libgl1 libxext6 libxcb1 libegl1 libegl-mesa0 libgl1-mesa-dri libimage-exiftool-perl \
+                   chromium
 
 .PHONY: demo demo-quick test test-all benchmarks addon system-packages clean
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -17,10 +18,16 @@ console = Console(stderr=True)
 out = Console()
 
 
-def _err(msg: str) -> int:
+# Exit codes: scripts tell bad input from a hardware fault from a stage that failed.
+EXIT_BAD_INPUT = 2  # a broken config, a missing file, not a project
+EXIT_HARDWARE = 3  # a Tic, the scanner or a camera failed or is unplugged
+EXIT_PROCESSING = 4  # a stage failed on some views or projects (the others were done)
+
+
+def _err(msg: str, code: int = EXIT_BAD_INPUT) -> int:
     for line in str(msg).splitlines():
         console.print(f"[bold red]error:[/] {line}", highlight=False, soft_wrap=True)
-    return 2
+    return code
 
 
 # ------------------------------------------------------------------ config
@@ -130,6 +137,10 @@ def cmd_demo(args) -> int:
         t.add_row("textured model", model["summary"], "model/specimen.glb, .obj, .ply")
         m = model["evaluation"]["mesh"]
         t.add_row("model vs truth", f"F {m['f_score']:.2f} at {m['tau_mm']:.2f} mm", "model/evaluation.json")
+    from .report import write_report
+
+    rep = write_report(result.root)
+    t.add_row("report", f"{len(rep.sections)} sections", "report/index.html")
     console.print(t)
     return 0
 
@@ -332,8 +343,68 @@ def cmd_process(args) -> int:
     console.print(f"{len(summary.stacked)} views stacked (edof/), {len(summary.masked)} masked and tagged "
                   f"(masks/, cutouts/), {len(summary.skipped)} already done, {len(summary.failed)} not processed",
                   highlight=False)
-    done = summary.stacked or summary.masked or summary.skipped
-    return 1 if summary.failed and not done else 0
+    if not args.no_report:
+        _write_report(root)
+    if getattr(args, "json", False):
+        print(json.dumps({"stacked": summary.stacked, "masked": summary.masked, "skipped": summary.skipped,
+                          "failed": summary.failed, "warnings": summary.warnings}))
+    return EXIT_PROCESSING if summary.failed else 0
+
+
+def _write_report(root: Path) -> None:
+    from .report import write_report
+
+    try:
+        r = write_report(root)
+    except Exception as exc:  # noqa: BLE001 - a report that cannot be written never fails the stage
+        console.print(f"[yellow]report not written:[/] {str(exc).splitlines()[0]}", highlight=False)
+        return
+    console.print(f"report: {r.path} ({', '.join(r.sections)})", highlight=False)
+
+
+def cmd_report(args) -> int:
+    from .report import write_report
+
+    root = Path(args.project)
+    if not (root / "scan.yaml").exists():
+        return _err(f"{root}: not a scan project (no scan.yaml)")
+    r = write_report(root, preview=not args.no_preview)
+    if args.json:
+        print(json.dumps({"path": str(r.path), "views": r.views, "sections": r.sections, "seconds": r.seconds}))
+    else:
+        console.print(f"wrote {r.path}: {len(r.sections)} sections ({', '.join(r.sections)}) in {r.seconds:.1f} s",
+                      highlight=False)
+    return 0
+
+
+def cmd_batch(args) -> int:
+    from .batch import BatchOptions, run_batch
+
+    stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
+    opts = BatchOptions(scheduler=args.scheduler, workers=args.workers, stages=stages, force=args.force)
+    with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task("batch", total=None)
+
+        def progress(done, total, what):
+            bar.update(task, total=total, completed=done, description=what)
+
+        try:
+            result = run_batch([Path(p) for p in args.projects], opts, progress=progress)
+        except (FileNotFoundError, ValueError) as exc:
+            return _err(str(exc))
+    for f in result.summary()["failures"]:
+        console.print(f"[yellow]{Path(f['project']).name} {f['task']}:[/] {f['error']}", highlight=False)
+    if not args.no_report:
+        for p in args.projects:
+            _write_report(Path(p))
+    s = result.summary()
+    if args.json:
+        print(json.dumps(s))
+    else:
+        console.print(f"{s['done']} tasks done, {s['skipped']} already done, {s['failed']} failed, "
+                      f"{s['blocked']} blocked, on {s['workers']} workers in {s['seconds']:.1f} s", highlight=False)
+    return EXIT_PROCESSING if s["failed"] or s["blocked"] else 0
 
 
 def cmd_poses(args) -> int:
@@ -490,7 +561,30 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("process", help="run the processing stages on a project: stacking (edof/), masks, cut-outs, EXIF")
     pr.add_argument("project")
     pr.add_argument("--force", action="store_true", help="redo views that are already done")
+    pr.add_argument("--no-report", action="store_true", help="do not write report/index.html at the end")
+    pr.add_argument("--json", action="store_true", help="print what was done as JSON")
     pr.set_defaults(func=cmd_process)
+
+    bt = sub.add_parser("batch", help="process many projects on a Dask cluster (one task per view for stacking and "
+                        "masking, one per project for poses and reconstruction); writes each project's edof/, "
+                        "masks/, cutouts/, cameras/, model/, report/ and batch/ (done/ records and log.jsonl)")
+    bt.add_argument("projects", nargs="+", help="project folders (on storage every worker sees)")
+    bt.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler (default: a local cluster "
+                    "on 127.0.0.1)")
+    bt.add_argument("--workers", type=int, default=2, help="worker processes of the local cluster")
+    bt.add_argument("--stages", default="stack,mask,poses,reconstruct", help="comma-separated subset of "
+                    "stack, mask, poses, reconstruct")
+    bt.add_argument("--force", action="store_true", help="redo tasks whose inputs have not changed")
+    bt.add_argument("--no-report", action="store_true", help="do not write report/index.html")
+    bt.add_argument("--json", action="store_true", help="print the summary as JSON")
+    bt.set_defaults(func=cmd_batch)
+
+    rp = sub.add_parser("report", help="write report/index.html: one self-contained page with contact sheets, "
+                        "focus curves, cameras, metrics, a model preview and timings")
+    rp.add_argument("project")
+    rp.add_argument("--no-preview", action="store_true", help="skip the model preview picture")
+    rp.add_argument("--json", action="store_true", help="print where the report went as JSON")
+    rp.set_defaults(func=cmd_report)
 
     po = sub.add_parser("poses", help="camera poses from the scanner geometry: cameras/cameras.json, "
                         "cameras/cameras.sfm (Meshroom), cameras/colmap/ (COLMAP text model)")
@@ -527,8 +621,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _describe(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Every command's --help opens with what it does and writes where (its one-line help)."""
+    for action in parser._subparsers._group_actions if parser._subparsers else []:
+        for choice in action._choices_actions:
+            sp = action.choices[choice.dest]
+            sp.description = sp.description or choice.help
+            _describe(sp)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = _describe(build_parser()).parse_args(argv)
     if getattr(args, "command", None) == "demo" and args.seed is None and not args.config:
         args.seed = 0
     try:
@@ -541,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         from .hardware.tic import TicError
 
         if isinstance(exc, (TicError, ScannerError, CameraError)):
-            return _err(str(exc))
+            return _err(str(exc), EXIT_HARDWARE)
         raise
     except KeyboardInterrupt:
         console.print("interrupted; everything captured so far is on disk and listed in manifest.jsonl")

@@ -547,8 +547,9 @@ class FocusStacker:
                                {"measure": t1 - t0, "total": time.perf_counter() - t0}, thr, True)
         ref = m["reference"]
         if opt.magnifications is not None and ref != opt.reference:
-            raise StackingError(f"the reference slice {opt.reference} is unreadable; the known magnifications are "
-                                "relative to it")
+            bad = recs[opt.reference]
+            raise StackingError(f"{bad.source}: the reference slice is unreadable ({bad.reason or 'no image'}); "
+                                "the known magnifications are relative to it: delete it and resume the scan to retake it")
         to_ref = {k: m["to_ref"][k] for k in kept}
         gains = {k: m["gains"][k] for k in kept}
         for k in kept:
