@@ -24,6 +24,12 @@ EXIT_HARDWARE = 3  # a Tic, the scanner or a camera failed or is unplugged
 EXIT_PROCESSING = 4  # a stage failed on some views or projects (the others were done)
 
 
+def _emit(args, result: dict) -> None:
+    """With --json, the command's result as one JSON line on stdout (messages go to stderr)."""
+    if getattr(args, "json", False):
+        print(json.dumps(result, default=str))
+
+
 def _err(msg: str, code: int = EXIT_BAD_INPUT) -> int:
     for line in str(msg).splitlines():
         console.print(f"[bold red]error:[/] {line}", highlight=False, soft_wrap=True)
@@ -264,6 +270,8 @@ def cmd_scan(args) -> int:
             processor.close()
     console.print(f"{result.state}: {result.captured_now} captures taken now, {result.already_done} already on disk, "
                   f"{result.planned} planned, in {root} ({result.seconds:.1f} s)", highlight=False)
+    _emit(args, {"state": result.state, "captured_now": result.captured_now, "already_done": result.already_done,
+                 "planned": result.planned, "project": str(root), "seconds": result.seconds})
     return 0
 
 
@@ -291,6 +299,8 @@ def cmd_stack(args) -> int:
     note = " (passed through: fewer than two usable slices)" if result.passed_through else ""
     console.print(f"wrote {args.output}: {len(result.kept)} of {len(result.slices)} slices fused in "
                   f"{result.timings['total']:.1f} s{note}", highlight=False)
+    _emit(args, {"output": args.output, "kept": len(result.kept), "slices": len(result.slices),
+                 "passed_through": result.passed_through, "seconds": result.timings["total"]})
     return 0
 
 
@@ -317,6 +327,8 @@ def cmd_mask(args) -> int:
         console.print(f"[yellow]warning:[/] {args.image}: {w}", highlight=False)
     console.print(f"wrote {args.output}: {result.coverage:.1%} specimen, threshold {result.threshold:.3f}, "
                   f"{result.timings['total']:.2f} s", highlight=False)
+    _emit(args, {"output": args.output, "coverage": result.coverage, "threshold": result.threshold,
+                 "warnings": result.warnings, "seconds": result.timings["total"]})
     return 0
 
 
@@ -434,6 +446,8 @@ def cmd_poses(args) -> int:
                   f"({result.source} images): "
                   + ", ".join(str(p.relative_to(root)) for k, p in written.items() if k in ("json", "sfm"))
                   + ", cameras/colmap/", highlight=False)
+    _emit(args, {"cameras": len(result.views), "written": {k: str(p) for k, p in written.items()},
+                 "refinement": info.record() if args.refine else None, "warnings": result.warnings})
     return 0
 
 
@@ -457,6 +471,7 @@ def cmd_reconstruct(args) -> int:
             return _err(str(exc))
     console.print(f"wrote {root / 'model'}/specimen.glb, .obj (+ .mtl, .png), .ply: {result.summary()}",
                   highlight=False)
+    _emit(args, {"model": str(root / "model" / "specimen.glb"), "summary": result.summary()})
     return 0
 
 
@@ -536,6 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--out", help="project folder (default: the project name)")
     sc.add_argument("--resume", metavar="DIR", help="finish an interrupted scan in DIR")
     sc.add_argument("--simulate", action="store_true", help="simulated Tics and camera")
+    sc.add_argument("--json", action="store_true", help="print the result as one JSON line")
     sc.set_defaults(func=cmd_scan)
 
     st = sub.add_parser("stack", help="fuse a focus stack (images in Z order) into one EDOF image")
@@ -547,6 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--keep-all", action="store_true", help="do not drop blurred slices")
     st.add_argument("--no-align", action="store_true")
     st.add_argument("--reference", type=int, help="index of the slice whose frame the output is in")
+    st.add_argument("--json", action="store_true", help="print the result as one JSON line")
     st.set_defaults(func=cmd_stack)
     mk = sub.add_parser("mask", help="remove the background of one image: a mask, optionally an RGBA cut-out")
     mk.add_argument("image")
@@ -556,6 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
     mk.add_argument("--threshold", type=float, help="relative distance from the dome (default: automatic)")
     mk.add_argument("--work-px", type=int, default=1280, help="long side at which the outline is traced")
     mk.add_argument("--structured-model", help="use OpenCV's structured-edge detector with this model file")
+    mk.add_argument("--json", action="store_true", help="print the result as one JSON line")
     mk.set_defaults(func=cmd_mask)
 
     pr = sub.add_parser("process", help="run the processing stages on a project: stacking (edof/), masks, cut-outs, EXIF")
@@ -593,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json")
     po.add_argument("--refine-focal", action="store_true", help="with --refine, estimate the focal length too "
                     "(weakly determined at narrow fields of view; see docs/reconstruction.md)")
+    po.add_argument("--json", action="store_true", help="print the result as one JSON line")
     po.set_defaults(func=cmd_poses)
 
     rc = sub.add_parser("reconstruct", help="build a textured mesh from masks and cameras: model/specimen.glb, "
@@ -601,6 +620,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--resolution", type=int, help="visual-hull cells along the longest side (scan.yaml: 384)")
     rc.add_argument("--faces", type=int, help="faces of the final mesh (scan.yaml: 60000)")
     rc.add_argument("--hull-only", action="store_true", help="skip the photo-consistency step")
+    rc.add_argument("--json", action="store_true", help="print the result as one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
 
     ev = sub.add_parser("evaluate", help="score model/ and cameras/ of a synthetic project against ground_truth/; "
