@@ -213,13 +213,6 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
     return out
 
 
-def _plane_fit(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """z = a x + b y + c by least squares; returns (a, b, c) and the RMS residual."""
-    A = np.c_[points[:, 0], points[:, 1], np.ones(len(points))]
-    coef, *_ = np.linalg.lstsq(A, points[:, 2], rcond=None)
-    return coef, float(np.sqrt(np.mean((A @ coef - points[:, 2]) ** 2)))
-
-
 def gauge_steps(pred, truth, truth_labels: np.ndarray, label_names: list[str], steps_mm: list[float],
                 margin_mm: float = 0.3, samples: int = 200_000, seed: int = 0) -> list[dict]:
     """Step heights of the gauge-block scene measured on a mesh by plane fits on the tread tops.
@@ -227,37 +220,23 @@ def gauge_steps(pred, truth, truth_labels: np.ndarray, label_names: list[str], s
     Each tread's footprint comes from the true scene (its labelled top face),
     shrunk by ``margin_mm`` so that edge rounding does not count; surface points
     of ``pred`` over it, facing up, within 0.5 mm of the tread's height, are
-    fitted with a plane. A step is the height difference of two neighbouring
-    treads' planes at the midpoint between their centres.
+    fitted with parallel planes (one shared normal, an offset per tread:
+    ``postprocess.measure.measure_steps``, which the Blender add-on's gauge
+    table uses too). A step is the distance between neighbouring planes.
     """
     import trimesh
 
+    from .postprocess.measure import gauge_regions_from_truth, measure_steps, region_points
+
     pts, face = trimesh.sample.sample_surface(pred, samples, seed=seed)
-    up = pred.face_normals[face][:, 2] > 0.9
-    planes = []
-    labels = np.asarray(truth_labels)
-    for i in range(len(steps_mm) + 1):
-        tv = truth.vertices[truth.faces[labels == label_names.index(f"tread_{i}")]].reshape(-1, 3)
-        lo, hi = tv.min(0) + margin_mm, tv.max(0) - margin_mm
-        top = float(tv[:, 2].mean())
-        sel = up & np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1) & (np.abs(pts[:, 2] - top) < 0.5)
-        if sel.sum() < 20:
-            planes.append(None)
-            continue
-        coef, rms = _plane_fit(pts[sel])
-        planes.append({"coef": coef, "rms": rms, "centre": (lo[:2] + hi[:2]) / 2, "n": int(sel.sum()),
-                       "true_height": top})
+    regions = gauge_regions_from_truth(truth.vertices, truth.faces, truth_labels, label_names, margin_mm)
+    tops = [region_points(pts, pred.face_normals[face], r) for r in regions]
     out = []
-    for i, true_step in enumerate(steps_mm):
-        a, b = planes[i], planes[i + 1]
-        if a is None or b is None:
-            out.append({"step": i + 1, "true_mm": true_step, "measured_mm": None, "error_um": None})
+    for r in measure_steps(tops, list(steps_mm)):
+        if r.mean_mm is None:
+            out.append({"step": r.step, "true_mm": r.nominal_mm, "measured_mm": None, "error_um": None})
             continue
-        mid = (a["centre"] + b["centre"]) / 2
-        za = a["coef"] @ np.r_[mid, 1.0]
-        zb = b["coef"] @ np.r_[mid, 1.0]
-        measured = float(zb - za)
-        out.append({"step": i + 1, "true_mm": true_step, "measured_mm": measured,
-                    "error_um": 1000 * (measured - true_step), "relative_error": measured / true_step - 1,
-                    "plane_rms_um": 1000 * max(a["rms"], b["rms"]), "points": [a["n"], b["n"]]})
+        out.append({"step": r.step, "true_mm": r.nominal_mm, "measured_mm": r.mean_mm, "error_um": r.error_um,
+                    "relative_error": r.relative_error, "std_um": 1000 * r.std_mm,
+                    "plane_rms_um": 1000 * r.plane_rms_mm, "points": r.points})
     return out

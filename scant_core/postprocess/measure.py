@@ -1,10 +1,10 @@
 """Measurements on a specimen mesh: distance, area, volume, gauge-block step heights, CSV export.
 
 The gauge-block measurement follows the reference scanner's validation (its
-paper's Table 5): the top face of each tread is fitted with a plane, and a
-step's height is the distance of the higher tread's surface points from the
-lower tread's plane; the table gives each step's nominal height, the mean and
-standard deviation of those distances, and the relative error.
+paper's Table 5): the tread tops are fitted with parallel planes, and a step's
+height is the distance between neighbouring planes; the table gives each
+step's nominal height, the mean and standard deviation of the upper tread's
+point distances from the lower plane, and the relative error.
 """
 
 from __future__ import annotations
@@ -86,21 +86,69 @@ def region_points(vertices: np.ndarray, normals: np.ndarray, region: GaugeRegion
     return v[sel]
 
 
-def measure_steps(tops: list[np.ndarray], nominal_mm: list[float], min_points: int = 20) -> list[StepMeasurement]:
-    """Step i: distances of top i's points from the plane fitted to top i-1 (the reference below it)."""
+def measure_steps(tops: list[np.ndarray], nominal_mm: list[float], min_points: int = 20,
+                  parallel: bool = True, trim_sigma: float = 2.5) -> list[StepMeasurement]:
+    """Step heights between successive top faces (top i+1 above top i).
+
+    ``parallel`` (the default) fits all tops at once with one shared normal
+    and an offset each, as step-height metrology does (two or more parallel
+    planes; ISO 5436-1 fits parallel lines): a tread 1.4 mm across fixes its
+    own tilt poorly, and a tilted fit extrapolated to the next tread turns a
+    little surface error near a riser into a step error several times
+    larger. Points farther than ``trim_sigma`` robust standard deviations
+    from their plane are left out (a rounded edge, a speck), over a few
+    rounds. Otherwise each step is the distance of the upper tread's points
+    from the plane fitted to the lower tread alone.
+    """
     if len(tops) != len(nominal_mm) + 1:
         raise ValueError(f"{len(nominal_mm)} nominal steps need {len(nominal_mm) + 1} top faces, got {len(tops)}")
+    ok = [len(t) >= min_points for t in tops]
+    if not parallel or sum(ok) < 2:
+        rows = []
+        for i, nominal in enumerate(nominal_mm):
+            ref, top = tops[i], tops[i + 1]
+            if not (ok[i] and ok[i + 1]):
+                rows.append(StepMeasurement(i + 1, nominal, None, None, None, min(len(ref), len(top))))
+                continue
+            n, d, rms = plane_fit(ref)
+            h = top @ n - d
+            mean = float(h.mean())
+            rows.append(StepMeasurement(i + 1, float(nominal), mean, float(h.std(ddof=1)), mean / nominal - 1.0,
+                                        len(top), rms))
+        return rows
+    use = [i for i in range(len(tops)) if ok[i]]
+    pts = np.vstack([tops[i] for i in use])
+    which = np.concatenate([np.full(len(tops[i]), k) for k, i in enumerate(use)])
+    centre = pts.mean(axis=0)
+    A = np.zeros((len(pts), 2 + len(use)))
+    A[:, :2] = pts[:, :2] - centre[:2]
+    A[np.arange(len(pts)), 2 + which] = 1.0
+    z = pts[:, 2]
+    keep = np.ones(len(z), bool)
+    for _ in range(5):
+        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        resid = z - A @ coef
+        sigma = max(1.4826 * float(np.median(np.abs(resid[keep]))), 1e-6)  # 1 nm: exact data stays in
+        new = np.abs(resid) < trim_sigma * sigma
+        if (new == keep).all():
+            break
+        keep = new
+    n = np.array([-coef[0], -coef[1], 1.0])
+    cos = 1.0 / np.linalg.norm(n)  # z offsets to distances between the parallel planes
+    offset = {i: coef[2 + k] for k, i in enumerate(use)}
     rows = []
     for i, nominal in enumerate(nominal_mm):
-        ref, top = tops[i], tops[i + 1]
-        if len(ref) < min_points or len(top) < min_points:
-            rows.append(StepMeasurement(i + 1, nominal, None, None, None, min(len(ref), len(top))))
+        if i not in offset or i + 1 not in offset:
+            rows.append(StepMeasurement(i + 1, float(nominal), None, None, None, min(len(tops[i]), len(tops[i + 1]))))
             continue
-        n, d, rms = plane_fit(ref)
-        h = top @ n - d
-        mean = float(h.mean())
+        k = use.index(i + 1)
+        sel = keep & (which == k)
+        # Each upper-tread point's distance from the lower plane: the mean is the step, the spread its std.
+        h = (resid[sel] + (offset[i + 1] - offset[i])) * cos
+        mean = float((offset[i + 1] - offset[i]) * cos)
+        rms = float(np.sqrt(np.mean(resid[keep & ((which == k) | (which == use.index(i)))] ** 2)))
         rows.append(StepMeasurement(i + 1, float(nominal), mean, float(h.std(ddof=1)), mean / nominal - 1.0,
-                                    len(top), rms))
+                                    int(sel.sum()), rms))
     return rows
 
 
