@@ -178,7 +178,7 @@ def _rig_or_real(cfg: ScanConfig, simulate: bool):
     from .hardware.scanner import Scanner
 
     if cfg.camera.backend.value == "simulated":
-        raise ConfigError([f"camera.backend is 'simulated': pass --simulate, or set the real camera's backend"])
+        raise ConfigError(["camera.backend is 'simulated': pass --simulate, or set the real camera's backend"])
     return Scanner.open(cfg.hardware), open_camera(cfg), None
 
 

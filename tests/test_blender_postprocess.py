@@ -2,7 +2,6 @@
 scanner lighting. Each operator is a thin layer over a plain function; both are exercised here."""
 
 import json
-from pathlib import Path
 
 import bpy
 import cv2
@@ -400,7 +399,7 @@ def test_import_brings_the_model_in_mm_with_texture_and_matching_cameras(addon, 
 
 
 def test_wing_fragments_can_be_removed(addon, small_model):
-    from blender_addon.postprocess import scene as sc, wing
+    from blender_addon.postprocess import wing
 
     project = small_model
     names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]

@@ -5,7 +5,6 @@ import shutil
 import subprocess
 
 import cv2
-import numpy as np
 import pytest
 
 from scant_core.cli import main as scant

@@ -97,7 +97,7 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     before = np.array([x.co for x in bm.verts])
     bm.faces.ensure_lookup_table()
     centres = np.array([x.calc_center_median() for x in bm.faces]) if len(bm.faces) else np.zeros((0, 3))
-    doomed_faces = set(np.flatnonzero(pin.is_pin(centres)))
+    doomed_faces = set(np.flatnonzero(pin.beyond_cut(centres)))
     bmesh.ops.delete(bm, geom=[bm.faces[i] for i in doomed_faces], context="FACES_ONLY")
     # Floating fragments: components wholly beyond a cut, near the axis (shaft ends, the pin head).
     margin = 4.0 * max(c.radius for c in pin.cuts)

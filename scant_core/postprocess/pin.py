@@ -62,20 +62,12 @@ class PinModel:
     def height(self, points: np.ndarray) -> np.ndarray:
         return (np.asarray(points, float) - self.axis_point) @ self.axis_direction
 
-    def is_pin(self, points: np.ndarray) -> np.ndarray:
-        """Points beyond a cut and within its radius: what remove-pin deletes."""
+    def beyond_cut(self, points: np.ndarray, margin: float | None = None) -> np.ndarray:
+        """Points beyond a cut and nearer the axis than ``margin`` (None: the cut's radius, i.e. the pin)."""
         r, h = self.radial(points), self.height(points)
         out = np.zeros(len(r), bool)
         for c in self.cuts:
-            out |= (r < c.radius) & ((h - c.height) * c.direction > 0)
-        return out
-
-    def beyond_cut(self, points: np.ndarray, margin: float) -> np.ndarray:
-        """Points beyond a cut and within ``margin`` of the axis (where pin fragments live)."""
-        r, h = self.radial(points), self.height(points)
-        out = np.zeros(len(r), bool)
-        for c in self.cuts:
-            out |= (r < margin) & ((h - c.height) * c.direction > 0)
+            out |= (r < (c.radius if margin is None else margin)) & ((h - c.height) * c.direction > 0)
         return out
 
     def to_dict(self) -> dict:
