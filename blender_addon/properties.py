@@ -76,6 +76,9 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
     wing_crop: bpy.props.IntVectorProperty(name="Wing crop", size=4, min=0,
                                           description="x0, y0, x1, y1 in the view's pixels")
     wing_remove: bpy.props.BoolProperty(name="Remove wing fragments", default=False)
+    wing_orient: bpy.props.EnumProperty(name="Orientation", items=[
+        ("fit", "Fit to the wing", "The plane of the reconstructed membrane: right from every view"),
+        ("view", "Face the view", "Perpendicular to the source view: needs no reconstructed wing")], default="fit")
     bone: bpy.props.StringProperty(name="Bone", default="abdomen")
     gauge_nominal: bpy.props.StringProperty(name="Nominal steps (mm)", default="",
                                             description="Comma-separated; empty: from the synthetic scene")

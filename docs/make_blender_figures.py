@@ -78,7 +78,8 @@ def wing_and_rig_figure(project: Path) -> Path:
     best = max((project / "ground_truth" / "labels").glob("*.png"),
                key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
     wing_mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
-    plane = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=obj, remove_vertices=True)
+    plane = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=obj, remove_vertices=True,
+                                   orient="fit")
     cam = cams[best.stem]
     lighting.build_scanner_lighting(cam)
     winged = render(cam, "wing")
@@ -92,7 +93,7 @@ def wing_and_rig_figure(project: Path) -> Path:
     plane.obj.hide_render = True
     posed = render(cam, "posed")
     h = winged.shape[0]
-    fig = np.hstack([label(winged, f"wing plane from view {best.stem}"),
+    fig = np.hstack([label(winged, f"wing plane fitted in view {best.stem}"),
                      label(posed, "plane hidden; rigged, front knees bent 35 deg")])
     out = OUT / "blender-wing-rig.jpg"
     cv2.imwrite(str(out), cv2.resize(fig, (fig.shape[1] * 540 // h, 540)), [cv2.IMWRITE_JPEG_QUALITY, 88])

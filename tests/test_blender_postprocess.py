@@ -302,14 +302,15 @@ def test_wing_plane_is_transparent_off_the_wing_and_covers_it_in_its_view(addon,
     assert wing_mask.sum() > 200
     cams = {c["scant_view"]: c for c in sc.import_cameras(project, link_images=False)}
     res = wing.create_wing_plane(project, view, wing_mask=wing_mask)
-    # The plane's corners lie on the rays through the crop's corners (it covers the crop exactly).
+    # The plane's vertices lie on the rays through the crop's pixel grid (it covers the crop exactly).
     from scant_core.poses import load_cameras_json
 
     cam = load_cameras_json(project / "cameras" / "cameras.json")[view]
-    corners = np.array([tuple(v.co) for v in res.obj.data.vertices])
-    uv, z = cam.project(corners)
+    verts = np.array([tuple(v.co) for v in res.obj.data.vertices])
+    uv, z = cam.project(verts)
     x0, y0, x1, y1 = res.crop
-    assert np.abs(uv - [[x0, y1], [x1, y1], [x1, y0], [x0, y0]]).max() < 1e-4 and np.allclose(z, res.depth_mm)  # float32 vertices
+    grid = np.array([(u, v) for v in np.linspace(y0, y1, 13) for u in np.linspace(x0, x1, 13)])
+    assert np.abs(uv - grid).max() < 1e-3 and np.allclose(z, res.depth_mm)  # float32 vertices
     mat = res.obj.data.materials[0]
     links = {(l.from_socket.name, l.to_socket.name) for l in mat.node_tree.links}
     assert ("Alpha", "Alpha") in links and mat.surface_render_method == "BLENDED"
@@ -321,6 +322,35 @@ def test_wing_plane_is_transparent_off_the_wing_and_covers_it_in_its_view(addon,
     iou = (alpha & want).sum() / (alpha | want).sum()
     assert iou > 0.95, iou
     assert not alpha[y0:y1, x0:x1][~want[y0:y1, x0:x1]].mean() > 0.01  # transparent off the wing
+
+
+def test_a_fitted_wing_plane_lies_in_the_wing(addon, small_model, tmp_path):
+    """Fitted to the membrane it covers, the plane is right from other views too, not only its own."""
+    from blender_addon.postprocess import lighting, scene as sc, wing
+
+    project = small_model
+    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
+    wl = names.index("wing_left")
+    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
+               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
+    wing_mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    truth = _gt_object(project)
+    gv, gf, gl, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
+    tri = gv[gf[np.asarray(gl) == wl]]
+    wing_normal = np.linalg.svd(tri.reshape(-1, 3) - tri.reshape(-1, 3).mean(0))[2][-1]
+    cams = {c["scant_view"]: c for c in sc.import_cameras(project, link_images=False)}
+    view_plane = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=truth, name="v")
+    fitted = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=truth, orient="fit", name="f")
+    angle = lambda a: np.degrees(np.arccos(min(1.0, abs(a @ wing_normal))))  # noqa: E731
+    assert angle(fitted.normal) < 5.0 < angle(view_plane.normal)
+    # Still exact in its own view: rendered alone, it is opaque on the wing's pixels.
+    truth.hide_render = True
+    view_plane.obj.hide_render = True
+    out = lighting.render_inspection(cams[best.stem], tmp_path / "fit.png", samples=4, matte=True)
+    alpha = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)[:, :, 3] > 127
+    cut = cv2.imread(str(project / "cutouts" / f"{best.stem}.png"), cv2.IMREAD_UNCHANGED)[:, :, 3] > 0
+    want = wing_mask & cut
+    assert (alpha & want).sum() / (alpha | want).sum() > 0.95
 
 
 def test_scanner_lighting_render_matches_the_view(addon, small_model, tmp_path):

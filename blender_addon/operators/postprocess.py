@@ -84,7 +84,7 @@ class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
         x0, y0, x1, y1 = s.wing_crop
         target = context.active_object if context.active_object and context.active_object.type == "MESH" else None
         res = wing.create_wing_plane(_project(s), s.view, crop=(x0, y0, x1, y1), mesh_obj=target,
-                                     remove_vertices=s.wing_remove)
+                                     remove_vertices=s.wing_remove, orient=s.wing_orient if target else "view")
         return f"{res.obj.name}: {res.crop[2] - res.crop[0]}x{res.crop[3] - res.crop[1]} px at {res.depth_mm:.1f} mm" + (
             f", {res.removed_vertices} wing vertices removed" if s.wing_remove else "")
 

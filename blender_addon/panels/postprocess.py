@@ -30,6 +30,7 @@ class VIEW3D_PT_scant_model(_ScantPanel, bpy.types.Panel):
         box.label(text="Wing plane")
         box.prop(s, "view")
         box.prop(s, "wing_crop")
+        box.prop(s, "wing_orient")
         box.prop(s, "wing_remove")
         box.operator("scant.wing_plane")
         box = layout.box()

@@ -1,12 +1,12 @@
 """Wing planes: a wing the reconstruction cannot hold (membranes a few µm thick) as a textured plane.
 
 From one view's cut-out, the wing's pixels are cropped into an RGBA image;
-a plane perpendicular to that view's optical axis is placed at the wing's
-depth (the nearest reconstructed surface behind those pixels, else the focus
-distance) with its corners on the rays through the crop's corners, so seen
-from the source camera the plane covers exactly the wing's pixels. Its
-material takes colour and alpha from the image and renders the membrane's
-transparency.
+a plane is placed either perpendicular to that view's optical axis at the
+wing's depth (the nearest reconstructed surface behind those pixels, else the
+focus distance) or fitted to that surface, with its vertices on the rays
+through the crop's pixel grid, so seen from the source camera the plane
+covers exactly the wing's pixels. Its material takes colour and alpha from
+the image and renders the membrane's transparency.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ class WingPlane:
     image_path: Path
     crop: tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1/y1 exclusive)
     depth_mm: float
+    normal: np.ndarray  # the plane's unit normal (world), towards the source camera
+    orient: str  # "view" (faces the source camera) or "fit" (fitted to the wing's surface)
     removed_vertices: int = 0
 
 
@@ -39,34 +41,52 @@ def _camera(project: Path, view: str):
     return cams[view]
 
 
-def _wing_depth(cam, region: np.ndarray, crop, mesh_obj) -> float | None:
-    """Median over the wing's pixels of the nearest mesh vertex depth (a coarse z-buffer)."""
+def _visible_points(cam, region: np.ndarray, crop, mesh_obj, max_rays: int = 6000) -> np.ndarray:
+    """The mesh surface seen through the wing's pixels: first hits of rays through them (Embree)."""
     if mesh_obj is None:
-        return None
-    v, _ = mesh_arrays(mesh_obj)
+        return np.zeros((0, 3))
+    import trimesh
+
+    v, f = mesh_arrays(mesh_obj)
     M = np.array(mesh_obj.matrix_world)
-    uv, z = cam.project(v @ M[:3, :3].T + M[:3, 3])
-    x0, y0, x1, y1 = crop
-    c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    ok = (z > 0) & (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
-    ok[ok] &= region[r[ok] - y0, c[ok] - x0]
-    if ok.sum() < 3:
-        return None
-    zbuf = np.full(region.shape, np.inf)
-    np.minimum.at(zbuf, (r[ok] - y0, c[ok] - x0), z[ok])
-    return float(np.median(zbuf[np.isfinite(zbuf)]))
+    mesh = trimesh.Trimesh(v @ M[:3, :3].T + M[:3, 3], f, process=False)
+    rows, cols = np.nonzero(region)
+    if len(rows) > max_rays:
+        pick = np.random.default_rng(0).choice(len(rows), max_rays, replace=False)
+        rows, cols = rows[pick], cols[pick]
+    x0, y0 = crop[0], crop[1]
+    dirs = cam.pixel_rays((rows + y0).astype(float), (cols + x0).astype(float))
+    origins = np.broadcast_to(cam.center, dirs.shape)
+    loc, _, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    return np.asarray(loc)
+
+
+def _fit_plane(points: np.ndarray, camera_centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and unit normal (facing the camera) of the best plane through the points."""
+    c = points.mean(axis=0)
+    n = np.linalg.svd(points - c, full_matrices=False)[2][-1]
+    return c, (n if n @ (camera_centre - c) > 0 else -n)
 
 
 def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = None,
                       crop: tuple[int, int, int, int] | None = None, mesh_obj=None,
-                      remove_vertices: bool = False, name: str = "wing", pad: int = 2) -> WingPlane:
+                      remove_vertices: bool = False, name: str = "wing", pad: int = 2,
+                      orient: str = "view", grid: int = 12) -> WingPlane:
     """Make a textured, transparent wing plane from ``view``'s cut-out.
 
     Give either ``wing_mask`` (bool image, the wing's pixels) or ``crop``
-    (x0, y0, x1, y1: the cut-out's alpha inside it is the wing). With
+    (x0, y0, x1, y1: the cut-out's alpha inside it is the wing).
+    ``orient="view"`` places the plane facing the source camera at the wing's
+    depth; ``orient="fit"`` fits it to the mesh's surface seen in the wing's
+    pixels (the fragmented membrane), so it is right from other views too: a
+    ``grid`` x ``grid`` mesh whose vertices are where the rays through the
+    crop's pixel grid meet that plane, textured by the same pixel grid (seen
+    from the source camera it still covers exactly the wing's pixels). With
     ``remove_vertices``, mesh vertices behind the wing's pixels within a thin
-    band around the plane (the fragmented membrane) are deleted.
+    band around the plane are deleted.
     """
+    if orient not in ("view", "fit"):
+        raise PostprocessError(f"unknown wing-plane orientation {orient!r} (allowed: view, fit)")
     import cv2
 
     project = Path(bpy.path.abspath(str(project)))
@@ -102,16 +122,35 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
         raise PostprocessError(f"{tmp}: could not write the wing image (disk full or read-only?)")
     tmp.replace(image_path)
 
-    depth = _wing_depth(cam, region, (x0, y0, x1, y1), mesh_obj)
-    if depth is None:
+    seen = _visible_points(cam, region, (x0, y0, x1, y1), mesh_obj)
+    centre_cam = cam.center
+    axis = cam.R[2]  # the optical axis in world coordinates
+    if len(seen) >= 3:
+        depth = float(np.median((seen - centre_cam) @ axis))
+    else:
         depth = float(cam.t[2])  # the rotation centre's depth: the focus plane
+    point, normal = centre_cam + depth * axis, -axis
+    if orient == "fit":
+        if len(seen) < 10:
+            raise PostprocessError("fitting the wing plane needs the reconstructed wing: select the specimen mesh")
+        point, normal = _fit_plane(seen, centre_cam)
     Kinv = np.linalg.inv(cam.K)
-    corners_px = [(x0, y1), (x1, y1), (x1, y0), (x0, y0)]  # bottom-left first, counter-clockwise in the image
-    corners = [cam.R.T @ (depth * (Kinv @ np.array([u, v, 1.0])) - cam.t) for u, v in corners_px]
-    uvs = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]  # image row 0 is the texture's top
+    us, vs = np.linspace(x0, x1, grid + 1), np.linspace(y0, y1, grid + 1)
+    rays = np.array([cam.R.T @ (Kinv @ np.array([u, v, 1.0])) for v in vs for u in us])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    facing = rays @ normal
+    if orient == "fit" and np.abs(facing).min() < np.cos(np.radians(80)):
+        raise PostprocessError(f"the wing is seen almost edge-on in view {view}; fit it from a view that sees "
+                               "it face-on, or use orient='view'")
+    t = ((point - centre_cam) @ normal) / facing
+    verts = centre_cam + rays * t[:, None]
+    faces = [(j * (grid + 1) + i, j * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i)
+             for j in range(grid) for i in range(grid)]
+    # Texture coordinates from the pixel grid; image row 0 is the texture's top.
+    uvs = [((u - x0) / (x1 - x0), 1.0 - (v - y0) / (y1 - y0)) for v in vs for u in us]
 
     me = bpy.data.meshes.new(f"{name} {view}")
-    me.from_pydata([tuple(map(float, c)) for c in corners], [], [(0, 1, 2, 3)])
+    me.from_pydata(verts.tolist(), [], faces)
     uv = me.uv_layers.new(name="UVMap")
     for loop in me.loops:
         uv.data[loop.index].uv = uvs[loop.vertex_index]
@@ -122,8 +161,8 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
 
     removed = 0
     if remove_vertices and mesh_obj is not None:
-        removed = _remove_behind(mesh_obj, cam, region, (x0, y0, x1, y1), depth)
-    return WingPlane(obj, image_path, (x0, y0, x1, y1), depth, removed)
+        removed = _remove_behind(mesh_obj, cam, region, (x0, y0, x1, y1), point, normal)
+    return WingPlane(obj, image_path, (x0, y0, x1, y1), depth, normal, orient, removed)
 
 
 def _wing_material(name: str, image_path: Path):
@@ -145,17 +184,20 @@ def _wing_material(name: str, image_path: Path):
     return mat
 
 
-def _remove_behind(mesh_obj, cam, region: np.ndarray, crop, depth: float, band_fraction: float = 0.04) -> int:
-    """Delete vertices that project into the wing's pixels within a thin band around its depth."""
+def _remove_behind(mesh_obj, cam, region: np.ndarray, crop, point: np.ndarray, normal: np.ndarray,
+                   band_fraction: float = 0.04) -> int:
+    """Delete vertices that project into the wing's pixels within a thin band around its plane."""
     v, _ = mesh_arrays(mesh_obj)
     M = np.array(mesh_obj.matrix_world)
-    uv, z = cam.project(v @ M[:3, :3].T + M[:3, 3])
+    world = v @ M[:3, :3].T + M[:3, 3]
+    uv, z = cam.project(world)
     x0, y0, x1, y1 = crop
     c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
     inside = (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
     inside[inside] &= region[r[inside] - y0, c[inside] - x0]
+    depth = float((point - cam.center) @ cam.R[2])
     band = band_fraction * depth * max(x1 - x0, y1 - y0) / cam.K[0, 0] + 0.05
-    doomed = np.flatnonzero(inside & (np.abs(z - depth) < band))
+    doomed = np.flatnonzero(inside & (np.abs((world - point) @ normal) < band))
     if not len(doomed):
         return 0
     bm = bmesh.new()
