@@ -30,7 +30,8 @@ from scant_core.geometry import PinholeCamera, rot_z
 from scant_core.meshio import read_labelled_ply
 from scant_core.project import ProjectPaths, read_image
 from scant_core.reconstruct.texture import (
-    TexturedMesh, TextureOptions, TextureView, bake_texture, rasterize_atlas, sample_texture, unwrap, write_model,
+    Z_UP_TO_GLTF, TexturedMesh, TextureOptions, TextureView, bake_texture, rasterize_atlas, sample_texture, unwrap,
+    write_model,
 )
 
 SIZE = 1024
@@ -156,7 +157,9 @@ def test_write_model_round_trips(scene, baked, tmp_path):
     assert len(geoms) == 1
     g = geoms[0]
     assert len(g.faces) == len(scene["faces"])
-    np.testing.assert_allclose(g.bounds, [v.min(axis=0), v.max(axis=0)], atol=1e-4)  # millimetres, not metres
+    # Millimetres, not metres, and glTF's Y-up: (x, y, z) of the scan frame is (x, z, -y) there.
+    yup = v @ Z_UP_TO_GLTF[:3, :3].T
+    np.testing.assert_allclose(g.bounds, [yup.min(axis=0), yup.max(axis=0)], atol=1e-4)
     image = np.asarray(g.visual.material.baseColorTexture.convert("RGB"))
     assert image.shape == (SIZE, SIZE, 3)
     np.testing.assert_array_equal(image, baked.texture)

@@ -3,7 +3,8 @@
 Blender units are set to millimetres (1 unit = 1 mm, ``scale_length`` 0.001),
 so the model's coordinates are the scan's specimen frame unchanged: the pin
 along +Z through the origin. The OBJ is imported without axis conversion for
-that reason (the GLB, being glTF, would be turned Y-up).
+that reason (the GLB is in glTF's Y-up frame, and glTF readers take its
+millimetre values for metres).
 """
 
 from __future__ import annotations

@@ -754,11 +754,18 @@ def _ply_bytes(mesh: TexturedMesh) -> bytes:
     return header.encode("ascii") + va.tobytes() + fa.tobytes()
 
 
+# glTF is Y-up; the scan's frame is Z-up (the pin along +Z). Turning the GLB by -90 deg about X
+# makes viewers (and Blender's glTF importer, which turns it back) show the specimen upright.
+Z_UP_TO_GLTF = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
+
+
 def write_model(mesh: TexturedMesh, folder: Path, name: str = "specimen") -> dict[str, Path]:
     """Write <name>.glb (texture embedded), .obj + .mtl + .png, and .ply (vertex colours).
 
     Units are millimetres (glTF readers assume metres: scale by 0.001 on import
-    if a viewer needs true size). Every file is written to a temporary name and
+    if a viewer needs true size). The OBJ and PLY are in the scan's Z-up frame;
+    the GLB in glTF's Y-up one (``Z_UP_TO_GLTF``), so each format's readers see
+    the specimen upright. Every file is written to a temporary name and
     renamed, the texture before the material and the material before the OBJ,
     so a crash never leaves a half file or an OBJ that points at nothing.
     """
@@ -782,6 +789,8 @@ def write_model(mesh: TexturedMesh, folder: Path, name: str = "specimen") -> dic
     _atomic_write(out["png"], png.tobytes())
     _atomic_write(out["mtl"], _mtl_text(name).encode("utf-8"))
     _atomic_write(out["obj"], _obj_text(mesh, name).encode("utf-8"))
-    _atomic_write(out["glb"], mesh.to_trimesh().export(file_type="glb"))
+    glb = mesh.to_trimesh()
+    glb.apply_transform(Z_UP_TO_GLTF)
+    _atomic_write(out["glb"], glb.export(file_type="glb"))
     _atomic_write(out["ply"], _ply_bytes(mesh))
     return out
