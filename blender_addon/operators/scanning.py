@@ -16,6 +16,15 @@ class _HardwareOperator(ScantOperator):
     bl_options = {"REGISTER"}  # moving motors and taking pictures cannot be undone
 
 
+def _redraw() -> None:
+    """Redraw the 3D views (the sidebar): timers run without a screen in their context."""
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm else []:
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
 def _show_positions(s, dev) -> None:
     p = dev.scanner.position()
     s.pos_x, s.pos_y, s.pos_z = p.x, p.y, p.z
@@ -146,8 +155,7 @@ class SCANT_OT_live_view(_HardwareOperator, bpy.types.Operator):
                 except scant_errors() as exc:
                     st.live, st.status = False, str(exc).splitlines()[0]
                     return None
-                for area in bpy.context.screen.areas if bpy.context.screen else []:
-                    area.tag_redraw()
+                _redraw()
                 return st.live_interval
 
             bpy.app.timers.register(tick, first_interval=s.live_interval)
@@ -253,8 +261,7 @@ class SCANT_OT_start_scan(_HardwareOperator, bpy.types.Operator):
 
         def tick():
             alive = sess.pump(scene.scant)
-            for area in bpy.context.screen.areas if bpy.context.screen else []:
-                area.tag_redraw()
+            _redraw()
             return 0.25 if alive else None
 
         bpy.app.timers.register(tick, first_interval=0.25)
