@@ -75,20 +75,21 @@ def main() -> int:
             s = process_project(p)
             assert not s.failed, s.failed
         anchor = time.perf_counter() - t
-        rows.append(("scant process, one project after another", anchor))
+        rows.append(("scant process, one project after another", anchor, anchor))
         for workers in (1, 2):
             ps = fresh(f"batch{workers}")
             t = time.perf_counter()
             r = run_batch(ps, BatchOptions(workers=workers, stages=("stack", "mask")))
             dt = time.perf_counter() - t
             assert r.count("failed") == 0, r.summary()
-            rows.append((f"scant batch, LocalCluster {workers} worker{'s' if workers > 1 else ''}", dt))
+            busy = sum(o.seconds for o in r.outcomes)  # time inside the tasks, summed over the workers
+            rows.append((f"scant batch, LocalCluster {workers} worker{'s' if workers > 1 else ''}", dt, busy))
         tab = Table(title=f"{args.projects} projects x {args.views_y} views x {args.slices} slices at "
                           f"{args.width} x {args.width * 3 // 4} (stack + mask), same run")
-        for c in ("run", "wall s", "views / min", "vs scant process"):
+        for c in ("run", "wall s", "views / min", "vs scant process", "task s / view"):
             tab.add_column(c, justify="right" if c != "run" else "left")
-        for name, dt in rows:
-            tab.add_row(name, f"{dt:.1f}", f"{views / dt * 60:.1f}", f"{anchor / dt:.2f}x")
+        for name, dt, busy in rows:
+            tab.add_row(name, f"{dt:.1f}", f"{views / dt * 60:.1f}", f"{anchor / dt:.2f}x", f"{busy / views:.2f}")
         console.print(tab)
         console.print(f"per view (sequential): {anchor / views:.2f} s for stacking and masking "
                       f"{args.slices} slices at {args.width} px")
