@@ -90,13 +90,12 @@ def test_pin_removal_on_a_reconstruction(addon, small_model):
     from blender_addon.postprocess import scene as sc
 
     obj = sc.import_model(small_model)
-    v0, _ = pm.mesh_arrays(obj)
     res = pm.remove_pin(obj)
     assert len(res.pin.cuts) >= 1 and res.removed_vertices > 20
-    assert pm.is_watertight(obj) or pm.fill_holes(obj) >= 0 and pm.is_watertight(obj)
+    assert pm.is_watertight(obj)  # the cut is closed as part of the removal
     gv, gf, gl, names = read_labelled_ply(small_model / "ground_truth" / "specimen.ply")
     truth = trimesh.Trimesh(gv, gf, process=False)
-    _, dist, tri = trimesh.proximity.closest_point(truth, res.removed_points)
+    _, _, tri = trimesh.proximity.closest_point(truth, res.removed_points)
     # Removed vertices are the pin's: nearest the true pin, or right at the axis.
     near_pin = np.asarray(gl)[tri] == names.index("pin")
     r = np.hypot(res.removed_points[:, 0], res.removed_points[:, 1])
@@ -284,6 +283,15 @@ def test_rig_moves_each_segment_rigidly(addon, specimen, tmp_path):
     assert moved[owner == "abdomen"].mean() > 0.99 and not moved[owner == "head"].any()
 
 
+def best_wing_view(project):
+    """The view that sees most of the left wing: its name, the wing's pixels, the wing's label index."""
+    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
+    wl = names.index("wing_left")
+    best = max((project / "ground_truth" / "labels").glob("*.png"),
+               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
+    return best.stem, cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl, wl
+
+
 def _gt_object(project):
     v, f, _, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
     return mesh_object("truth", v, f)
@@ -293,12 +301,7 @@ def test_wing_plane_is_transparent_off_the_wing_and_covers_it_in_its_view(addon,
     from blender_addon.postprocess import lighting, scene as sc, wing
 
     project = small_model
-    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
-    wl = names.index("wing_left")
-    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
-               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
-    view = best.stem
-    wing_mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    view, wing_mask, _ = best_wing_view(project)
     assert wing_mask.sum() > 200
     cams = {c["scant_view"]: c for c in sc.import_cameras(project, link_images=False)}
     res = wing.create_wing_plane(project, view, wing_mask=wing_mask)
@@ -329,26 +332,22 @@ def test_a_fitted_wing_plane_lies_in_the_wing(addon, small_model, tmp_path):
     from blender_addon.postprocess import lighting, scene as sc, wing
 
     project = small_model
-    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
-    wl = names.index("wing_left")
-    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
-               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
-    wing_mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    view, wing_mask, wl = best_wing_view(project)
     truth = _gt_object(project)
     gv, gf, gl, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
     tri = gv[gf[np.asarray(gl) == wl]]
     wing_normal = np.linalg.svd(tri.reshape(-1, 3) - tri.reshape(-1, 3).mean(0))[2][-1]
     cams = {c["scant_view"]: c for c in sc.import_cameras(project, link_images=False)}
-    view_plane = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=truth, name="v")
-    fitted = wing.create_wing_plane(project, best.stem, wing_mask=wing_mask, mesh_obj=truth, orient="fit", name="f")
+    view_plane = wing.create_wing_plane(project, view, wing_mask=wing_mask, mesh_obj=truth, name="v")
+    fitted = wing.create_wing_plane(project, view, wing_mask=wing_mask, mesh_obj=truth, orient="fit", name="f")
     angle = lambda a: np.degrees(np.arccos(min(1.0, abs(a @ wing_normal))))  # noqa: E731
     assert angle(fitted.normal) < 5.0 < angle(view_plane.normal)
     # Still exact in its own view: rendered alone, it is opaque on the wing's pixels.
     truth.hide_render = True
     view_plane.obj.hide_render = True
-    out = lighting.render_inspection(cams[best.stem], tmp_path / "fit.png", samples=4, matte=True)
+    out = lighting.render_inspection(cams[view], tmp_path / "fit.png", samples=4, matte=True)
     alpha = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)[:, :, 3] > 127
-    cut = cv2.imread(str(project / "cutouts" / f"{best.stem}.png"), cv2.IMREAD_UNCHANGED)[:, :, 3] > 0
+    cut = cv2.imread(str(project / "cutouts" / f"{view}.png"), cv2.IMREAD_UNCHANGED)[:, :, 3] > 0
     want = wing_mask & cut
     assert (alpha & want).sum() / (alpha | want).sum() > 0.95
 
@@ -441,16 +440,12 @@ def test_wing_fragments_can_be_removed(addon, small_model):
     from blender_addon.postprocess import wing
 
     project = small_model
-    names = json.loads((project / "ground_truth" / "specimen.json").read_text())["labels"]
-    wl = names.index("wing_left")
-    best = max((p for p in (project / "ground_truth" / "labels").glob("*.png")),
-               key=lambda p: (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) == wl).sum())
-    mask = cv2.imread(str(best), cv2.IMREAD_GRAYSCALE) == wl
+    view, mask, wl = best_wing_view(project)
     obj = _gt_object(project)
     n0 = len(obj.data.vertices)
     gv, gf, gl, _ = read_labelled_ply(project / "ground_truth" / "specimen.ply")
     wing_verts = np.unique(gf[np.asarray(gl) == wl])
-    res = wing.create_wing_plane(project, best.stem, wing_mask=mask, mesh_obj=obj, remove_vertices=True)
+    res = wing.create_wing_plane(project, view, wing_mask=mask, mesh_obj=obj, remove_vertices=True)
     assert res.removed_vertices > 0 and len(obj.data.vertices) == n0 - res.removed_vertices
     # Only the wing went: what is left of the wing's vertices is what the view does not see of it.
     from blender_addon.postprocess.mesh import mesh_arrays

@@ -32,7 +32,6 @@ class DomeOptions:
     grey: float = 0.6  # the domes' matte albedo
     ring_latitude_deg: float = 35.0
     led_strength: float = 5.0  # emission strength of the diffusers
-    samples: int = 32
 
 
 def _material(name: str, kind: str, value) -> bpy.types.Material:

@@ -70,12 +70,6 @@ class PinModel:
             out |= (r < (c.radius if margin is None else margin)) & ((h - c.height) * c.direction > 0)
         return out
 
-    def to_dict(self) -> dict:
-        return {"axis_point": self.axis_point.tolist(), "axis_direction": self.axis_direction.tolist(),
-                "radius_mm": self.radius_mm,
-                "cuts": [{"height_mm": c.height, "side": "above" if c.direction > 0 else "below",
-                          "radius_mm": c.radius} for c in self.cuts]}
-
 
 def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     u = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
