@@ -92,7 +92,8 @@ def main() -> int:
     w_rec, r_rec = run_measured(py + ["reconstruct", str(root)])
     ours = evaluate_project(root)
     rec = json.loads((root / "model" / "reconstruction.json").read_text())
-    rows.append(("scant (hull + photo-consistency)", w_poses, w_rec, max(r_poses, r_rec), ours["mesh"], rec))
+    rows.append(("scant (hull + free-space carving + photo-consistency)", w_poses, w_rec, max(r_poses, r_rec),
+                 ours["mesh"], rec))
     shutil.move(str(root / "model"), str(tmp / "model_full"))
     w_hull, r_hull = run_measured(py + ["reconstruct", str(root), "--hull-only"])
     hull = evaluate_project(root)

@@ -1,6 +1,7 @@
 """Make the pictures in docs/ from the project's own synthetic scanner.
 
-    .venv/bin/python docs/make_figures.py
+    .venv/bin/python docs/make_figures.py                    # all but the carving figure's long run
+    .venv/bin/python docs/make_figures.py carving /tmp/r72   # a processed scan with cameras
 """
 
 from __future__ import annotations
@@ -260,13 +261,59 @@ def reconstruction_figures() -> list[Path]:
     return [main, cams_fig]
 
 
+def carving_figure(project: Path | None = None) -> Path:
+    """Cross-sections through the truth, the model without free-space carving, and with it.
+
+    ``project``: a processed synthetic scan with cameras (default /tmp/r72, the 72-view benchmark
+    scan made by ``benchmarks/reconstruction.py``); both geometries are built here (minutes).
+    """
+    import trimesh
+
+    from scant_core.meshio import read_labelled_ply
+    from scant_core.project import ProjectPaths, read_image
+    from scant_core.reconstruct.model import ReconstructOptions, _read_mask, _rgb8, _views, build_geometry
+
+    root = Path(project or "/tmp/r72")
+    views = _views(ProjectPaths(root))
+    masks = [_read_mask(v.mask, v.camera) for v in views]
+    images = [_rgb8(read_image(v.image)) for v in views]
+    models = {}
+    for key, carve in (("without", False), ("with", True)):
+        opt = ReconstructOptions()
+        if not carve:
+            opt.carve = None
+        v, f, *_ = build_geometry([x.camera for x in views], masks, images, opt)
+        models[key] = trimesh.Trimesh(v, f, process=False)
+    gv, gf, _, _ = read_labelled_ply(root / "ground_truth" / "specimen.ply")
+    truth = trimesh.Trimesh(gv, gf, process=False)
+    scale, size = 70.0, (330, 420)
+    rows = []
+    for key in ("without", "with"):
+        panels = []
+        for x in (-3.0, -6.0, -9.0):
+            img = np.full(size + (3,), 255, np.uint8)
+            for mesh, colour in ((truth, (0, 0, 0)), (models[key], (200, 30, 30))):
+                sec = mesh.section(plane_origin=[x, 0, 0], plane_normal=[1, 0, 0])
+                for e in (sec.entities if sec is not None else []):
+                    pts = sec.vertices[e.points]
+                    poly = np.c_[size[1] / 2 + pts[:, 1] * scale, 0.62 * size[0] - pts[:, 2] * scale]
+                    cv2.polylines(img, [poly.astype(np.int32)], False, colour, 1, cv2.LINE_AA)
+            panels.append(label(img, f"x = {x:g} mm, {key} carving"))
+        rows.append(np.hstack(panels))
+    out = OUT / "reconstruction-carving.jpg"
+    cv2.imwrite(str(out), np.vstack(rows)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return out
+
+
 if __name__ == "__main__":
     OUT.mkdir(parents=True, exist_ok=True)
-    which = set(sys.argv[1:])
+    which = {a for a in sys.argv[1:] if not a.startswith("/")}
+    paths = [Path(a) for a in sys.argv[1:] if a.startswith("/")]
     figures = {"synthetic": synthetic_stack_figure, "dof": depth_of_field_figure, "stacking": stacking_figure,
-               "masking": masking_figure, "reconstruction": reconstruction_figures}
+               "masking": masking_figure, "reconstruction": reconstruction_figures,
+               "carving": lambda: carving_figure(paths[0] if paths else None)}
     for name, make in figures.items():
-        if not which or name in which:
+        if (not which and name != "carving") or name in which:
             out = make()
             for p in out if isinstance(out, list) else [out]:
                 print("wrote", p)

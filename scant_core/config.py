@@ -414,6 +414,8 @@ class ReconstructionOptions(_Model):
         384, description="Visual-hull cells along the specimen's longest side (rounded up to 16 x 2^k: 384 -> 512).")
     mask_dilate_px: Annotated[int, Field(ge=0, le=10)] = Field(
         1, description="Masks are grown by this much first: a missed pixel would cut real geometry away.")
+    free_space_carving: bool = Field(
+        True, description="Carve what the views see through the hull (concavities no silhouette shows).")
     photo_rounds: Annotated[int, Field(ge=0, le=10)] = Field(
         4, description="Photo-consistency rounds after the hull (0: the visual hull only).")
     faces: Annotated[int, Field(ge=1000, le=2_000_000)] = Field(

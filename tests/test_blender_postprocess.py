@@ -96,10 +96,11 @@ def test_pin_removal_on_a_reconstruction(addon, small_model):
     gv, gf, gl, names = read_labelled_ply(small_model / "ground_truth" / "specimen.ply")
     truth = trimesh.Trimesh(gv, gf, process=False)
     _, _, tri = trimesh.proximity.closest_point(truth, res.removed_points)
-    # Removed vertices are the pin's: nearest the true pin, or right at the axis.
+    # Removed vertices are the pin's: nearest the true pin, or within the radius the model's pin
+    # has at a cut (a reconstruction's pin is fatter where it meets the body).
     near_pin = np.asarray(gl)[tri] == names.index("pin")
     r = np.hypot(res.removed_points[:, 0], res.removed_points[:, 1])
-    assert np.all(near_pin | (r < 1.2 * res.pin.radius_mm))
+    assert np.all(near_pin | (r < 1.2 * max(c.radius for c in res.pin.cuts)))
 
 
 def test_no_pin_is_a_clear_error(addon):

@@ -59,6 +59,99 @@ def test_hull_contains_the_specimen_and_fits_it_closely(small_scan, inputs, trut
     assert inside.mean() > 0.995 and np.percentile(d[~inside], 99) < 2 * hull.voxel_mm  # ... none far outside
 
 
+def _truth_points(truth, n=4000, seed=3):
+    mesh, labels, names = truth
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return pts[np.asarray(labels)[face] != names.index("pin")]  # the pin runs out of the frame
+
+
+def test_what_a_view_does_not_frame_is_not_carved_by_it(small_scan, truth):
+    # At steep pitches the abdomen's tip can leave the frame; that view must not cut it off.
+    import dataclasses
+
+    from scant_core.evaluate import surface_distances
+
+    poses = estimate_poses(small_scan)
+    masks = [cv2.imread(str(ProjectPaths(small_scan).gt_mask(v.view)), cv2.IMREAD_GRAYSCALE) for v in poses.views]
+    cams = [v.camera for v in poses.views]
+    c0, w = cams[0], cams[0].width
+    # The same camera with its frame moved half a width to the right: the left half of the
+    # specimen it saw is now outside the frame.
+    K = c0.K.copy()
+    K[0, 2] -= w // 2
+    cams[0] = dataclasses.replace(c0, K=K)
+    m0 = np.zeros_like(masks[0])
+    m0[:, : w - w // 2] = masks[0][:, w // 2:]
+    assert masks[0][:, : w // 2].any()  # something really left the frame
+    masks[0] = m0
+    hull = visual_hull(cams, masks, HullOptions(resolution=256))
+    h = trimesh.Trimesh(hull.vertices, hull.faces)
+    pts = _truth_points(truth)
+    inside = h.contains(pts) | (surface_distances(pts, h) < 2 * hull.voxel_mm)
+    assert inside.mean() > 0.995, inside.mean()
+
+
+@pytest.fixture(scope="module")
+def cup_views():
+    """A textured block with a round pocket in its top, seen from 32 gimbal views (all in focus).
+
+    No silhouette ever shows the pocket, so the visual hull fills it; the views from above
+    look into it.
+    """
+    from conftest import small_scan_config
+
+    from scant_core.synthetic import SyntheticCamera
+    from scant_core.synthetic.specimen import Material, Specimen
+
+    cfg = small_scan_config(views_x=(-40.0, 50.0, 30.0), step_y=45.0, size=(512, 384), slices=3)
+    pocket = trimesh.creation.cylinder(radius=3.0, height=5.0, sections=48).apply_translation([0, 0, 4.0])
+    cup = trimesh.creation.box(extents=[12.0, 12.0, 8.0]).difference(pocket)
+    sp = Specimen(np.asarray(cup.vertices), np.asarray(cup.faces), np.zeros(len(cup.faces), int), ["block"],
+                  [Material((0.40, 0.28, 0.16), contrast=0.65, frequency=1.0)])
+    sc = SyntheticCamera(cfg, sp)
+    z = cfg.slices()[1]
+    cams, greys, masks = [], [], []
+    for x in (-40.0, -10.0, 20.0, 50.0):
+        for y in np.arange(0.0, 360.0, 45.0):
+            cam = sc.camera(x, y, z)
+            img = sc.all_in_focus(x, y, z).image
+            cams.append(cam)
+            greys.append(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / np.iinfo(img.dtype).max)
+            masks.append(sc.coverage(cam, samples=1)[0])
+    return cup, cams, greys, masks
+
+
+def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matter(cup_views):
+    from scant_core.evaluate import surface_distances
+    from scant_core.reconstruct.carve import CarveOptions, CarveView, carve_free_space
+    from scant_core.reconstruct.hull import field_to_mesh, hull_field
+
+    cup, cams, greys, masks = cup_views
+    hf = hull_field(cams, masks, HullOptions(resolution=128))
+    # The default search (8 % of the box) suits an insect's concavities; this pocket is 2.5 mm
+    # deep, and deeper along an oblique ray.
+    carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cams, greys, masks)],
+                              CarveOptions(search_mm=6.0))
+    inside = hf.values < 0
+    gone = inside & (carved.field.values >= 0)
+    centres = hf.centres(np.argwhere(inside))
+    was_carved = gone[inside]
+    # The pocket (radius 3, floor 1.5 mm below the top at z = 4): most of it is opened ...
+    r = np.hypot(centres[:, 0], centres[:, 1])
+    in_pocket = (r < 2.8) & (centres[:, 2] > 1.5 + 2 * hf.voxel_mm) & (centres[:, 2] < 4.0)
+    assert in_pocket.sum() > 1000 and was_carved[in_pocket].mean() > 0.5, was_carved[in_pocket].mean()
+    # ... and almost nothing of the block: what was carved is empty in truth, at most a voxel
+    # short of the true surface.
+    cut = centres[was_carved]
+    real = cup.contains(cut)
+    assert real.mean() < 0.01, real.mean()
+    assert np.all(surface_distances(cut[real], cup) < 1.5 * hf.voxel_mm)
+    v_hull = trimesh.Trimesh(*field_to_mesh(hf)).volume
+    v_carved = trimesh.Trimesh(*field_to_mesh(carved.field)).volume
+    assert v_carved - cup.volume < 0.8 * (v_hull - cup.volume)
+    assert carved.rounds[0]["carved_cells"] == int(gone.sum())
+
+
 def test_photo_consistency_moves_the_hull_towards_the_truth(small_scan, inputs, truth):
     from scant_core.project import read_image
     from scant_core.reconstruct.cleanup import CleanupOptions, clean_mesh

@@ -65,16 +65,26 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
              preservenormal=True, qualitythr=0.5, planarquadric=True)
     # Decimation (and a hull's pinched spots) can leave non-manifold edges; removing them opens holes,
     # and a hole whose fill would self-intersect is left open by default. Repeat until closed.
-    for attempt in range(4):
+    # A hole whose rim touches itself is never closed as it is: after the first attempt, the faces
+    # round any rim left are removed too, so the next fill sees a simple loop.
+    for attempt in range(6):
         topo = ms.get_topological_measures()
         if topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0 \
                 and topo["boundary_edges"] == 0:
             break
+        if attempt and topo["boundary_edges"]:
+            ms.compute_selection_from_mesh_border()
+            ms.apply_selection_dilatation()
+            step(f"open stubborn hole rims ({attempt + 1})", ms.meshing_remove_selected_faces)
+            ms.set_selection_none()
         step(f"repair non-manifold edges ({attempt + 1})", ms.meshing_repair_non_manifold_edges)
         step(f"repair non-manifold vertices ({attempt + 1})", ms.meshing_repair_non_manifold_vertices)
         step(f"close holes ({attempt + 1})", ms.meshing_close_holes, maxholesize=opt.max_hole_edges * (attempt + 1),
              newfaceselected=False, selfintersection=attempt == 0)
         step(f"remove unreferenced vertices ({attempt + 1})", ms.meshing_remove_unreferenced_vertices)
+    if len(steps) and steps[-1]["step"].startswith("remove unreferenced"):  # repairs leave slivers behind
+        step("remove small components (after repairs)", ms.meshing_remove_connected_component_by_diameter,
+             mincomponentdiag=pymeshlab.PercentageValue(opt.min_component_fraction * 100), removeunref=True)
     m = ms.current_mesh()
     v, f = m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
     tm = trimesh.Trimesh(v, f, process=False)

@@ -35,6 +35,7 @@ class HullOptions:
     resolution: int = 384  # finest cells along the box's longest side, rounded up to coarse_cells * 2^k (512)
     dilate_px: int = 1
     coarse_cells: int = 16  # cells along the side of the first (bounding) grid
+    min_framed: float = 0.75  # fraction of the views that must frame a cell for it to be kept
 
 
 @dataclass
@@ -79,8 +80,9 @@ class _View:
         self.cam = camera
         self.sdf = signed_distance(mask, dilate_px)
         self.f = float(camera.K[0, 0])
-        # What a view does not frame counts as outside (see classify): the scanner frames the whole
-        # specimen in every view, and only the pin runs out of the frame (the hull cuts it there).
+        # What a view does not frame, it knows nothing about (NaN in classify): at steep pitches the
+        # abdomen's tip can leave the frame. Cells too few views frame count as outside instead
+        # (HullOptions.min_framed): the pin runs out of every frame, and is cut where most lose it.
 
     def classify(self, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Per cell: signed distance (px) at its centre and its projected radius (px)."""
@@ -90,22 +92,26 @@ class _View:
         v = pc[:, 1] / z * self.cam.K[1, 1] + self.cam.K[1, 2] - 0.5
         h, w = self.sdf.shape
         inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > radius)
-        d = np.full(len(centres), 1e6, np.float32)
+        d = np.full(len(centres), np.nan, np.float32)
         if inside.any():
             d[inside] = sample_bilinear(self.sdf, u[inside], v[inside])
         rad = self.f * radius / np.maximum(z - radius, 1e-6)
         return d, rad, z
 
 
-def _carve(views: list[_View], centres: np.ndarray, half: float):
-    """Split cells into outside (any view), inside (every view) and unknown."""
+def _carve(views: list[_View], centres: np.ndarray, half: float, min_framed: float):
+    """Split cells into outside (any view that frames them), inside (every such view) and unknown."""
     radius = half * np.sqrt(3.0)
     outside = np.zeros(len(centres), bool)
     inside = np.ones(len(centres), bool)
+    framed = np.zeros(len(centres), np.int32)
     for view in views:
         d, rad, _ = view.classify(centres, radius)
-        outside |= d > rad + 0.75  # + the distance transform's and the bilinear lookup's slack
-        inside &= d < -(rad + 0.75)
+        seen = ~np.isnan(d)
+        framed += seen
+        outside |= seen & (d > rad + 0.75)  # + the distance transform's and the bilinear lookup's slack
+        inside &= ~seen | (d < -(rad + 0.75))
+    outside |= framed < min_framed * len(views)
     return outside, inside & ~outside
 
 
@@ -125,7 +131,7 @@ def _scene_cube(views: list[_View]) -> tuple[np.ndarray, float]:
     return np.zeros(3), half
 
 
-def _octree(views: list[_View], centre: np.ndarray, half_side: float, cells0: int, levels: int):
+def _octree(views: list[_View], centre: np.ndarray, half_side: float, cells0: int, levels: int, min_framed: float):
     """Carve down ``levels`` splits; returns the finest unknown cells, the inside cells per level, sizes."""
     step = 2 * half_side / cells0
     ax = (np.arange(cells0) + 0.5) * step - half_side
@@ -134,7 +140,7 @@ def _octree(views: list[_View], centre: np.ndarray, half_side: float, cells0: in
     full: list[tuple[np.ndarray, float]] = []
     counts = []
     for lvl in range(levels + 1):
-        outside, inside = _carve(views, centres, half)
+        outside, inside = _carve(views, centres, half, min_framed)
         counts.append((len(centres), int(inside.sum()), int(outside.sum())))
         if inside.any():
             full.append((centres[inside], half))
@@ -145,11 +151,46 @@ def _octree(views: list[_View], centre: np.ndarray, half_side: float, cells0: in
         half /= 2.0
 
 
+@dataclass
+class HullField:
+    """The hull as a sampled field (mm, positive outside) on a cubic grid with one cell of margin."""
+    values: np.ndarray  # (n + 2)^3 float32, clipped to +-voxel
+    origin: np.ndarray  # mm; grid index j + 1 samples the centre of cell j
+    voxel_mm: float
+    bounds: np.ndarray
+    timings: dict
+    cells: dict
+
+    def centres(self, index: np.ndarray) -> np.ndarray:
+        """Cell centres in mm of grid indices (k, 3)."""
+        return self.origin + (np.asarray(index, np.float64) - 0.5) * self.voxel_mm
+
+
+def field_to_mesh(hf: HullField) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes at the field's zero level, outward-facing triangles in mm."""
+    from skimage.measure import marching_cubes
+
+    if hf.values.min() >= 0:
+        raise ReconstructionError("the visual hull is empty at this resolution")
+    verts, faces, _, _ = marching_cubes(-hf.values, level=0.0, spacing=(hf.voxel_mm,) * 3)
+    verts = verts + hf.origin - 0.5 * hf.voxel_mm  # grid index j + 1 samples the centre of cell j
+    return verts.astype(np.float64), faces[:, ::-1].astype(np.int64)  # marching cubes faces inwards
+
+
 def visual_hull(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
                 options: HullOptions | None = None) -> HullResult:
     """The visual hull of masks seen by calibrated cameras, as a triangle mesh in mm."""
-    from skimage.measure import marching_cubes
+    hf = hull_field(cameras, masks, options)
+    t = time.perf_counter()
+    verts, faces = field_to_mesh(hf)
+    timings = dict(hf.timings, marching_cubes=time.perf_counter() - t)
+    timings["total"] += timings["marching_cubes"]
+    return HullResult(verts, faces, hf.voxel_mm, hf.bounds, timings, hf.cells)
 
+
+def hull_field(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
+               options: HullOptions | None = None) -> HullField:
+    """The visual hull's signed field (see the module docstring), before meshing."""
     opt = options or HullOptions()
     if len(cameras) != len(masks):
         raise ReconstructionError(f"{len(cameras)} cameras but {len(masks)} masks")
@@ -160,7 +201,7 @@ def visual_hull(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
     t_sdf = time.perf_counter()
     # Pass 1: the specimen's bounding box from a coarse carving of the whole framed cube.
     centre, half_side = _scene_cube(views)
-    unknown, full, half, _ = _octree(views, centre, half_side, opt.coarse_cells, 4)
+    unknown, full, half, _ = _octree(views, centre, half_side, opt.coarse_cells, 4, opt.min_framed)
     pts = np.concatenate([unknown] + [c for c, _ in full]) if (len(unknown) or full) else np.empty((0, 3))
     if not len(pts):
         raise ReconstructionError("the masks leave nothing: every cell is outside some view's mask "
@@ -172,7 +213,8 @@ def visual_hull(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
     n = opt.coarse_cells * 2 ** levels
     voxel = side / n
     origin = (lo + hi) / 2.0 - side / 2.0
-    unknown, full, half, counts = _octree(views, origin + side / 2.0, side / 2.0, opt.coarse_cells, levels)
+    unknown, full, half, counts = _octree(views, origin + side / 2.0, side / 2.0, opt.coarse_cells, levels,
+                                          opt.min_framed)
     t_carve = time.perf_counter()
     # Dense field on the finest grid (+1 voxel outside, -1 inside), exact values on unknown cells.
     field_ = np.full((n + 2, n + 2, n + 2), voxel, np.float32)  # one voxel of margin: closed surfaces
@@ -196,17 +238,11 @@ def visual_hull(cameras: Sequence[PinholeCamera], masks: Sequence[np.ndarray],
         worst = np.full(len(unknown), -np.inf, np.float32)
         for view in views:
             d, _, z = view.classify(unknown, 0.0)
-            worst = np.maximum(worst, d * z / view.f)  # px -> mm at the cell's depth
+            worst = np.fmax(worst, d * z / view.f)  # px -> mm at the cell's depth; NaN: not framed
         i = index(unknown)
         field_[i[:, 0], i[:, 1], i[:, 2]] = np.clip(worst, -voxel, voxel)
     t_field = time.perf_counter()
-    if field_.min() >= 0:
-        raise ReconstructionError("the visual hull is empty at this resolution")
-    verts, faces, _, _ = marching_cubes(-field_, level=0.0, spacing=(voxel,) * 3)
-    verts = verts + origin - 0.5 * voxel  # grid index j + 1 samples the centre of cell j
-    faces = faces[:, ::-1].copy()  # marching cubes on occupancy faces inwards
-    t_mc = time.perf_counter()
-    return HullResult(verts.astype(np.float64), faces.astype(np.int64), voxel, np.array([lo, hi]),
-                      {"distance_fields": t_sdf - t0, "carve": t_carve - t_sdf, "field": t_field - t_carve,
-                       "marching_cubes": t_mc - t_field, "total": t_mc - t0},
-                      {"levels": counts, "finest": n})
+    return HullField(field_, origin, voxel, np.array([lo, hi]),
+                     {"distance_fields": t_sdf - t0, "carve": t_carve - t_sdf, "field": t_field - t_carve,
+                      "total": t_field - t0},
+                     {"levels": counts, "finest": n})

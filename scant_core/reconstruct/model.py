@@ -1,7 +1,8 @@
 """`scant reconstruct`: masks and poses to a textured mesh in model/, on the CPU.
 
-Stages: visual hull (octree carving) → clean-up → photo-consistency → final
-clean-up and decimation → UV atlas and texture baked from the EDOF images →
+Stages: visual hull (octree carving) → free-space carving (what the views see
+through the hull) → clean-up and decimation → photo-consistency → final
+clean-up → UV atlas and texture baked from the EDOF images →
 model/specimen.{glb,obj,ply} in millimetres, plus model/reconstruction.json
 recording what each stage did and how long it took.
 """
@@ -21,7 +22,8 @@ from ..config import ScanConfig, load_config
 from ..geometry import PinholeCamera
 from ..project import ProjectPaths, read_image, write_json
 from .cleanup import CleanupOptions, clean_mesh
-from .hull import HullOptions, ReconstructionError, visual_hull
+from .carve import CarveOptions, CarveView, carve_free_space
+from .hull import HullOptions, ReconstructionError, field_to_mesh, hull_field
 from .photo import PhotoOptions, PhotoView, refine_surface
 
 
@@ -32,6 +34,7 @@ class ReconstructOptions:
     # closed, manifold topology of the cleaned hull is then what the model keeps (decimating a
     # photo-refined surface made non-manifold folds).
     cleanup: CleanupOptions = field(default_factory=CleanupOptions)
+    carve: CarveOptions | None = field(default_factory=CarveOptions)  # None: no free-space carving
     photo: PhotoOptions | None = field(default_factory=PhotoOptions)  # None: the visual hull only
     final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
     texture_px: int = 2048
@@ -40,6 +43,7 @@ class ReconstructOptions:
     def from_config(cls, config: ScanConfig) -> "ReconstructOptions":
         rc = config.reconstruction
         return cls(hull=HullOptions(resolution=rc.resolution, dilate_px=rc.mask_dilate_px),
+                   carve=CarveOptions() if rc.free_space_carving else None,
                    photo=PhotoOptions(rounds=rc.photo_rounds) if rc.photo_rounds else None,
                    cleanup=CleanupOptions(target_faces=rc.faces), texture_px=rc.texture_px)
 
@@ -113,53 +117,65 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     if options is None:
         options = ReconstructOptions.from_config(load_config(paths.config))
     t0 = time.perf_counter()
-    timings = {}
     views = _views(paths)
     masks = [_read_mask(v.mask, v.camera) for v in views]
-    say(f"visual hull from {len(views)} views")
-    hull = visual_hull([v.camera for v in views], masks, options.hull)
-    timings["hull"] = hull.timings["total"]
+    images = [_rgb8(read_image(v.image)) for v in views]
+    verts, faces, record, timings, watertight = build_geometry([v.camera for v in views], masks, images, options, say)
+    say("UV atlas and texture")
     t = time.perf_counter()
-    clean = clean_mesh(hull.vertices, hull.faces, options.cleanup)
+    tviews = [TextureView(v.camera, img, m, v.name) for v, img, m in zip(views, images, masks)]
+    textured = bake_texture(verts, faces, tviews, TextureOptions(size=options.texture_px))
+    timings["texture"] = time.perf_counter() - t
+    written = write_model(textured, paths.root / "model")
+    timings["total"] = time.perf_counter() - t0
+    record.update(faces=len(faces), vertices=len(verts), watertight=watertight,
+                  texture={"size": options.texture_px, "coverage": textured.coverage}, units="mm",
+                  timings_s={k: round(v, 2) for k, v in timings.items()},
+                  options=json.loads(json.dumps(asdict(options), default=str)))
+    written["record"] = write_json(paths.root / "model" / "reconstruction.json", record)
+    return ReconstructionResult(written, len(verts), len(faces), watertight, len(views), timings, record)
+
+
+def build_geometry(cameras: list[PinholeCamera], masks: list[np.ndarray], images: list[np.ndarray],
+                   options: ReconstructOptions, say: Callable[[str], None] = lambda s: None):
+    """Hull, free-space carving, clean-up, photo-consistency, final clean-up: (verts, faces, record, timings,
+    watertight)."""
+    timings: dict = {}
+    say(f"visual hull from {len(cameras)} views")
+    hf = hull_field(cameras, masks, options.hull)
+    record: dict = {"views": len(cameras), "hull": {"voxel_mm": hf.voxel_mm, "bounds_mm": hf.bounds.tolist(),
+                                                    "timings_s": hf.timings}}
+    greys = [cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for img in images]
+    if options.carve is not None and options.carve.rounds:
+        say("free-space carving")
+        carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.carve)
+        hf = carved.field
+        record["carve"] = carved.rounds
+        timings["carve"] = carved.seconds
+    t = time.perf_counter()
+    verts, faces = field_to_mesh(hf)
+    timings["hull"] = hf.timings["total"] + time.perf_counter() - t
+    record["hull"]["faces"] = len(faces)
+    t = time.perf_counter()
+    clean = clean_mesh(verts, faces, options.cleanup)
     timings["cleanup"] = time.perf_counter() - t
-    record = {"views": len(views), "hull": {"voxel_mm": hull.voxel_mm, "faces": len(hull.faces),
-                                            "bounds_mm": hull.bounds.tolist(), "timings_s": hull.timings},
-              "cleanup": clean.steps}
+    record["cleanup"] = clean.steps
     verts, faces = clean.vertices, clean.faces
-    images = None
     if options.photo is not None and options.photo.rounds:
         say("photo-consistency")
         t = time.perf_counter()
-        images = [_rgb8(read_image(v.image)) for v in views]
-        pviews = [PhotoView(v.camera, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0,
-                            cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
-                  for v, img, m in zip(views, images, masks)]
+        pviews = [PhotoView(c, g, cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+                  for c, g, m in zip(cameras, greys, masks)]
         photo = refine_surface(verts, faces, pviews, options.photo)
         verts, faces = photo.vertices, photo.faces
         record["photo"] = photo.rounds
         timings["photo"] = time.perf_counter() - t
-        del pviews
     say("final clean-up")
     t = time.perf_counter()
     final = clean_mesh(verts, faces, options.final)
     record["final"] = final.steps
     timings["final"] = time.perf_counter() - t
-    say("UV atlas and texture")
-    t = time.perf_counter()
-    if images is None:
-        images = [_rgb8(read_image(v.image)) for v in views]
-    tviews = [TextureView(v.camera, img, m, v.name) for v, img, m in zip(views, images, masks)]
-    textured = bake_texture(final.vertices, final.faces, tviews, TextureOptions(size=options.texture_px))
-    timings["texture"] = time.perf_counter() - t
-    written = write_model(textured, paths.root / "model")
-    timings["total"] = time.perf_counter() - t0
-    record.update(faces=len(final.faces), vertices=len(final.vertices), watertight=final.watertight,
-                  texture={"size": options.texture_px, "coverage": textured.coverage}, units="mm",
-                  timings_s={k: round(v, 2) for k, v in timings.items()},
-                  options=json.loads(json.dumps(asdict(options), default=str)))
-    written["record"] = write_json(paths.root / "model" / "reconstruction.json", record)
-    return ReconstructionResult(written, len(final.vertices), len(final.faces), final.watertight, len(views),
-                                timings, record)
+    return final.vertices, final.faces, record, timings, final.watertight
 
 
 __all__ = ["ReconstructOptions", "ReconstructionResult", "ReconstructionError", "reconstruct_project"]
