@@ -224,7 +224,7 @@ def reconstruction_figures() -> list[Path]:
     tiles = [label(read_image(root / "ground_truth" / "edof" / f"{view}.png"), "ground truth: all in focus"),
              label(render_mesh(v, f, cam), "ground truth mesh")]
     opts = ReconstructOptions.from_config(demo_config())
-    opts.photo = None
+    opts.photo = opts.carve = None
     reconstruct_project(root, opts)
     hull = trimesh.load(root / "model" / "specimen.ply", process=False, force="mesh")
     tiles.append(label(render_mesh(hull.vertices, hull.faces, cam), "visual hull (carved, cleaned)"))
@@ -232,7 +232,7 @@ def reconstruction_figures() -> list[Path]:
     ev = __import__("scant_core.evaluate", fromlist=["evaluate_project"]).evaluate_project(root)["mesh"]
     model = trimesh.load(root / "model" / "specimen.glb", force="mesh")
     tiles.append(label(render_mesh(model.vertices, model.faces, cam),
-                       f"+ photo-consistency (F {ev['f_score']:.2f} at {ev['tau_mm']:.1f} mm)"))
+                       f"+ free-space carving, photo-consistency (F {ev['f_score']:.2f} at {ev['tau_mm']:.1f} mm)"))
     tex = np.asarray(model.visual.material.baseColorTexture.convert("RGB"))
     tiles.append(label(render_mesh(model.vertices, model.faces, cam, model.visual.uv, tex), "textured model"))
     other = truth_cams["x-030.0_y+225.0"]

@@ -221,10 +221,12 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
         support = np.zeros(len(inside), np.int16)
         confident_px = 0
         t = time.perf_counter()
-        with ThreadPoolExecutor(max(1, opt.workers)) as pool:  # OpenCV and NumPy release the GIL here
-            maps = list(pool.map(lambda i: _depth_behind_hull(i, works, mesh, deltas, opt), range(len(works))))
-        t_depth = time.perf_counter() - t
-        for w, dm in zip(works, maps):
+        pool = ThreadPoolExecutor(max(1, opt.workers))  # OpenCV and NumPy release the GIL here
+        # Depth maps are consumed as they come (each is tens of MB at 2 MP), not all kept.
+        pending = [pool.submit(_depth_behind_hull, i, works, mesh, deltas, opt) for i in range(len(works))]
+        for i, w in enumerate(works):
+            dm = pending[i].result()
+            pending[i] = None
             if dm is None:
                 continue
             y0, y1, x0, x1 = dm["box"]
@@ -245,6 +247,8 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
             # A view that matched a surface at this cell, or just behind it, speaks against carving it
             # (the occupied band of depth-map fusion).
             support[idx[(z[idx] >= zs - margin) & (z[idx] <= zs + opt.behind_voxels * voxel)]] += 1
+        pool.shutdown()
+        t_depth = time.perf_counter() - t
         carve = (votes >= opt.min_votes) & (votes > support)
         carve = votes >= opt.min_votes
         g = inside[carve]
@@ -257,7 +261,7 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
         total += net
         rounds.append({"round": rnd + 1, "inside_cells": len(inside), "carved_cells": net,
                        "refilled_pocket_cells": refilled, "carved_mm3": float(net * voxel ** 3),
-                       "confident_px": confident_px, "depth_s": round(t_depth, 2)})
+                       "confident_px": confident_px, "sweep_and_votes_s": round(t_depth, 2)})
         if net <= 0:
             break
     out = HullField(values, hf.origin, voxel, hf.bounds, dict(hf.timings), dict(hf.cells))
