@@ -227,10 +227,13 @@ def reconstruction_figures() -> list[Path]:
     opts.photo = opts.carve = None
     reconstruct_project(root, opts)
     hull = trimesh.load(root / "model" / "specimen.ply", process=False, force="mesh")
-    tiles.append(label(render_mesh(hull.vertices, hull.faces, cam), "visual hull (carved, cleaned)"))
+    tiles.append(label(render_mesh(hull.vertices, hull.faces, cam), "visual hull (cleaned)"))
     reconstruct_project(root)
     ev = __import__("scant_core.evaluate", fromlist=["evaluate_project"]).evaluate_project(root)["mesh"]
+    from scant_core.reconstruct.texture import Z_UP_TO_GLTF
+
     model = trimesh.load(root / "model" / "specimen.glb", force="mesh")
+    model.apply_transform(np.linalg.inv(Z_UP_TO_GLTF))  # the GLB is in glTF's Y-up frame; cameras are Z-up
     tiles.append(label(render_mesh(model.vertices, model.faces, cam),
                        f"+ free-space carving, photo-consistency (F {ev['f_score']:.2f} at {ev['tau_mm']:.1f} mm)"))
     tex = np.asarray(model.visual.material.baseColorTexture.convert("RGB"))

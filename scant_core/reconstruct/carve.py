@@ -52,8 +52,7 @@ class CarveOptions:
     peak_steps: int = 3
     smooth_steps: float = 1.0  # largest difference from the 5 x 5 median of the offsets, in sweep steps
     margin_voxels: float = 3.0  # stop this far in front of the matched surface (2: F 0.919, 3: 0.922 at 72 views)
-    behind_voxels: float = 8.0  # how deep behind a matched surface a view vouches for matter
-    min_votes: int = 2  # views that see through a cell, and more of them than see a surface there
+    min_votes: int = 2  # views that must see through a cell
     workers: int = 2
 
 
@@ -218,7 +217,6 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
         inside = np.argwhere(values < 0)
         centres = hf.centres(inside)
         votes = np.zeros(len(inside), np.int16)
-        support = np.zeros(len(inside), np.int16)
         confident_px = 0
         t = time.perf_counter()
         pool = ThreadPoolExecutor(max(1, opt.workers))  # OpenCV and NumPy release the GIL here
@@ -239,17 +237,13 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
             inb = (ui >= x0) & (ui < x1) & (vi >= y0) & (vi < y1)
             idx = np.flatnonzero(inb)
             r, c = vi[idx] - y0, ui[idx] - x0
-            sel = matched[r, c]
+            sel = ok[r, c]
             idx, r, c = idx[sel], r[sel], c[sel]
-            zh, zs = dm["hull_z"][r, c], dm["hull_z"][r, c] + dm["delta"][r, c]
-            free = ok[r, c] & (z[idx] > zh - voxel) & (z[idx] < zs - margin)
+            zh = dm["hull_z"][r, c]
+            free = (z[idx] > zh - voxel) & (z[idx] < zh + dm["delta"][r, c] - margin)
             votes[idx[free]] += 1
-            # A view that matched a surface at this cell, or just behind it, speaks against carving it
-            # (the occupied band of depth-map fusion).
-            support[idx[(z[idx] >= zs - margin) & (z[idx] <= zs + opt.behind_voxels * voxel)]] += 1
         pool.shutdown()
         t_depth = time.perf_counter() - t
-        carve = (votes >= opt.min_votes) & (votes > support)
         carve = votes >= opt.min_votes
         g = inside[carve]
         values[g[:, 0], g[:, 1], g[:, 2]] = voxel
