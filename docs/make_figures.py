@@ -273,20 +273,18 @@ def carving_figure(project: Path | None = None) -> Path:
     import trimesh
 
     from scant_core.meshio import read_labelled_ply
-    from scant_core.project import ProjectPaths, read_image
-    from scant_core.reconstruct.model import ReconstructOptions, _read_mask, _rgb8, _views, build_geometry
+    from scant_core.project import ProjectPaths
+    from scant_core.reconstruct.model import ReconstructOptions, build_geometry, read_inputs
 
     root = Path(project or "/tmp/r72")
-    views = _views(ProjectPaths(root))
-    masks = [_read_mask(v.mask, v.camera) for v in views]
-    images = [_rgb8(read_image(v.image)) for v in views]
+    views, masks, images = read_inputs(ProjectPaths(root))
     models = {}
     for key, carve in (("without", False), ("with", True)):
         opt = ReconstructOptions()
         if not carve:
             opt.carve = None
-        v, f, *_ = build_geometry([x.camera for x in views], masks, images, opt)
-        models[key] = trimesh.Trimesh(v, f, process=False)
+        geo = build_geometry([x.camera for x in views], masks, images, opt)
+        models[key] = trimesh.Trimesh(geo.vertices, geo.faces, process=False)
     gv, gf, _, _ = read_labelled_ply(root / "ground_truth" / "specimen.ply")
     truth = trimesh.Trimesh(gv, gf, process=False)
     scale, size = 70.0, (330, 420)

@@ -619,7 +619,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("project")
     rc.add_argument("--resolution", type=int, help="visual-hull cells along the longest side (scan.yaml: 384)")
     rc.add_argument("--faces", type=int, help="faces of the final mesh (scan.yaml: 60000)")
-    rc.add_argument("--hull-only", action="store_true", help="the visual hull only: no free-space carving, no photo-consistency")
+    rc.add_argument("--hull-only", action="store_true",
+                    help="the visual hull only: no free-space carving, no photo-consistency")
     rc.add_argument("--json", action="store_true", help="print the result as one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
 

@@ -249,7 +249,7 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
         values[g[:, 0], g[:, 1], g[:, 2]] = voxel
         # Free space is reached from outside: a carved pocket enclosed by matter is a mismatch.
         enclosed = _enclosed_pockets(values < 0)
-        refilled = int(enclosed.sum())
+        refilled = int(enclosed[g[:, 0], g[:, 1], g[:, 2]].sum())  # of this round's cells
         values[enclosed] = -voxel
         net = int(carve.sum()) - refilled
         total += net

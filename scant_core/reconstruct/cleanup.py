@@ -67,6 +67,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
     # and a hole whose fill would self-intersect is left open by default. Repeat until closed.
     # A hole whose rim touches itself is never closed as it is: after the first attempt, the faces
     # round any rim left are removed too, so the next fill sees a simple loop.
+    repaired = False
     for attempt in range(6):
         topo = ms.get_topological_measures()
         if topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0 \
@@ -82,7 +83,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
         step(f"close holes ({attempt + 1})", ms.meshing_close_holes, maxholesize=opt.max_hole_edges * (attempt + 1),
              newfaceselected=False, selfintersection=attempt == 0)
         step(f"remove unreferenced vertices ({attempt + 1})", ms.meshing_remove_unreferenced_vertices)
-    if len(steps) and steps[-1]["step"].startswith("remove unreferenced"):  # repairs leave slivers behind
+        repaired = True
+    if repaired:  # repairs leave slivers behind
         step("remove small components (after repairs)", ms.meshing_remove_connected_component_by_diameter,
              mincomponentdiag=pymeshlab.PercentageValue(opt.min_component_fraction * 100), removeunref=True)
     m = ms.current_mesh()

@@ -13,7 +13,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import cv2
 import numpy as np
@@ -117,9 +117,7 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     if options is None:
         options = ReconstructOptions.from_config(load_config(paths.config))
     t0 = time.perf_counter()
-    views = _views(paths)
-    masks = [_read_mask(v.mask, v.camera) for v in views]
-    images = [_rgb8(read_image(v.image)) for v in views]
+    views, masks, images = read_inputs(paths)
     verts, faces, record, timings, watertight = build_geometry([v.camera for v in views], masks, images, options, say)
     say("UV atlas and texture")
     t = time.perf_counter()
@@ -136,17 +134,34 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     return ReconstructionResult(written, len(verts), len(faces), watertight, len(views), timings, record)
 
 
+def read_inputs(paths: ProjectPaths) -> tuple[list[_ViewInput], list[np.ndarray], list[np.ndarray]]:
+    """The views with cameras, their masks (bool) and EDOF images (8-bit RGB), checked against each other."""
+    views = _views(paths)
+    masks = [_read_mask(v.mask, v.camera) for v in views]
+    return views, masks, [_rgb8(read_image(v.image)) for v in views]
+
+
+class Geometry(NamedTuple):
+    vertices: np.ndarray
+    faces: np.ndarray
+    record: dict
+    timings: dict
+    watertight: bool
+
+
 def build_geometry(cameras: list[PinholeCamera], masks: list[np.ndarray], images: list[np.ndarray],
-                   options: ReconstructOptions, say: Callable[[str], None] = lambda s: None):
-    """Hull, free-space carving, clean-up, photo-consistency, final clean-up: (verts, faces, record, timings,
-    watertight)."""
+                   options: ReconstructOptions, say: Callable[[str], None] = lambda s: None) -> Geometry:
+    """Hull, free-space carving, clean-up, photo-consistency and final clean-up, before texturing."""
     timings: dict = {}
     say(f"visual hull from {len(cameras)} views")
     hf = hull_field(cameras, masks, options.hull)
     record: dict = {"views": len(cameras), "hull": {"voxel_mm": hf.voxel_mm, "bounds_mm": hf.bounds.tolist(),
                                                     "timings_s": hf.timings}}
-    greys = [cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for img in images]
-    if options.carve is not None and options.carve.rounds:
+    carve_on = options.carve is not None and options.carve.rounds
+    photo_on = options.photo is not None and options.photo.rounds
+    greys = [cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for img in images] \
+        if carve_on or photo_on else []
+    if carve_on:
         say("free-space carving")
         carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.carve)
         hf = carved.field
@@ -161,7 +176,7 @@ def build_geometry(cameras: list[PinholeCamera], masks: list[np.ndarray], images
     timings["cleanup"] = time.perf_counter() - t
     record["cleanup"] = clean.steps
     verts, faces = clean.vertices, clean.faces
-    if options.photo is not None and options.photo.rounds:
+    if photo_on:
         say("photo-consistency")
         t = time.perf_counter()
         pviews = [PhotoView(c, g, cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
@@ -175,7 +190,8 @@ def build_geometry(cameras: list[PinholeCamera], masks: list[np.ndarray], images
     final = clean_mesh(verts, faces, options.final)
     record["final"] = final.steps
     timings["final"] = time.perf_counter() - t
-    return final.vertices, final.faces, record, timings, final.watertight
+    return Geometry(final.vertices, final.faces, record, timings, final.watertight)
 
 
-__all__ = ["ReconstructOptions", "ReconstructionResult", "ReconstructionError", "reconstruct_project"]
+__all__ = ["Geometry", "ReconstructOptions", "ReconstructionResult", "ReconstructionError", "build_geometry",
+           "read_inputs", "reconstruct_project"]
