@@ -96,20 +96,31 @@ def baseline(files: list[str], out: str, ref: int) -> None:
 # --------------------------------------------------------------------------- measuring
 
 
-def run_measured(cmd: list[str], env=None) -> tuple[float, float]:
+class Stopped(Exception):
+    """A command ran past its time limit and was stopped (with everything it started)."""
+
+
+def run_measured(cmd: list[str], env=None, timeout: float | None = None) -> tuple[float, float]:
     """Wall time (s) and peak RSS (MB) of a command.
 
     Measured by /usr/bin/time around it: a child forked straight from this
     (large) Python process would count the parent's pages in its own peak.
+    Past ``timeout`` seconds its whole process group is killed and Stopped raised.
     """
     timer = shutil.which("time") or "/usr/bin/time"
     t = time.perf_counter()
-    run = subprocess.run([timer, "-f", "%M", *cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env=env)
+    proc = subprocess.Popen([timer, "-f", "%M", *cmd], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=env, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 9)
+        proc.communicate()
+        raise Stopped(cmd[0]) from None
     wall = time.perf_counter() - t
-    if run.returncode != 0:
-        raise RuntimeError(f"{cmd[0]} failed: {run.stderr[-800:]}")
-    return wall, int(run.stderr.strip().splitlines()[-1]) / 1024.0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{cmd[0]} failed: {err[-800:]}")
+    return wall, int(err.strip().splitlines()[-1]) / 1024.0
 
 
 def ensure_hugin() -> bool:
@@ -166,14 +177,24 @@ def _say(row: dict) -> None:
           file=sys.stderr, flush=True)
 
 
-def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool = False) -> list[dict]:
+def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool = False,
+               hugin_timeout: float | None = None) -> list[dict]:
+    from _scan_plans import grid_config
+
     from scant_core.stacking import magnifications_for_stack
 
     w, h = SIZES[name]
     folder = tmp / f"{name}_{slices}"
     folder.mkdir(exist_ok=True)
     t = time.perf_counter()
-    cfg, files, ref, gt, depth = render_stack(folder, w, h, slices)
+    if (folder / "gt.npy").exists():  # --stacks: rendered by an earlier run (the renderer is deterministic)
+        cfg = grid_config(1, 1, slices, w, h)
+        files = [str(folder / f"z{z:+08.3f}.tif") for z in cfg.slices()]
+        ref, gt, depth = len(files) // 2, np.load(folder / "gt.npy"), np.load(folder / "depth.npy")
+    else:
+        cfg, files, ref, gt, depth = render_stack(folder, w, h, slices)
+        np.save(folder / "gt.npy", gt)
+        np.save(folder / "depth.npy", depth)
     print(f"[{name} x {slices}] rendered in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     rows = []
     py = sys.executable
@@ -206,14 +227,23 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
         _say(rows[-1])
         if hugin:
             order = [files[ref]] + [f for i, f in enumerate(files) if i != ref]  # Hugin aligns to the first
-            t = time.perf_counter()
-            w1, r1 = run_measured(["align_image_stack", "-m", "-x", "-y", "-c", "100", "-a", str(folder / "ais_"),
-                                   *order])
-            aligned = sorted(str(p) for p in folder.glob("ais_*.tif"))
-            enf = folder / "enfuse.tif"
-            w2, r2 = run_measured(["enfuse", "--exposure-weight=0", "--saturation-weight=0", "--contrast-weight=1",
-                                   "--hard-mask", "--contrast-edge-scale=1", "-o", str(enf), *aligned])
-            rows.append({"tool": "Hugin align_image_stack + enfuse", "wall": w1 + w2, "rss": max(r1, r2), "out": enf})
+            for old in folder.glob("ais_*.tif"):
+                old.unlink()
+            try:
+                w1, r1 = run_measured(["align_image_stack", "-m", "-x", "-y", "-c", "100", "-a",
+                                       str(folder / "ais_"), *order], timeout=hugin_timeout)
+                aligned = sorted(str(p) for p in folder.glob("ais_*.tif"))
+                enf = folder / "enfuse.tif"
+                w2, r2 = run_measured(["enfuse", "--exposure-weight=0", "--saturation-weight=0",
+                                       "--contrast-weight=1", "--hard-mask", "--contrast-edge-scale=1", "-o", str(enf),
+                                       *aligned], timeout=None if hugin_timeout is None else hugin_timeout - w1)
+                rows.append({"tool": "Hugin align_image_stack + enfuse", "wall": w1 + w2, "rss": max(r1, r2),
+                             "out": enf})
+            except Stopped as exc:
+                # Its wall time is then a lower bound: every ratio against it is too.
+                rows.append({"tool": f"Hugin align_image_stack + enfuse (stopped in {exc} at the limit)",
+                             "wall": float(hugin_timeout), "rss": None, "stopped": True})
+            _say(rows[-1])
     x0, y0, cw, ch = rec["common_rect"] or (0, 0, w, h)
     valid = (y0, y0 + ch, x0, x0 + cw)
     band = edge_band(depth, max(2, w // 400))
@@ -238,9 +268,10 @@ def print_table(rows: list[dict]) -> None:
     for size, rs in by_size.items():
         hugin = next((r for r in rs if r["tool"].startswith("Hugin")), None)
         floor = next(r for r in rs if r["tool"].startswith("decode"))
+        more = ">" if hugin and hugin.get("stopped") else ""  # a stopped Hugin: lower bounds
         for r in rs:
-            t.add_row(size, r["tool"], f"{r['wall']:.1f}",
-                      f"{hugin['wall'] / r['wall']:.1f}x" if hugin else "",
+            t.add_row(size, r["tool"], f"{more}{r['wall']:.1f}" if r is hugin else f"{r['wall']:.1f}",
+                      f"{more}{hugin['wall'] / r['wall']:.1f}x" if hugin else "",
                       f"{r['wall'] / floor['wall']:.1f}x",
                       f"{r['rss']:.0f}" if r.get("rss") else "",
                       f"{r['psnr']:.2f}" if "psnr" in r else "", f"{r['ssim']:.4f}" if "ssim" in r else "",
@@ -256,6 +287,9 @@ def main() -> int:
     ap.add_argument("--sizes", default="2mp:30", help="comma-separated SIZE:SLICES (sizes: 2mp, 20mp, vga)")
     ap.add_argument("--memory", default="", help="SIZE:SLICES stacks run for peak memory only (scant)")
     ap.add_argument("--no-hugin", action="store_true")
+    ap.add_argument("--hugin-timeout", type=float, default=1800.0,
+                    help="stop Hugin after this many seconds; its time is then reported as a lower bound")
+    ap.add_argument("--stacks", help="keep the rendered stacks in this folder and reuse them in later runs")
     ap.add_argument("--json", help="write the rows here too")
     args = ap.parse_args()
     hugin = not args.no_hugin and ensure_hugin()
@@ -264,8 +298,11 @@ def main() -> int:
         [(s, True) for s in filter(None, args.memory.split(","))]
     for spec, memory_only in jobs:
         name, n = spec.split(":")
-        with tempfile.TemporaryDirectory() as tmp:  # one stack on disk at a time
-            rows += bench_size(name, int(n), Path(tmp), hugin and not memory_only, memory_only=memory_only)
+        with tempfile.TemporaryDirectory() as tmp:  # one stack on disk at a time (unless --stacks)
+            where = Path(args.stacks) if args.stacks else Path(tmp)
+            where.mkdir(parents=True, exist_ok=True)
+            rows += bench_size(name, int(n), where, hugin and not memory_only, memory_only=memory_only,
+                               hugin_timeout=args.hugin_timeout)
         print_table(rows)  # after every stack: a long run never loses what it measured
         if args.json:
             Path(args.json).write_text(json.dumps([{k: v for k, v in r.items() if k != "out"} for r in rows],

@@ -283,7 +283,7 @@ def cmd_stack(args) -> int:
     from .stacking import StackingError, StackOptions, focus_stack
 
     opts = StackOptions(drop_blurred=not args.keep_all, sharpness_threshold=args.threshold, align=not args.no_align,
-                        reference=args.reference)
+                        reference=args.reference, motion=args.motion)
     try:
         result = focus_stack([Path(p) for p in args.images], opts)
     except StackingError as exc:
@@ -563,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--keep-all", action="store_true", help="do not drop blurred slices")
     st.add_argument("--no-align", action="store_true")
     st.add_argument("--reference", type=int, help="index of the slice whose frame the output is in")
+    st.add_argument("--motion", choices=("rail", "lens"), default="rail",
+                    help="how focus moved between slices: rail = camera or specimen moved along the axis "
+                         "(this scanner's slider, macro rails; default), lens = the focus ring turned")
     st.add_argument("--json", action="store_true", help="print the result as one JSON line")
     st.set_defaults(func=cmd_stack)
     mk = sub.add_parser("mask", help="remove the background of one image: a mask, optionally an RGBA cut-out")

@@ -59,6 +59,23 @@ class StackOptions:
     # its axis, a global fit between slices compromises between depths; the focus plane's own
     # scale is exact. Requires ``reference``.
     magnifications: Sequence[float] | None = None
+    # How the focus moved between slices, which decides how per-step scales compose (generic path):
+    # "rail": the camera (or specimen) moved along the optical axis with the focus distance fixed,
+    #   as on this scanner's Z slider and on macro rails. A slice's in-focus plane is then u_f in
+    #   front of its own camera, and its scale into the reference image is u_f / (u_f + D_ref - D_k):
+    #   neighbour steps add up in 1/s - 1, not in s. Multiplying them (what a plain chain does)
+    #   is off by (n * step / u_f)^2, which at a 10 % magnification change is several pixels.
+    # "lens": the focus ring moved (focus breathing): a plain chain of products.
+    motion: str = "rail"
+    # ECC runs on the images minus their Gaussian blur at this sigma (alignment-scale px): the
+    # in-focus detail then drives each step, not the defocused content at other depths, whose
+    # scale differs (measured on 2 MP x 30: per-step scale error 10 % -> 2 %). 0: raw images.
+    align_highpass_sigma: float = 3.0
+
+    def __post_init__(self):
+        if self.motion not in ("rail", "lens"):
+            raise StackingError(f"stacking motion {self.motion!r}: use 'rail' (camera or specimen moved along the "
+                                "axis) or 'lens' (the focus ring turned)")
 
 
 @dataclass
@@ -189,6 +206,23 @@ def _centre_scaling(scale: float, shape) -> np.ndarray:
     h, w = shape[:2]
     cx, cy = w / 2.0 - 0.5, h / 2.0 - 0.5  # the centre, with pixel centres at integer indices
     return np.array([[scale, 0.0, cx * (1 - scale)], [0.0, scale, cy * (1 - scale)], [0.0, 0.0, 1.0]])
+
+
+def _rail_compose(to_parent: np.ndarray, step: np.ndarray, parent_sum: float, shape) -> tuple[np.ndarray, float]:
+    """Chain ``step`` onto ``to_parent`` for a camera on a rail: the scale about the image centre
+    becomes 1 / (1 + the sum of 1/s - 1 over the steps), rotation and shift chain as usual.
+
+    Returns the slice's transform to the reference and its running sum.
+    """
+    # Centred coordinates -> pixel indices.
+    C = np.array([[1.0, 0.0, shape[1] / 2.0 - 0.5], [0.0, 1.0, shape[0] / 2.0 - 0.5], [0.0, 0.0, 1.0]])
+    Ci = np.linalg.inv(C)
+    A = Ci @ step @ C
+    s = float(np.sqrt(abs(np.linalg.det(A[:2, :2]))))
+    total = parent_sum + (1.0 / s - 1.0)
+    T = Ci @ to_parent @ C @ A
+    T[:2, :2] *= (1.0 / (1.0 + total)) / np.sqrt(abs(np.linalg.det(T[:2, :2])))
+    return C @ T @ Ci, total
 
 
 def magnifications_for_stack(focus_distance_mm: float, pupil_distances_mm: Sequence[float], reference: int) -> list[float]:
@@ -328,6 +362,8 @@ class FocusStacker:
         to_ref: dict[int, np.ndarray] = {}
         gains: dict[int, tuple[float, float]] = {}
         smalls: dict[int, np.ndarray] = {}
+        details: dict[int, np.ndarray] = {}  # the high-passed smalls ECC aligns
+        inv_scale: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
         shape = dtype = scale = None
         ref = None
         best_e = best_i = common = None
@@ -348,6 +384,8 @@ class FocusStacker:
             grey = _grey(img)
             del img
             small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            detail = small - cv2.GaussianBlur(small, (0, 0), opt.align_highpass_sigma) \
+                if opt.align_highpass_sigma > 0 and opt.align and opt.magnifications is None else small
             rec.score, rec.noise_floor = sharpness_score(
                 cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
             # The neighbour towards the reference that was read successfully.
@@ -356,6 +394,7 @@ class FocusStacker:
             if ref is None:  # the first readable slice defines the frame
                 ref = i
                 T, (g, o) = np.eye(3), (1.0, 0.0)
+                inv_scale[i] = 0.0
                 if opt.magnifications is not None:
                     T = _centre_scaling(opt.magnifications[i], grey.shape)
             else:
@@ -367,11 +406,13 @@ class FocusStacker:
                     w_small = _scale_affine(T_step[:2], 1.0 / scale) if scale != 1.0 else T_step[:2]
                 else:
                     if opt.align:
-                        w_small = estimate_transform(small, smalls[p])
+                        w_small = estimate_transform(detail, details[p])
                         T_step = _affine3(_scale_affine(w_small, scale))
                     else:
                         w_small, T_step = np.eye(2, 3), np.eye(3)
                     T = to_ref[p] @ T_step
+                    if opt.motion == "rail" and opt.align:
+                        T, inv_scale[i] = _rail_compose(to_ref[p], T_step, inv_scale[p], grey.shape)
                 if opt.correct_exposure:
                     gs, os_ = _gain_offset(small, smalls[p], w_small)
                     pg, po = gains[p]
@@ -382,6 +423,8 @@ class FocusStacker:
             # Keep only what a later neighbour can still need: the reference and the newest.
             smalls = {k: v for k, v in smalls.items() if k == ref}
             smalls[i] = small
+            details = {k: v for k, v in details.items() if k == ref}
+            details[i] = detail
             h, w = grey.shape
             if not np.allclose(T, np.eye(3)):
                 # Measured on the slice as it will be fused: resampled into the reference frame.
@@ -423,8 +466,11 @@ class FocusStacker:
             num = cv2.GaussianBlur(small_idx, (0, 0), 6)
             den = cv2.GaussianBlur(small_conf, (0, 0), 6)
             fill = np.where(den > 1e-4, num / np.maximum(den, 1e-6), np.median(kept_arr))
-            fill = cv2.resize(fill, (idx.shape[1], idx.shape[0]), interpolation=cv2.INTER_LINEAR)
-            idx = np.where(conf > 0, idx, _snap(fill, kept_arr).astype(np.float32))
+            # Snapped to kept slices at the small scale, then enlarged: the same picks in these flat
+            # areas, without a search per full-resolution pixel (2 s at 20 MP).
+            fill = cv2.resize(_snap(fill, kept_arr).astype(np.float32), (idx.shape[1], idx.shape[0]),
+                              interpolation=cv2.INTER_NEAREST)
+            idx = np.where(conf > 0, idx, fill)
         idx = cv2.medianBlur(idx.astype(np.uint8) if idx.max() < 256 else idx.astype(np.float32), 5)
         return idx.astype(np.int32)
 

@@ -16,14 +16,18 @@ def psnr(a, b, top=255.0):
     return 10 * np.log10(top**2 / np.mean((a.astype(float) - b.astype(float)) ** 2))
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    """A 9-slice stack of one view at 640 x 480, its ground truth, and two far-out-of-focus extras."""
+def _stack_config() -> ScanConfig:
     cfg = ScanConfig()
     cfg.camera.width_px, cfg.camera.height_px = 640, 480
     cfg.camera.gamma, cfg.camera.exposure_us = 0.6, 30000.0
     cfg.scan.z = {"min_mm": -62.0, "max_mm": -38.0, "step_mm": 3.0}
-    cfg = ScanConfig.model_validate(cfg.model_dump())
+    return ScanConfig.model_validate(cfg.model_dump())
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """A 9-slice stack of one view at 640 x 480, its ground truth, and two far-out-of-focus extras."""
+    cfg = _stack_config()
     sc = SyntheticCamera(cfg)
     rng = np.random.default_rng(5)
     folder = tmp_path_factory.mktemp("stack")
@@ -47,6 +51,28 @@ def test_alignment_recovers_scale_and_shift():
     corners = np.array([[0, 0, 1], [639, 0, 1], [0, 479, 1], [639, 479, 1]], float).T
     err = np.abs(est @ corners - A @ corners).max()
     assert err < 0.1, f"corner error {err:.3f} px"
+
+
+def test_generic_alignment_finds_each_slices_focus_plane_scale(stack):
+    """Without the scan geometry, the transforms still land each slice's in-focus plane in the
+    reference frame: the camera moves on a rail, so neighbour scales compose in 1/s - 1."""
+    from scant_core.stacking import _centre_scaling, magnifications_for_stack
+
+    files, _, _ = stack
+    cfg = _stack_config()
+    zs = cfg.slices()
+    ref = len(zs) // 2
+    mags = magnifications_for_stack(cfg.camera.focus_distance_mm,
+                                    [cfg.hardware.geometry.pupil_distance.at(z) for z in zs], ref)
+    corners = np.array([[0, 0, 1], [639, 0, 1], [0, 479, 1], [639, 479, 1]], float).T
+
+    def worst(res):
+        return max(np.abs(np.array(s.transform) @ corners - _centre_scaling(mags[s.index], (480, 640))[:2]
+                          @ corners).max() for s in res.slices if s.kept)
+
+    rail, plain = worst(focus_stack(files)), worst(focus_stack(files, StackOptions(motion="lens")))
+    # 9 steps of 3 mm: a 20 % magnification change across the stack.
+    assert rail < 2.0 and rail < 0.7 * plain, (rail, plain)
 
 
 def test_fused_image_beats_every_slice_and_a_naive_pick(stack):
