@@ -148,3 +148,44 @@ def test_config_masking_options_convert_the_reference_pixel_sizes():
     assert m.min_speck_fraction == pytest.approx(2250 / 1500**2) and m.detector == "forest"
     with pytest.raises(ValueError, match="structured_model"):
         MaskingOptions(detector="structured")
+
+
+def _pinned_body(h: int = 2000, w: int = 3000, seed: int = 3):
+    """A drawn view: a polished pin whose highlight matches the dome, leaving the frame at the top,
+    over a dark body with a leg looping back to it round a pocket of dome. Returns the image, the
+    pin's highlight stripe and the pocket."""
+    rng = np.random.default_rng(seed)
+    dome = np.array([182.0, 172.0, 176.0])
+    img = np.tile(dome, (h, w, 1))
+    cx = w // 2
+    xs = np.arange(w)
+    # The pin, 80 px wide: grey at its sides, shading up to exactly the dome's colour on its axis.
+    u = np.clip((xs - cx) / 40.0, -1, 1)
+    shade = np.cos(u * np.pi / 2) ** 2  # 1 on the axis, 0 at the sides
+    pin_rows = slice(0, h // 2)
+    on_pin = np.abs(xs - cx) < 40
+    col = (1 - shade)[:, None] * np.array([95.0, 95.0, 100.0]) + shade[:, None] * dome
+    img[pin_rows, on_pin] = col[on_pin]
+    body = np.zeros((h, w), np.uint8)
+    cv2.ellipse(body, (cx, h // 2 + 250), (500, 300), 0, 0, 360, 1, -1)
+    leg = np.zeros((h, w), np.uint8)
+    cv2.ellipse(leg, (cx + 650, h // 2 + 250), (300, 200), 0, 0, 360, 1, 40)  # a loop touching the body
+    pocket = np.zeros((h, w), np.uint8)
+    cv2.ellipse(pocket, (cx + 650, h // 2 + 250), (260, 160), 0, 0, 360, 1, -1)
+    pocket &= 1 - body
+    img[(body | leg) > 0] = (70.0, 45.0, 30.0)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0) + rng.normal(0, 1.5, img.shape)
+    stripe = np.zeros((h, w), bool)
+    stripe[0:h // 2 - 20, np.abs(xs - cx) < 8] = True
+    inner_pocket = cv2.erode(pocket, np.ones((9, 9), np.uint8)) > 0
+    return np.clip(img, 0, 255).astype(np.uint8), stripe, inner_pocket
+
+
+def test_a_pin_highlight_the_colour_of_the_dome_stays_while_a_pocket_of_dome_goes():
+    img, stripe, pocket = _pinned_body()
+    mask = mask_image(img).mask > 0
+    assert mask[stripe].mean() > 0.99, mask[stripe].mean()
+    assert (~mask[pocket]).mean() > 0.99, (~mask[pocket]).mean()
+    # Without the rim rule (every enclosed dome-coloured region is dome), the highlight is cut out.
+    plain = mask_image(img, MaskOptions(pocket_slope=0.0)).mask > 0
+    assert plain[stripe].mean() < 0.5, plain[stripe].mean()

@@ -45,6 +45,11 @@ class MaskOptions:
     work_px: int = 1280
     edge_probability: float = 0.5
     edge_fraction: float = 0.25  # share of the neighbouring contrast an outline pixel must reach
+    # Dome seen through the specimen is ringed by its outline, a step of at least the threshold
+    # within a pixel or two; a highlight that happens to match the dome's colour (a polished pin)
+    # is ringed by smooth shading. The ring's mean slope, in thresholds per pixel, that separates them.
+    pocket_slope: float = 1.0
+    frame_gap_fraction: float = 0.03  # longest gap closed along the frame's edge, of its short side
 
     @classmethod
     def from_config(cls, masking) -> "MaskOptions":
@@ -136,10 +141,21 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         warnings.append("no specimen found: the image looks like empty dome")
         timings["total"] = time.perf_counter() - t0
         return MaskResult(np.zeros((H, W), np.uint8), thr, bg, edges, warnings, timings)
-    filled = _fill_holes(solid)
-    # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole.
+    # Where the specimen leaves the frame (the pin, mostly), a short gap along the frame's edge
+    # between two of its runs is closed, so that what they enclose is judged like any enclosed part.
+    filled = _fill_holes(_close_frame_gaps(solid, max(int(opts.frame_gap_fraction * min(solid.shape)), 2)))
+    # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole,
+    # ringed by an outline (not by the smooth shading round a highlight).
     dome_like = (filled > 0) & (solid == 0) & (feats[:, :, 1] < 1.0) & (edges < opts.edge_probability)
     enclosed = _components_at_least(dome_like.astype(np.uint8), max(int(opts.min_hole_fraction * area_w), 2))
+    if scale <= SLIT_SCALE:
+        # Decided at full resolution instead (below), where the rim is sharp and the cut exact:
+        # measured on the 20 MP views, deciding here first loses boundary F.
+        enclosed = np.zeros_like(enclosed)
+    else:
+        # Slope per full-resolution pixel. The ring is two pixels: these regions end where the
+        # smoothed distance passes the threshold, about a pixel short of the rise.
+        enclosed = _pockets(enclosed, dist_w, opts.pocket_slope * t_low / scale, ring_px=2)
     core_w = (filled > 0) & (enclosed == 0)
     timings["outline"] = time.perf_counter() - t2
 
@@ -166,8 +182,8 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         box = _bbox(mask, 2)
         if box is not None:
             m, wk = mask[box], weak[box]
-            dome_inside = cv2.bitwise_and(m, 1 - wk)
-            m &= 1 - _components_at_least(dome_inside, max(int(opts.min_hole_fraction * area), 4))
+            dome_inside = _components_at_least(cv2.bitwise_and(m, 1 - wk), max(int(opts.min_hole_fraction * area), 4))
+            m &= 1 - _pockets(dome_inside, dist[box], opts.pocket_slope * t_low)
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
     mask = _grow_into(weak, mask)
     mask = _remove_specks(mask, max(int(opts.min_speck_fraction * area), 4))
@@ -201,6 +217,46 @@ def _fill_holes(binary: np.ndarray) -> np.ndarray:
     hole[border] = False
     hole[0] = False
     return (binary | hole[labels].astype(np.uint8)).astype(np.uint8)
+
+
+def _close_frame_gaps(binary: np.ndarray, max_gap: int) -> np.ndarray:
+    """A copy with gaps of at most ``max_gap`` px between set runs along the frame's edge set."""
+    out = binary.copy()
+    for line in (out[0], out[-1], out[:, 0], out[:, -1]):  # views into out
+        on = np.flatnonzero(line)
+        for a, gap in zip(on[:-1], np.diff(on)):
+            if 1 < gap <= max_gap:
+                line[a + 1:a + gap] = 1
+    return out
+
+
+def _pockets(regions: np.ndarray, dist: np.ndarray, min_slope: float, ring_px: int = 1) -> np.ndarray:
+    """The components of ``regions`` whose ring's mean slope of ``dist`` reaches ``min_slope`` per pixel."""
+    if not regions.any():
+        return regions
+    n, labels = cv2.connectedComponents(regions, connectivity=4, ltype=cv2.CV_32S)
+    keep = (_rim_slope(labels, n, dist, ring_px) >= min_slope).astype(np.uint8)
+    keep[0] = 0
+    return keep[labels]
+
+
+def _rim_slope(labels: np.ndarray, n: int, dist: np.ndarray, ring_px: int = 1) -> np.ndarray:
+    """Per component of ``labels``: the mean slope of ``dist`` (Sobel, per pixel) on the ring round it."""
+    k = 2 * ring_px + 1
+    grown = cv2.dilate(labels.astype(np.float32), np.ones((k, k), np.uint8)).astype(np.int32)
+    ring = (labels == 0) & (grown > 0)
+    ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False  # the stencil stays inside
+    ys, xs = np.nonzero(ring)
+    d = dist.astype(np.float32)
+
+    def at(dy, dx):
+        return d[ys + dy, xs + dx]
+
+    gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
+    gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
+    owner = grown[ys, xs]
+    total = np.bincount(owner, weights=np.hypot(gx, gy) / 8.0, minlength=n)
+    return total / np.maximum(np.bincount(owner, minlength=n), 1)
 
 
 def _components_at_least(binary: np.ndarray, min_px: int) -> np.ndarray:
