@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scant_core.evaluate import lost_outside_band, mask_scores
+from scant_core.evaluate import mask_scores
 from scant_core.masking import MaskOptions, mask_image, write_cutouts
 from scant_core.masking.edges import MODEL_PATH, EdgeForest
 from scant_core.masking.train import TrainOptions, random_view, train

@@ -125,6 +125,8 @@ def test_unreadable_slices_are_named_and_skipped(stack, tmp_path):
         focus_stack([])
     with pytest.raises(StackingError, match="no readable image"):
         focus_stack([broken])
+    with pytest.raises(StackingError, match="'ring'.*'rail'.*'lens'"):
+        StackOptions(motion="ring")
 
 
 def test_stack_cli_writes_edof_depth_and_record(stack, tmp_path):
