@@ -410,9 +410,10 @@ class FocusStacker:
                         T_step = _affine3(_scale_affine(w_small, scale))
                     else:
                         w_small, T_step = np.eye(2, 3), np.eye(3)
-                    T = to_ref[p] @ T_step
                     if opt.motion == "rail" and opt.align:
                         T, inv_scale[i] = _rail_compose(to_ref[p], T_step, inv_scale[p], grey.shape)
+                    else:
+                        T = to_ref[p] @ T_step
                 if opt.correct_exposure:
                     gs, os_ = _gain_offset(small, smalls[p], w_small)
                     pg, po = gains[p]

@@ -147,15 +147,15 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole,
     # ringed by an outline (not by the smooth shading round a highlight).
     dome_like = (filled > 0) & (solid == 0) & (feats[:, :, 1] < 1.0) & (edges < opts.edge_probability)
-    enclosed = _components_at_least(dome_like.astype(np.uint8), max(int(opts.min_hole_fraction * area_w), 2))
     if scale <= SLIT_SCALE:
         # Decided at full resolution instead (below), where the rim is sharp and the cut exact:
         # measured on the 20 MP views, deciding here first loses boundary F.
-        enclosed = np.zeros_like(enclosed)
+        enclosed = np.zeros(dome_like.shape, np.uint8)
     else:
         # Slope per full-resolution pixel. The ring is two pixels: these regions end where the
         # smoothed distance passes the threshold, about a pixel short of the rise.
-        enclosed = _pockets(enclosed, dist_w, opts.pocket_slope * t_low / scale, ring_px=2)
+        enclosed = _pockets(dome_like.astype(np.uint8), dist_w, opts.pocket_slope * t_low / scale,
+                            max(int(opts.min_hole_fraction * area_w), 2), ring_px=2)
     core_w = (filled > 0) & (enclosed == 0)
     timings["outline"] = time.perf_counter() - t2
 
@@ -182,8 +182,8 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         box = _bbox(mask, 2)
         if box is not None:
             m, wk = mask[box], weak[box]
-            dome_inside = _components_at_least(cv2.bitwise_and(m, 1 - wk), max(int(opts.min_hole_fraction * area), 4))
-            m &= 1 - _pockets(dome_inside, dist[box], opts.pocket_slope * t_low)
+            m &= 1 - _pockets(cv2.bitwise_and(m, 1 - wk), dist[box], opts.pocket_slope * t_low,
+                              max(int(opts.min_hole_fraction * area), 4))
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
     mask = _grow_into(weak, mask)
     mask = _remove_specks(mask, max(int(opts.min_speck_fraction * area), 4))
@@ -230,12 +230,14 @@ def _close_frame_gaps(binary: np.ndarray, max_gap: int) -> np.ndarray:
     return out
 
 
-def _pockets(regions: np.ndarray, dist: np.ndarray, min_slope: float, ring_px: int = 1) -> np.ndarray:
-    """The components of ``regions`` whose ring's mean slope of ``dist`` reaches ``min_slope`` per pixel."""
+def _pockets(regions: np.ndarray, dist: np.ndarray, min_slope: float, min_px: int, ring_px: int = 1) -> np.ndarray:
+    """The components of ``regions`` (4-connected) of at least ``min_px`` whose ring's mean slope
+    of ``dist`` reaches ``min_slope`` per pixel: dome seen through the specimen."""
     if not regions.any():
         return regions
-    n, labels = cv2.connectedComponents(regions, connectivity=4, ltype=cv2.CV_32S)
-    keep = (_rim_slope(labels, n, dist, ring_px) >= min_slope).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(regions, connectivity=4, ltype=cv2.CV_32S)
+    keep = ((stats[:, cv2.CC_STAT_AREA] >= min_px) & (_rim_slope(labels, n, dist, ring_px) >= min_slope))
+    keep = keep.astype(np.uint8)
     keep[0] = 0
     return keep[labels]
 
@@ -247,23 +249,15 @@ def _rim_slope(labels: np.ndarray, n: int, dist: np.ndarray, ring_px: int = 1) -
     ring = (labels == 0) & (grown > 0)
     ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False  # the stencil stays inside
     ys, xs = np.nonzero(ring)
-    d = dist.astype(np.float32)
 
-    def at(dy, dx):
-        return d[ys + dy, xs + dx]
+    def at(dy, dx):  # only the stencil's pixels, not the whole (20 MP) image, in float
+        return dist[ys + dy, xs + dx].astype(np.float32)
 
     gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
     gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
     owner = grown[ys, xs]
     total = np.bincount(owner, weights=np.hypot(gx, gy) / 8.0, minlength=n)
     return total / np.maximum(np.bincount(owner, minlength=n), 1)
-
-
-def _components_at_least(binary: np.ndarray, min_px: int) -> np.ndarray:
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=4)
-    keep = (stats[:, cv2.CC_STAT_AREA] >= min_px).astype(np.uint8)
-    keep[0] = 0
-    return keep[labels]
 
 
 def _grow_into(weak: np.ndarray, seed: np.ndarray) -> np.ndarray:
