@@ -21,6 +21,9 @@ where halos live.
 
     .venv/bin/python benchmarks/stacking.py --sizes 2mp:30
     .venv/bin/python benchmarks/stacking.py --sizes 2mp:30,20mp:30 --memory 20mp:50
+
+Hugin is stopped after ``--hugin-timeout`` seconds (its time is then a lower bound, and so is
+every ratio against it); ``--stacks DIR`` keeps the rendered stacks for the next run.
 """
 
 from __future__ import annotations
