@@ -23,7 +23,8 @@ where halos live.
     .venv/bin/python benchmarks/stacking.py --sizes 2mp:30,20mp:30 --memory 20mp:50
 
 Hugin is stopped after ``--hugin-timeout`` seconds (its time is then a lower bound, and so is
-every ratio against it); ``--stacks DIR`` keeps the rendered stacks for the next run.
+every ratio against it); ``--stacks DIR`` keeps the rendered stacks for the next run (delete
+it when the synthetic scanner changes: the stacks are not re-checked against it).
 """
 
 from __future__ import annotations
