@@ -69,7 +69,7 @@ class StackOptions:
     motion: str = "rail"
     # ECC runs on the images minus their Gaussian blur at this sigma (alignment-scale px): the
     # in-focus detail then drives each step, not the defocused content at other depths, whose
-    # scale differs (measured on 2 MP x 30: per-step scale error 10 % -> 2 %). 0: raw images.
+    # scale differs (2 MP x 30: mean per-step scale error 5.6 % -> 2.2 %, worst 37 % -> 8 %). 0: raw.
     align_highpass_sigma: float = 3.0
 
     def __post_init__(self):
