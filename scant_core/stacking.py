@@ -119,7 +119,7 @@ class StackResult:
 
 def _grey(img: np.ndarray) -> np.ndarray:
     g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    return g.astype(np.float32) * (1.0 / (255.0 if img.dtype == np.uint8 else 65535.0))
+    return np.multiply(g, 1.0 / (255.0 if img.dtype == np.uint8 else 65535.0), dtype=np.float32)  # one pass
 
 
 def sharpness_score(grey: np.ndarray, block: int = 8) -> tuple[float, float]:
@@ -149,7 +149,8 @@ def focus_energy(grey: np.ndarray, sigma: float) -> np.ndarray:
     neighbours, while noise averages out over the window.
     """
     lap = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
-    return cv2.GaussianBlur(lap * lap, (0, 0), sigma)
+    cv2.multiply(lap, lap, dst=lap)  # in place, threaded
+    return cv2.GaussianBlur(lap, (0, 0), sigma)
 
 
 def auto_threshold(scores: Sequence[float], fraction: float = 0.15) -> float:
@@ -433,17 +434,23 @@ class FocusStacker:
                                       borderMode=cv2.BORDER_REFLECT)
                 cover = cv2.warpAffine(np.ones((h, w), np.uint8), T[:2].astype(np.float32), (w, h),
                                        flags=cv2.INTER_NEAREST, borderValue=0)
-                energy = np.where(cover > 0, focus_energy(grey, opt.focus_sigma) * (g * g), -1.0).astype(np.float32)
-                common = (cover > 0) if common is None else (common & (cover > 0))
+                energy = focus_energy(grey, opt.focus_sigma)
+                if g != 1.0:
+                    energy *= g * g  # exposure-corrected energy
+                outside = cover == 0
+                energy[outside] = -1.0
+                common = ~outside if common is None else (common & ~outside)
             else:
                 energy = focus_energy(grey, opt.focus_sigma) * (g * g)  # exposure-corrected energy
             if best_e is None:
                 best_e = energy
                 best_i = np.full(energy.shape, i, np.int32)
             else:
-                better = energy > best_e
-                best_e = np.where(better, energy, best_e)
-                best_i[better] = i
+                # In place with OpenCV (threaded, no temporaries): at 20 MP NumPy's where() was
+                # most of the per-slice bookkeeping.
+                better = cv2.compare(energy, best_e, cv2.CMP_GT)
+                cv2.max(energy, best_e, dst=best_e)
+                np.putmask(best_i, better, i)
             rec.kept = True  # provisionally; the pre-filter decides after all scores are in
         return {"records": recs, "to_ref": to_ref, "gains": gains, "best_e": best_e, "best_i": best_i,
                 "shape": shape, "dtype": dtype, "reference": ref,
