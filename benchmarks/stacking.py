@@ -136,21 +136,32 @@ def ensure_hugin() -> bool:
     return bool(shutil.which("align_image_stack") and shutil.which("enfuse"))
 
 
-def render_stack(folder: Path, width: int, height: int, slices: int, seed: int = 0):
+def render_stack(folder: Path, width: int, height: int, slices: int, seed: int = 0, reuse: bool = False):
+    """A synthetic stack of one view in ``folder``: (config, files, reference, ground truth, depth).
+
+    With ``reuse``, the ground truth and depth are saved beside the slices, and a folder that
+    already holds them is read instead of rendered again (the renderer is deterministic).
+    """
     from _scan_plans import grid_config
 
     from scant_core.project import write_image
     from scant_core.synthetic import SyntheticCamera
 
     cfg = grid_config(1, 1, slices, width, height)
+    zs = cfg.slices()
+    ref = len(zs) // 2
+    names = [folder / f"z{z:+08.3f}.tif" for z in zs]
+    if reuse and (folder / "gt.npy").exists() and all(n.exists() for n in names):
+        return cfg, [str(n) for n in names], ref, np.load(folder / "gt.npy"), np.load(folder / "depth.npy")
     sc = SyntheticCamera(cfg)
     rng = np.random.default_rng(seed)
     x, y = 20.0, 60.0
-    zs = cfg.slices()
-    files = [str(write_image(folder / f"z{z:+08.3f}.tif", sc.capture(x, y, z, rng).image)) for z in zs]
-    ref = len(zs) // 2
+    files = [str(write_image(n, sc.capture(x, y, z, rng).image)) for n, z in zip(names, zs)]
     gt = sc.all_in_focus(x, y, zs[ref])
     mask, depth, _ = sc.coverage(gt.trace.camera, samples=1)
+    if reuse:
+        np.save(folder / "gt.npy", gt.image)
+        np.save(folder / "depth.npy", depth)
     return cfg, files, ref, gt.image, depth
 
 
@@ -182,24 +193,15 @@ def _say(row: dict) -> None:
 
 
 def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool = False,
-               hugin_timeout: float | None = None) -> list[dict]:
-    from _scan_plans import grid_config
-
+               hugin_timeout: float | None = None, reuse: bool = False) -> list[dict]:
     from scant_core.stacking import magnifications_for_stack
 
     w, h = SIZES[name]
     folder = tmp / f"{name}_{slices}"
     folder.mkdir(exist_ok=True)
     t = time.perf_counter()
-    if (folder / "gt.npy").exists():  # --stacks: rendered by an earlier run (the renderer is deterministic)
-        cfg = grid_config(1, 1, slices, w, h)
-        files = [str(folder / f"z{z:+08.3f}.tif") for z in cfg.slices()]
-        ref, gt, depth = len(files) // 2, np.load(folder / "gt.npy"), np.load(folder / "depth.npy")
-    else:
-        cfg, files, ref, gt, depth = render_stack(folder, w, h, slices)
-        np.save(folder / "gt.npy", gt)
-        np.save(folder / "depth.npy", depth)
-    print(f"[{name} x {slices}] rendered in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    cfg, files, ref, gt, depth = render_stack(folder, w, h, slices, reuse=reuse)
+    print(f"[{name} x {slices}] ready in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     rows = []
     py = sys.executable
     t = time.perf_counter()
@@ -306,7 +308,7 @@ def main() -> int:
             where = Path(args.stacks) if args.stacks else Path(tmp)
             where.mkdir(parents=True, exist_ok=True)
             rows += bench_size(name, int(n), where, hugin and not memory_only, memory_only=memory_only,
-                               hugin_timeout=args.hugin_timeout)
+                               hugin_timeout=args.hugin_timeout, reuse=bool(args.stacks))
         print_table(rows)  # after every stack: a long run never loses what it measured
         if args.json:
             Path(args.json).write_text(json.dumps([{k: v for k, v in r.items() if k != "out"} for r in rows],

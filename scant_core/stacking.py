@@ -364,7 +364,7 @@ class FocusStacker:
         gains: dict[int, tuple[float, float]] = {}
         smalls: dict[int, np.ndarray] = {}
         details: dict[int, np.ndarray] = {}  # the high-passed smalls ECC aligns
-        inv_scale: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
+        rail_sum: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
         shape = dtype = scale = None
         ref = None
         best_e = best_i = common = None
@@ -395,7 +395,7 @@ class FocusStacker:
             if ref is None:  # the first readable slice defines the frame
                 ref = i
                 T, (g, o) = np.eye(3), (1.0, 0.0)
-                inv_scale[i] = 0.0
+                rail_sum[i] = 0.0
                 if opt.magnifications is not None:
                     T = _centre_scaling(opt.magnifications[i], grey.shape)
             else:
@@ -412,7 +412,7 @@ class FocusStacker:
                     else:
                         w_small, T_step = np.eye(2, 3), np.eye(3)
                     if opt.motion == "rail" and opt.align:
-                        T, inv_scale[i] = _rail_compose(to_ref[p], T_step, inv_scale[p], grey.shape)
+                        T, rail_sum[i] = _rail_compose(to_ref[p], T_step, rail_sum[p], grey.shape)
                     else:
                         T = to_ref[p] @ T_step
                 if opt.correct_exposure:

@@ -153,39 +153,51 @@ def test_config_masking_options_convert_the_reference_pixel_sizes():
 def _pinned_body(h: int = 2000, w: int = 3000, seed: int = 3):
     """A drawn view: a polished pin whose highlight matches the dome, leaving the frame at the top,
     over a dark body with a leg looping back to it round a pocket of dome. Returns the image, the
-    pin's highlight stripe and the pocket."""
+    pin's highlight stripe and the pocket. Drawn in proportion to the width (3000 px: as given)."""
     rng = np.random.default_rng(seed)
+    k = w / 3000.0
+
+    def px(v):
+        return int(round(v * k))
+
     dome = np.array([182.0, 172.0, 176.0])
     img = np.tile(dome, (h, w, 1))
     cx = w // 2
     xs = np.arange(w)
     # The pin, 80 px wide: grey at its sides, shading up to exactly the dome's colour on its axis.
-    u = np.clip((xs - cx) / 40.0, -1, 1)
+    u = np.clip((xs - cx) / (40.0 * k), -1, 1)
     shade = np.cos(u * np.pi / 2) ** 2  # 1 on the axis, 0 at the sides
     pin_rows = slice(0, h // 2)
-    on_pin = np.abs(xs - cx) < 40
+    on_pin = np.abs(xs - cx) < 40 * k
     col = (1 - shade)[:, None] * np.array([95.0, 95.0, 100.0]) + shade[:, None] * dome
     img[pin_rows, on_pin] = col[on_pin]
     body = np.zeros((h, w), np.uint8)
-    cv2.ellipse(body, (cx, h // 2 + 250), (500, 300), 0, 0, 360, 1, -1)
+    cv2.ellipse(body, (cx, h // 2 + px(250)), (px(500), px(300)), 0, 0, 360, 1, -1)
     leg = np.zeros((h, w), np.uint8)
-    cv2.ellipse(leg, (cx + 650, h // 2 + 250), (300, 200), 0, 0, 360, 1, 40)  # a loop touching the body
+    loop = (cx + px(650), h // 2 + px(250))
+    cv2.ellipse(leg, loop, (px(300), px(200)), 0, 0, 360, 1, px(40))  # a loop touching the body
     pocket = np.zeros((h, w), np.uint8)
-    cv2.ellipse(pocket, (cx + 650, h // 2 + 250), (260, 160), 0, 0, 360, 1, -1)
+    cv2.ellipse(pocket, loop, (px(260), px(160)), 0, 0, 360, 1, -1)
     pocket &= 1 - body
     img[(body | leg) > 0] = (70.0, 45.0, 30.0)
     img = cv2.GaussianBlur(img, (0, 0), 1.0) + rng.normal(0, 1.5, img.shape)
     stripe = np.zeros((h, w), bool)
-    stripe[0:h // 2 - 20, np.abs(xs - cx) < 8] = True
+    stripe[0:h // 2 - px(20), np.abs(xs - cx) < 8 * k] = True
     inner_pocket = cv2.erode(pocket, np.ones((9, 9), np.uint8)) > 0
     return np.clip(img, 0, 255).astype(np.uint8), stripe, inner_pocket
 
 
-def test_a_pin_highlight_the_colour_of_the_dome_stays_while_a_pocket_of_dome_goes():
-    img, stripe, pocket = _pinned_body()
+# 3000 px: the outline is traced at under half the resolution and enclosed regions are decided
+# at full resolution; 1200 px: at the working resolution.
+@pytest.mark.parametrize("size", [(2000, 3000), (800, 1200)])
+def test_a_pin_highlight_the_colour_of_the_dome_stays_while_a_pocket_of_dome_goes(size):
+    img, stripe, pocket = _pinned_body(*size)
+    assert stripe.sum() > 1000 and pocket.sum() > 10000
     mask = mask_image(img).mask > 0
     assert mask[stripe].mean() > 0.99, mask[stripe].mean()
     assert (~mask[pocket]).mean() > 0.99, (~mask[pocket]).mean()
-    # Without the rim rule (every enclosed dome-coloured region is dome), the highlight is cut out.
-    plain = mask_image(img, MaskOptions(pocket_slope=0.0)).mask > 0
-    assert plain[stripe].mean() < 0.5, plain[stripe].mean()
+    # Without the rim rule (every enclosed dome-coloured region is dome), the highlight is cut out;
+    # so it is without closing the frame's edge, where the stripe leaves the frame.
+    for off in (MaskOptions(pocket_slope=0.0), MaskOptions(frame_gap_fraction=0.0)):
+        plain = mask_image(img, off).mask > 0
+        assert plain[stripe].mean() < 0.5, (off, plain[stripe].mean())
