@@ -44,13 +44,15 @@ def stack(tmp_path_factory):
 
 def test_alignment_recovers_scale_and_shift():
     rng = np.random.default_rng(0)
-    base = cv2.GaussianBlur(rng.random((480, 640)).astype(np.float32), (0, 0), 2.0)
-    A = np.array([[1.012, 0.0, 3.3], [0.0, 1.012, -2.1]])
-    moving = cv2.warpAffine(base, cv2.invertAffineTransform(A), (640, 480), flags=cv2.INTER_CUBIC)
-    est = estimate_transform(moving, base)
+    m = 40  # both images cut from one larger texture, as neighbouring slices are: no empty borders
+    big = cv2.GaussianBlur(rng.random((480 + 2 * m, 640 + 2 * m)).astype(np.float32), (0, 0), 2.0)
+    base = big[m:m + 480, m:m + 640]
+    A = np.array([[1.012, 0.0, 3.3], [0.0, 1.012, -2.1]])  # moving -> base pixels
+    moving = cv2.warpAffine(big, A + [[0, 0, m], [0, 0, m]], (640, 480), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
     corners = np.array([[0, 0, 1], [639, 0, 1], [0, 479, 1], [639, 479, 1]], float).T
-    err = np.abs(est @ corners - A @ corners).max()
-    assert err < 0.1, f"corner error {err:.3f} px"
+    for found in (estimate_transform(moving, base), estimate_transform(moving, base * 1.3 + 0.1)):
+        err = np.abs(found @ corners - A @ corners).max()
+        assert err < 0.1, f"corner error {err:.3f} px"
 
 
 def test_generic_alignment_finds_each_slices_focus_plane_scale(stack):
