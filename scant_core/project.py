@@ -140,14 +140,15 @@ def write_image(path: Path, rgb: np.ndarray, params: list[int] | None = None) ->
     return path
 
 
-def read_image(path: Path) -> np.ndarray:
-    """Read an image as RGB; a truncated or unreadable file is a one-line error."""
+def read_image(path: Path, bgr: bool = False) -> np.ndarray:
+    """Read an image as RGB (``bgr``: in OpenCV's stored order, unswapped); a truncated or
+    unreadable file is a one-line error."""
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None:
         if not Path(path).exists():
             raise ProjectError(f"{path}: no such image")
         raise ProjectError(f"{path}: not a readable image (truncated or corrupt); re-capture or remove it")
-    if data.ndim == 3:
+    if data.ndim == 3 and not bgr:
         data = cv2.cvtColor(data, cv2.COLOR_BGR2RGB if data.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
     return data
 

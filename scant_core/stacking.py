@@ -121,9 +121,18 @@ class StackResult:
 # --------------------------------------------------------------------------- small pieces
 
 
-def _grey(img: np.ndarray) -> np.ndarray:
-    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    return np.multiply(g, 1.0 / (255.0 if img.dtype == np.uint8 else 65535.0), dtype=np.float32)  # one pass
+def _grey(img: np.ndarray, bgr: bool = False) -> np.ndarray:
+    """Luma, in the image's own dtype (8 or 16 bit: a quarter or half of float's memory traffic)."""
+    if img.ndim == 2:
+        return img
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if bgr else cv2.COLOR_RGBA2GRAY)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if bgr else cv2.COLOR_RGB2GRAY)
+
+
+def _unit(img: np.ndarray) -> np.ndarray:
+    """float32 in 0..1."""
+    return np.multiply(img, 1.0 / (255.0 if img.dtype == np.uint8 else 65535.0), dtype=np.float32)
 
 
 def sharpness_score(grey: np.ndarray, block: int = 8) -> tuple[float, float]:
@@ -154,8 +163,11 @@ def focus_energy(grey: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarr
     the energy is area-averaged down before the window (``sigma`` stays in
     full-resolution pixels): the Laplacian still sees the finest detail.
     """
-    lap = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
-    cv2.multiply(lap, lap, dst=lap)  # in place, threaded
+    if grey.dtype == np.uint8:  # in 0..1 units, as for float input
+        lap = cv2.multiply(*[cv2.Laplacian(grey, cv2.CV_16S, ksize=3)] * 2, dtype=cv2.CV_32F, scale=1.0 / 255**2)
+    else:
+        lap = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
+        cv2.multiply(lap, lap, dst=lap, scale=1.0 / 65535**2 if grey.dtype == np.uint16 else 1.0)  # in place
     if scale != 1.0:
         h, w = grey.shape
         lap = cv2.resize(lap, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
@@ -183,51 +195,62 @@ def _scale_affine(m: np.ndarray, s: float) -> np.ndarray:
 
 
 def _align_level(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray, iterations: int,
-                 tol: float) -> np.ndarray:
+                 tol: float, keep: float = 0.3) -> np.ndarray:
     """One level of ``estimate_transform``: inverse-compositional Gauss-Newton on the affine warp.
 
-    The template is ``moving``: its gradients, steepest-descent images and Gauss-Newton matrix
-    are computed once, so an iteration is one resampling of ``fixed``, an exposure fit and one
-    6 x N product. Coordinates are centred on the image, which keeps the matrix well
-    conditioned.
+    The template is ``moving``: its gradients, steepest-descent rows and Gauss-Newton matrix are
+    computed once, on the ``keep`` fraction of its pixels with the strongest gradient (the
+    others carry almost no information about the warp), so an iteration is one resampling of
+    ``fixed`` at those pixels, an exposure fit and one 6 x N product. Coordinates are centred on
+    the image, which keeps the matrix well conditioned.
     """
     h, w = moving.shape
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     gx = cv2.Sobel(moving, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(moving, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    X = (np.arange(w, dtype=np.float32) - cx)[None, :]
-    Y = (np.arange(h, dtype=np.float32) - cy)[:, None]
-    sd = np.empty((6, h, w), np.float32)  # d moving(W(x; p)) / dp at p = 0, p: the affine's 6 entries
-    np.multiply(gx, X, out=sd[0])
-    np.multiply(gx, Y, out=sd[1])
-    sd[2] = gx
-    np.multiply(gy, X, out=sd[3])
-    np.multiply(gy, Y, out=sd[4])
-    sd[5] = gy
-    sd[:, :2, :] = sd[:, -2:, :] = sd[:, :, :2] = sd[:, :, -2:] = 0  # Sobel's borders
-    sd = sd.reshape(6, -1)
+    mag = cv2.magnitude(gx, gy)
+    mag[:2], mag[-2:], mag[:, :2], mag[:, -2:] = -1, -1, -1, -1  # Sobel's borders
+    flat = mag.reshape(-1)
+    sample = flat[:: max(1, flat.size // 100_000)]
+    thr = np.partition(sample, int((1.0 - keep) * (len(sample) - 1)))[int((1.0 - keep) * (len(sample) - 1))]
+    sel = np.flatnonzero(flat > max(thr, 0.0))
+    if len(sel) < 64:
+        return warp  # no texture to align on
+    ys, xs = np.divmod(sel, w)
+    X = (xs - cx).astype(np.float32)
+    Y = (ys - cy).astype(np.float32)
+    px, py = xs.astype(np.float32), ys.astype(np.float32)
+    rows = -(-len(sel) // 1024)  # remap takes maps under 32767 wide: the points as rows of 1024
+    mx = np.zeros(rows * 1024, np.float32)
+    my = np.zeros(rows * 1024, np.float32)
+    sgx, sgy = gx.reshape(-1)[sel], gy.reshape(-1)[sel]
+    sd = np.stack([sgx * X, sgx * Y, sgx, sgy * X, sgy * Y, sgy])  # d moving(W(x; p)) / dp at p = 0
     H = (sd @ sd.T).astype(np.float64)  # only sets the step size: the fixed point is sd @ err = 0
     if np.linalg.cond(H) > 1e10:
-        return warp  # no texture to align on
+        return warp
     Hi = np.linalg.inv(H)
     C = np.array([[1.0, 0.0, cx], [0.0, 1.0, cy], [0.0, 0.0, 1.0]])  # centred -> pixel indices
     Ci = np.linalg.inv(C)
     Wc = Ci @ _affine3(warp) @ C  # the warp in centred coordinates
-    flat_m = moving.reshape(-1)
-    ones = np.ones((h, w), np.uint8)
+    tm = moving.reshape(-1)[sel]
     corners = np.array([[-cx, -cy, 1.0], [cx, -cy, 1.0], [-cx, cy, 1.0], [cx, cy, 1.0]]).T
+    fh, fw = fixed.shape
     for _ in range(iterations):
-        M = (C @ Wc @ Ci)[:2].astype(np.float32)
-        # fixed(W(x)) on the moving image's grid, and where W(x) lands inside the fixed image.
-        iw = cv2.warpAffine(fixed, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                            borderMode=cv2.BORDER_REPLICATE).reshape(-1)
-        v = cv2.warpAffine(ones, M, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                           borderValue=0).reshape(-1).astype(np.float32)
+        M = (C @ Wc @ Ci)[:2]
+        # fixed(W(x)) at the template's pixels, and whether W(x) lands inside the fixed image.
+        ux, uy = mx[:len(sel)], my[:len(sel)]
+        np.multiply(px, np.float32(M[0, 0]), out=ux)
+        ux += np.float32(M[0, 1]) * py + np.float32(M[0, 2])
+        np.multiply(px, np.float32(M[1, 0]), out=uy)
+        uy += np.float32(M[1, 1]) * py + np.float32(M[1, 2])
+        v = ((ux >= 0) & (ux <= fw - 1) & (uy >= 0) & (uy <= fh - 1)).astype(np.float32)
         n = float(v.sum())
-        if n < 0.2 * v.size:
+        if n < 0.2 * len(v):
             break
+        iw = cv2.remap(fixed, mx.reshape(rows, 1024), my.reshape(rows, 1024), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(-1)[:len(sel)]
         iw *= v
-        mv = flat_m * v
+        mv = tm * v
         # The fixed image's gain and offset towards the template, refit every iteration (ECC's
         # invariance to exposure, as a least-squares fit).
         s_i, s_m = float(iw.sum()), float(mv.sum())
@@ -315,7 +338,7 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
     valid = warped >= 0
     if valid.mean() < 0.2:
         return 1.0, 0.0
-    a, b = warped[valid], fixed[valid]
+    a, b = warped[::3, ::3][valid[::3, ::3]], fixed[::3, ::3][valid[::3, ::3]]  # a ninth is plenty
     pa, pb = np.percentile(a, [5, 95]), np.percentile(b, [5, 95])
     if pa[1] - pa[0] < 1e-3:
         return 1.0, 0.0
@@ -458,10 +481,12 @@ class FocusStacker:
         return str(src) if not isinstance(src, np.ndarray) else "<array>"
 
     @staticmethod
-    def _load(src) -> np.ndarray:
+    def _load(src) -> tuple[np.ndarray, bool]:
+        """The image, and whether its channels are in OpenCV's BGR order: files are read as
+        stored (swapping them costs 35 ms a 20 MP slice, in each pass), arrays are RGB."""
         if isinstance(src, np.ndarray):
-            return src
-        return read_image(Path(src))
+            return src, False
+        return read_image(Path(src), bgr=True), True
 
     # ------------------------------------------------------------------ pass 1
 
@@ -469,21 +494,22 @@ class FocusStacker:
         """The part of pass 1 that needs no neighbour: decode, grey, the alignment image, the
         sharpness score."""
         opt = self.options
-        img = self._load(src)
+        img, bgr = self._load(src)
         shape, dtype = img.shape, img.dtype
-        grey = _grey(img)
+        grey = _grey(img, bgr)
         del img
         scale = min(1.0, opt.align_width / grey.shape[1])
-        small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        small = _unit(grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale,
+                                                           interpolation=cv2.INTER_AREA))
         detail = small - cv2.GaussianBlur(small, (0, 0), opt.align_highpass_sigma) \
             if opt.align_highpass_sigma > 0 and opt.align and opt.magnifications is None else small
-        score = sharpness_score(cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
-        return {"shape": shape, "dtype": dtype, "scale": scale, "small": small, "detail": detail,
+        score = sharpness_score(_unit(cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)))
+        return {"bgr": bgr, "shape": shape, "dtype": dtype, "scale": scale, "small": small, "detail": detail,
                 "score": score, "grey": grey, "escale": _energy_scale(shape, opt.energy_scale)}
 
     def _energy_in_reference(self, grey: np.ndarray, T: np.ndarray, g: float, e: float):
-        """The focus energy of a slice resampled into the reference frame (at scale ``e``), and
-        where the slice covers it (None: everywhere)."""
+        """The focus energy of a slice (its grey in its own dtype) resampled into the reference
+        frame (at scale ``e``), and where the slice covers it (None: everywhere)."""
         h, w = grey.shape
         if np.allclose(T, np.eye(3)):
             return focus_energy(grey, self.options.focus_sigma, e) * (g * g), None
@@ -700,6 +726,11 @@ class FocusStacker:
         composite = np.zeros(shape, dtype)
         tiles = _tiles_by_slice(idx, kept, _TILE)
         lock = threading.Lock()
+        turn = threading.Condition()
+        order = {k: n for n, k in enumerate(kept)}
+        added = [0]  # slices added to the pyramid so far: they are added in order, so that the
+        # float sums, and so the output, do not depend on the threads' timing
+        stack_bgr = [None]  # the channel order of the output so far (that of the first slice read)
         D = np.diag([0.5, 0.5, 1.0])  # full-resolution pixels -> pyrDown's
 
         def corrected(img, g, o):
@@ -708,7 +739,22 @@ class FocusStacker:
             return np.clip(img.astype(np.float32) * g + o * top, 0, top).astype(dtype)
 
         def one(k):
-            src = self._load(sources[k])
+            try:
+                contribute(k)
+            finally:
+                with turn:
+                    while added[0] != order[k]:
+                        turn.wait()
+                    added[0] += 1
+                    turn.notify_all()
+
+        def contribute(k):
+            src, bgr = self._load(sources[k])
+            with lock:
+                if stack_bgr[0] is None:
+                    stack_bgr[0] = bgr
+            if src.ndim == 3 and bgr != stack_bgr[0]:  # a list mixing files and arrays
+                src = src[..., [2, 1, 0, 3][:src.shape[2]]]
             T = to_ref[k]
             identity = np.allclose(T, np.eye(3))
             g, o = gains[k]
@@ -727,10 +773,11 @@ class FocusStacker:
                 with lock:
                     np.copyto(composite[r0:r1, c0:c1], img, where=m[..., None] if img.ndim == 3 else m)
             # The half-resolution blend, on the box round the mask.
-            rows = np.flatnonzero(cv2.reduce((idx == k).view(np.uint8), 1, cv2.REDUCE_MAX).ravel())
+            mine = (idx == k).view(np.uint8)
+            rows = np.flatnonzero(cv2.reduce(mine, 1, cv2.REDUCE_MAX).ravel())
             if not len(rows):
                 return
-            cols = np.flatnonzero(cv2.reduce((idx == k).view(np.uint8), 0, cv2.REDUCE_MAX).ravel())
+            cols = np.flatnonzero(cv2.reduce(mine, 0, cv2.REDUCE_MAX).ravel())
             R0 = max((rows[0] // 2 - reach) // unit * unit, 0)
             C0 = max((cols[0] // 2 - reach) // unit * unit, 0)
             R1, C1 = min(rows[-1] // 2 + reach + 1, hh), min(cols[-1] // 2 + reach + 1, hw)
@@ -746,7 +793,8 @@ class FocusStacker:
             if (g, o) != (1.0, 0.0):
                 img *= g
                 img += o * top
-            full_mask = (idx[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)] == k).astype(np.float32)
+            full_mask = mine[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)].astype(np.float32)
+            del mine
             mask = cv2.pyrDown(full_mask, dstsize=(C1 - C0, R1 - R0))
             del full_mask
             lap = laplacian_pyramid(img, levels)
@@ -755,23 +803,26 @@ class FocusStacker:
             del mask
             for lp, m in zip(lap, gm):
                 lp *= m[..., None] if lp.ndim == 3 else m
-            with lock:
-                for lvl, lp in enumerate(lap):
-                    y, x = R0 >> lvl, C0 >> lvl
-                    acc[lvl][y:y + lp.shape[0], x:x + lp.shape[1]] += lp
+            with turn:
+                while added[0] != order[k]:
+                    turn.wait()
+            for lvl, lp in enumerate(lap):
+                y, x = R0 >> lvl, C0 >> lvl
+                acc[lvl][y:y + lp.shape[0], x:x + lp.shape[1]] += lp
 
         with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
             list(pool.map(one, kept))
         coarse = collapse(acc)
         del acc
-        # EDOF = C + U(blend - P(C)), in float once for the whole frame.
-        c = composite.astype(np.float32)
-        coarse -= cv2.pyrDown(c)
-        del c
-        out = cv2.pyrUp(coarse, dstsize=(w, h))
+        # EDOF = C + U(blend - P(C)); the last sum rounds and saturates into the output's dtype.
+        coarse -= cv2.pyrDown(composite.astype(np.float32))
+        up = cv2.pyrUp(coarse, dstsize=(w, h))
         del coarse
-        out += composite
-        return np.clip(np.rint(out), 0, top).astype(dtype)
+        out = cv2.add(up, composite, dtype=cv2.CV_8U if dtype == np.uint8 else cv2.CV_16U)
+        del up
+        if stack_bgr[0] and out.ndim == 3:
+            out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB if out.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+        return out
 
     # ------------------------------------------------------------------ entry
 
@@ -797,7 +848,9 @@ class FocusStacker:
         kept = [r.index for r in good if r.kept]
         if len(kept) < 2:
             best = max(good, key=lambda r: r.score)
-            img = self._load(sources[best.index])
+            img, bgr = self._load(sources[best.index])
+            if bgr and img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
             for r in good:
                 r.kept = r is best
             best.reason = "passed through: fewer than two usable slices"
