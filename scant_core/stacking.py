@@ -174,6 +174,49 @@ def focus_energy(grey: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarr
     return cv2.GaussianBlur(lap, (0, 0), sigma * scale)
 
 
+def _energy_map(grey: np.ndarray, sigma: float, e: float, T: np.ndarray | None = None,
+                band: int = 128) -> np.ndarray:
+    """``focus_energy`` of ``grey`` resampled through ``T`` (bilinear, into the same frame), at
+    scale ``e``, computed in bands of rows: each band's warp, Laplacian, square and reduction
+    stay in cache, where the whole-frame steps each wrote an 80 MB float image at 20 MP
+    (56 against 30 ms a slice). The same numbers, for ``e`` of 1 or 0.5; other scales go
+    through ``focus_energy``.
+    """
+    h, w = grey.shape
+    if e not in (1.0, 0.5) or h < 4:
+        if T is not None:
+            grey = cv2.warpAffine(grey, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REFLECT)
+        return focus_energy(grey, sigma, e)
+    k = int(round(1 / e))
+    band = band // k * k
+    out = np.empty((h // k, w // k), np.float32)
+    top = 1.0 / (255.0**2 if grey.dtype == np.uint8 else 65535.0**2 if grey.dtype == np.uint16 else 1.0)
+    for r0 in range(0, h // k * k, band):
+        r1 = min(r0 + band, h // k * k)
+        a0, a1 = max(r0 - 1, 0), min(r1 + 1, h)  # a row either side for the Laplacian
+        if T is None:
+            rows = grey[a0:a1]
+        else:
+            Tb = T[:2].copy()
+            Tb[1, 2] -= a0  # into the band's rows
+            rows = cv2.warpAffine(grey, Tb.astype(np.float32), (w, a1 - a0), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REFLECT)
+        if grey.dtype == np.uint8:
+            lap = cv2.Laplacian(rows, cv2.CV_16S, ksize=3)
+            sq = cv2.multiply(lap, lap, dtype=cv2.CV_32F, scale=top)
+        else:
+            sq = cv2.Laplacian(rows, cv2.CV_32F, ksize=3)
+            cv2.multiply(sq, sq, dst=sq, scale=top)
+        sq = sq[r0 - a0:r0 - a0 + (r1 - r0)]
+        if k == 1:
+            out[r0:r1] = sq
+        else:
+            cv2.resize(sq[:, :w // k * k], (w // k, (r1 - r0) // k), dst=out[r0 // k:r1 // k],
+                       interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur(out, (0, 0), sigma * e)
+
+
 def auto_threshold(scores: Sequence[float], fraction: float = 0.15) -> float:
     """``fraction`` of the stack's best score.
 
@@ -419,27 +462,40 @@ def _full_rect(rect, e: float):
     return (x0, y0, x1 - x0 + 1, y1 - y0 + 1) if x1 >= x0 and y1 >= y0 else None
 
 
-_TILE = 256  # px; the hard composite resamples a slice only in the tiles its mask touches
+_BLOCK = 64  # px; where each slice's pixels are is noted per block of the index map
+_TILE = 4  # blocks; the hard composite resamples a slice only in the tiles (256 px) its mask touches
 
 
-def _tiles_by_slice(idx: np.ndarray, kept: Sequence[int], tile: int) -> dict[int, list[tuple[int, int, int, int]]]:
-    """For each kept slice, the rectangles (r0, r1, c0, c1) of the tiles holding its pixels,
-    neighbouring tiles of a tile row merged into one."""
+def _presence(idx: np.ndarray, top: int, block: int) -> np.ndarray:
+    """Which slices have pixels in each ``block`` x ``block`` block: bool, blocks down x across x slices."""
     h, w = idx.shape
-    top = int(max(kept)) + 1
-    out: dict[int, list] = {k: [] for k in kept}
-    for r0 in range(0, h, tile):
-        r1 = min(r0 + tile, h)
-        present = np.stack([np.bincount(idx[r0:r1, c0:min(c0 + tile, w)].ravel(), minlength=top)[:top] > 0
-                            for c0 in range(0, w, tile)])  # tiles x slices
-        for k in kept:
-            cols = np.flatnonzero(present[:, k])
-            if not len(cols):
-                continue
-            # Runs of neighbouring tiles become one rectangle.
-            breaks = np.flatnonzero(np.diff(cols) > 1)
-            for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(cols) - 1]):
-                out[k].append((r0, r1, int(cols[a]) * tile, min((int(cols[b]) + 1) * tile, w)))
+    nbx = -(-w // block)
+    key = (np.arange(w, dtype=np.int32) // block * top)[None, :]
+    rows = []
+    for r0 in range(0, h, block):  # one band of blocks at a time: no frame-sized temporaries
+        counts = np.bincount((key + idx[r0:r0 + block]).ravel(), minlength=nbx * top)
+        rows.append(counts.reshape(nbx, top) > 0)
+    return np.stack(rows)
+
+
+def _tiles(present: np.ndarray, block: int, tile: int, shape) -> list[tuple[int, int, int, int]]:
+    """Rectangles (r0, r1, c0, c1) covering the blocks marked in ``present`` (blocks down x
+    across), in tiles of ``tile`` blocks, neighbouring tiles of a tile row merged into one."""
+    h, w = shape
+    nby, nbx = present.shape
+    ty, tx = -(-nby // tile), -(-nbx // tile)
+    padded = np.zeros((ty * tile, tx * tile), bool)
+    padded[:nby, :nbx] = present
+    marked = padded.reshape(ty, tile, tx, tile).any(axis=(1, 3))
+    step = tile * block
+    out = []
+    for r in range(ty):
+        cols = np.flatnonzero(marked[r])
+        if not len(cols):
+            continue
+        breaks = np.flatnonzero(np.diff(cols) > 1)
+        for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(cols) - 1]):
+            out.append((r * step, min((r + 1) * step, h), int(cols[a]) * step, min((int(cols[b]) + 1) * step, w)))
     return out
 
 
@@ -510,16 +566,12 @@ class FocusStacker:
     def _energy_in_reference(self, grey: np.ndarray, T: np.ndarray, g: float, e: float):
         """The focus energy of a slice (its grey in its own dtype) resampled into the reference
         frame (at scale ``e``), and where the slice covers it (None: everywhere)."""
-        h, w = grey.shape
         if np.allclose(T, np.eye(3)):
-            return focus_energy(grey, self.options.focus_sigma, e) * (g * g), None
+            return _energy_map(grey, self.options.focus_sigma, e) * (g * g), None
         # Measured on the slice as it will be fused: resampled into the reference frame. (Measured
-        # in the slice's own frame and then resampled, 2 MP x 30 lost 0.3 dB: the slices'
-        # magnifications differ, and so would the Laplacian's response to the same detail.)
-        grey = cv2.warpAffine(grey, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REFLECT)
-        energy = focus_energy(grey, self.options.focus_sigma, e)
-        del grey
+        # in the slice's own frame and the energy resampled, 2 MP x 30 lost 0.3 dB, with or
+        # without correcting the Laplacian for the slice's magnification.)
+        energy = _energy_map(grey, self.options.focus_sigma, e, T)
         if g != 1.0:
             energy *= g * g  # exposure-corrected energy
         eh, ew = energy.shape
@@ -688,8 +740,15 @@ class FocusStacker:
         wide = idx.max() >= 256
         idx = cv2.medianBlur(idx.astype(np.float32) if wide else idx.astype(np.uint8), 5 if e == 1.0 else 3)
         idx = idx.astype(np.uint16 if wide else np.uint8)
-        if idx.shape != tuple(shape[:2]):
-            idx = cv2.resize(idx, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+        h, w = shape[:2]
+        k = int(round(1 / e))
+        if idx.shape == (h // k, w // k) and k > 1:
+            # Each energy pixel covers k x k full-resolution ones (an odd last row or column
+            # repeats the one before).
+            idx = cv2.resize(idx, (w // k * k, h // k * k), interpolation=cv2.INTER_NEAREST)
+            idx = cv2.copyMakeBorder(idx, 0, h - idx.shape[0], 0, w - idx.shape[1], cv2.BORDER_REPLICATE)
+        elif idx.shape != (h, w):
+            idx = cv2.resize(idx, (w, h), interpolation=cv2.INTER_NEAREST)
         return idx
 
     # ------------------------------------------------------------------ pass 2
@@ -724,7 +783,7 @@ class FocusStacker:
         ch = shape[2:] if len(shape) == 3 else ()
         acc = [np.zeros(sz + ch, np.float32) for sz in sizes]
         composite = np.zeros(shape, dtype)
-        tiles = _tiles_by_slice(idx, kept, _TILE)
+        present = _presence(idx, int(max(kept)) + 1, _BLOCK)
         lock = threading.Lock()
         turn = threading.Condition()
         order = {k: n for n, k in enumerate(kept)}
@@ -759,7 +818,8 @@ class FocusStacker:
             identity = np.allclose(T, np.eye(3))
             g, o = gains[k]
             # The hard composite, tile by tile: only where this slice's mask is.
-            for r0, r1, c0, c1 in tiles.get(k, ()):
+            mine = present[:, :, k]
+            for r0, r1, c0, c1 in _tiles(mine, _BLOCK, _TILE, (h, w)):
                 if identity:
                     img = src[r0:r1, c0:c1]
                 else:
@@ -773,14 +833,14 @@ class FocusStacker:
                 with lock:
                     np.copyto(composite[r0:r1, c0:c1], img, where=m[..., None] if img.ndim == 3 else m)
             # The half-resolution blend, on the box round the mask.
-            mine = (idx == k).view(np.uint8)
-            rows = np.flatnonzero(cv2.reduce(mine, 1, cv2.REDUCE_MAX).ravel())
+            rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
             if not len(rows):
                 return
-            cols = np.flatnonzero(cv2.reduce(mine, 0, cv2.REDUCE_MAX).ravel())
-            R0 = max((rows[0] // 2 - reach) // unit * unit, 0)
-            C0 = max((cols[0] // 2 - reach) // unit * unit, 0)
-            R1, C1 = min(rows[-1] // 2 + reach + 1, hh), min(cols[-1] // 2 + reach + 1, hw)
+            # The box, at half resolution: the blocks holding the mask, grown by the reach.
+            R0 = max((rows[0] * _BLOCK // 2 - reach) // unit * unit, 0)
+            C0 = max((cols[0] * _BLOCK // 2 - reach) // unit * unit, 0)
+            R1 = min((rows[-1] + 1) * _BLOCK // 2 + reach, hh)
+            C1 = min((cols[-1] + 1) * _BLOCK // 2 + reach, hw)
             half = cv2.pyrDown(src)
             del src
             Th = D @ T @ np.linalg.inv(D)
@@ -793,8 +853,7 @@ class FocusStacker:
             if (g, o) != (1.0, 0.0):
                 img *= g
                 img += o * top
-            full_mask = mine[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)].astype(np.float32)
-            del mine
+            full_mask = (idx[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)] == k).astype(np.float32)
             mask = cv2.pyrDown(full_mask, dstsize=(C1 - C0, R1 - R0))
             del full_mask
             lap = laplacian_pyramid(img, levels)
