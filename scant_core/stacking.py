@@ -35,6 +35,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .project import ProjectError, read_image
 
@@ -462,6 +463,7 @@ def _full_rect(rect, e: float):
     return (x0, y0, x1 - x0 + 1, y1 - y0 + 1) if x1 >= x0 and y1 >= y0 else None
 
 
+_PAIRED = np.array([5.0, 10.0, 1.0], np.float32) / 16  # pyrDown's taps on an image enlarged twice by repetition
 _BLOCK = 64  # px; where each slice's pixels are is noted per block of the index map
 _TILE = 4  # blocks; the hard composite resamples a slice only in the tiles (256 px) its mask touches
 
@@ -568,15 +570,24 @@ class FocusStacker:
         frame (at scale ``e``), and where the slice covers it (None: everywhere)."""
         if np.allclose(T, np.eye(3)):
             return _energy_map(grey, self.options.focus_sigma, e) * (g * g), None
-        # Measured on the slice as it will be fused: resampled into the reference frame. (Measured
-        # in the slice's own frame and the energy resampled, 2 MP x 30 lost 0.3 dB, with or
-        # without correcting the Laplacian for the slice's magnification.)
-        energy = _energy_map(grey, self.options.focus_sigma, e, T)
+        S = _frame_scaling(e)
+        Te = S @ T @ np.linalg.inv(S)  # in the energy map's pixels
+        if e == 1.0:
+            # Measured on the slice as it will be fused: resampled into the reference frame.
+            # (Measured in the slice's own frame and the energy resampled, 2 MP x 30 lost 0.3 dB,
+            # with or without correcting the Laplacian for the slice's magnification: the
+            # interpolation's softening of the finest detail is part of what is fused.)
+            energy = _energy_map(grey, self.options.focus_sigma, e, T)
+        else:
+            # At half scale that softening is below the map's resolution (20 MP x 30: 0.007 dB),
+            # and resampling the energy map instead of the full-resolution grey saves most of
+            # the per-slice cost of the measure (bilinear warpAffine: 120 ms of CPU at 20 MP).
+            energy = cv2.warpAffine(_energy_map(grey, self.options.focus_sigma, e), Te[:2].astype(np.float32),
+                                    (grey.shape[1] // 2, grey.shape[0] // 2), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REFLECT)
         if g != 1.0:
             energy *= g * g  # exposure-corrected energy
         eh, ew = energy.shape
-        S = _frame_scaling(e)
-        Te = S @ T @ np.linalg.inv(S)  # in the energy map's pixels
         cover = cv2.warpAffine(np.ones((eh, ew), np.uint8), Te[:2].astype(np.float32), (ew, eh),
                                flags=cv2.INTER_NEAREST, borderValue=0)
         outside = cover == 0
@@ -678,7 +689,7 @@ class FocusStacker:
                             # Steps along a rail are alike: the previous one on this side starts
                             # the next, which then needs no coarse search.
                             prev = last_step.get(step)
-                            w_small = estimate_transform(detail, details[p], levels=3 if prev is None else 2,
+                            w_small = estimate_transform(detail, details[p], levels=3 if prev is None else 1,
                                                          init=prev)
                             last_step[step] = w_small
                             T_step = _affine3(_scale_affine(w_small, scale))
@@ -715,8 +726,9 @@ class FocusStacker:
 
     # ------------------------------------------------------------------ index map
 
-    def _clean_index(self, best_i: np.ndarray, best_e: np.ndarray, kept: list[int], e: float, shape) -> np.ndarray:
-        """The index map at full resolution from the running arg-max at energy scale ``e``."""
+    def _clean_index(self, best_i: np.ndarray, best_e: np.ndarray, kept: list[int], e: float, shape):
+        """The index map at full resolution from the running arg-max at energy scale ``e``, and
+        the map at half resolution that it enlarges (None unless ``e`` is 0.5)."""
         kept_arr = np.array(sorted(kept))
         # Dropped slices hand their pixels to the nearest kept slice (in Z order).
         lut = _snap(np.arange(int(best_i.max()) + 1), kept_arr)
@@ -742,6 +754,7 @@ class FocusStacker:
         idx = idx.astype(np.uint16 if wide else np.uint8)
         h, w = shape[:2]
         k = int(round(1 / e))
+        half = idx if k == 2 and idx.shape == (h // 2, w // 2) else None
         if idx.shape == (h // k, w // k) and k > 1:
             # Each energy pixel covers k x k full-resolution ones (an odd last row or column
             # repeats the one before).
@@ -749,11 +762,11 @@ class FocusStacker:
             idx = cv2.copyMakeBorder(idx, 0, h - idx.shape[0], 0, w - idx.shape[1], cv2.BORDER_REPLICATE)
         elif idx.shape != (h, w):
             idx = cv2.resize(idx, (w, h), interpolation=cv2.INTER_NEAREST)
-        return idx
+        return idx, half
 
     # ------------------------------------------------------------------ pass 2
 
-    def _blend(self, sources, kept, to_ref, gains, idx, shape, dtype) -> np.ndarray:
+    def _blend(self, sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None) -> np.ndarray:
         """Pass 2: the Laplacian-pyramid blend of the kept slices through their hard masks.
 
         The finest level of that blend takes, at every pixel, its own slice's finest detail, so
@@ -853,9 +866,18 @@ class FocusStacker:
             if (g, o) != (1.0, 0.0):
                 img *= g
                 img += o * top
-            full_mask = (idx[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)] == k).astype(np.float32)
-            mask = cv2.pyrDown(full_mask, dstsize=(C1 - C0, R1 - R0))
-            del full_mask
+            if idx_half is not None:
+                # The index is the half-resolution one enlarged twice, so pyrDown of its mask
+                # is that mask filtered by [5, 10, 1] / 16 (pyrDown's taps, summed in pairs):
+                # no full-resolution mask (80 MB a slice at 20 MP) to build.
+                mask = cv2.sepFilter2D((idx_half[R0:R1, C0:C1] == k).astype(np.float32), -1, _PAIRED, _PAIRED)
+                if mask.shape != (R1 - R0, C1 - C0):  # an odd frame: its last row or column
+                    mask = cv2.copyMakeBorder(mask, 0, R1 - R0 - mask.shape[0], 0, C1 - C0 - mask.shape[1],
+                                              cv2.BORDER_REPLICATE)
+            else:
+                full_mask = (idx[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)] == k).astype(np.float32)
+                mask = cv2.pyrDown(full_mask, dstsize=(C1 - C0, R1 - R0))
+                del full_mask
             lap = laplacian_pyramid(img, levels)
             del img
             gm = gaussian_pyramid(mask, levels)
@@ -889,6 +911,12 @@ class FocusStacker:
         sources = list(sources)
         if not sources:
             raise StackingError("empty stack: give at least one image")
+        # The stacker runs its own threads; OpenBLAS's (the alignment's small products) would
+        # only spin on the cores they need.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._stack(sources)
+
+    def _stack(self, sources: list) -> StackResult:
         opt = self.options
         t0 = time.perf_counter()
         m = self._measure(sources)
@@ -927,9 +955,9 @@ class FocusStacker:
         for k in kept:
             recs[k].transform = np.round(to_ref[k][:2], 8).tolist()
             recs[k].gain, recs[k].offset = round(gains[k][0], 6), round(gains[k][1], 6)
-        idx_ref = self._clean_index(m["best_i"], m["best_e"], kept, m["escale"], m["shape"])
+        idx_ref, idx_half = self._clean_index(m["best_i"], m["best_e"], kept, m["escale"], m["shape"])
         t2 = time.perf_counter()
-        edof = self._blend(sources, kept, to_ref, gains, idx_ref, m["shape"], m["dtype"])
+        edof = self._blend(sources, kept, to_ref, gains, idx_ref, m["shape"], m["dtype"], idx_half)
         t3 = time.perf_counter()
         depth = idx_ref.astype(np.uint8 if max(kept) < 256 else np.uint16)
         return StackResult(edof, depth, recs, ref, _full_rect(_largest_common_rect(m["common"]), m["escale"]),
