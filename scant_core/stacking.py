@@ -439,6 +439,17 @@ def _levels(shape, requested: int | None) -> int:
     return int(max(1, min(8, np.floor(np.log2(min(shape[:2]) / 32.0)))))
 
 
+def _align_scale(width: int, align_width: int) -> float:
+    """Scale of the alignment images: the finest level at most ``align_width`` px wide, by a
+    whole factor from twice that width (an integer INTER_AREA reduction is a plain box mean,
+    a quarter of the CPU of a fractional one)."""
+    if width <= align_width:
+        return 1.0
+    if width < 2 * align_width:
+        return align_width / width
+    return 1.0 / int(np.ceil(width / align_width))
+
+
 def _energy_scale(shape, requested: float | None) -> float:
     """Scale of the focus-energy and index maps: half size from 3000 px wide (20 MP: a 2-px
     step in the index is finer than the depth of field resolves, and pass 1's per-pixel work
@@ -556,12 +567,13 @@ class FocusStacker:
         shape, dtype = img.shape, img.dtype
         grey = _grey(img, bgr)
         del img
-        scale = min(1.0, opt.align_width / grey.shape[1])
-        small = _unit(grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale,
-                                                           interpolation=cv2.INTER_AREA))
+        scale = _align_scale(grey.shape[1], opt.align_width)
+        quarter = cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
+        small = _unit(grey if scale == 1.0 else quarter if scale == 0.25 else
+                      cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA))
         detail = small - cv2.GaussianBlur(small, (0, 0), opt.align_highpass_sigma) \
             if opt.align_highpass_sigma > 0 and opt.align and opt.magnifications is None else small
-        score = sharpness_score(_unit(cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)))
+        score = sharpness_score(_unit(quarter))
         return {"bgr": bgr, "shape": shape, "dtype": dtype, "scale": scale, "small": small, "detail": detail,
                 "score": score, "grey": grey, "escale": _energy_scale(shape, opt.energy_scale)}
 
@@ -590,9 +602,8 @@ class FocusStacker:
         eh, ew = energy.shape
         cover = cv2.warpAffine(np.ones((eh, ew), np.uint8), Te[:2].astype(np.float32), (ew, eh),
                                flags=cv2.INTER_NEAREST, borderValue=0)
-        outside = cover == 0
-        energy[outside] = -1.0  # never taken from where the slice has no pixels
-        return energy, ~outside
+        np.putmask(energy, cover == 0, -1.0)  # never taken from where the slice has no pixels
+        return energy, cover.view(bool)
 
     def _measure(self, sources: list) -> dict:
         """Pass 1, from the reference slice outwards: scores, transforms, gains, the focus argmax.
