@@ -853,9 +853,12 @@ class FocusStacker:
                     img = cv2.warpAffine(src, Tt[:2].astype(np.float32), (c1 - c0, r1 - r0), flags=cv2.INTER_LINEAR,
                                          borderMode=cv2.BORDER_REFLECT)
                 img = corrected(img, g, o)
-                m = idx[r0:r1, c0:c1] == k
+                m = (idx[r0:r1, c0:c1] == k).view(np.uint8)
+                # In place, only where the mask is; under the lock all the same: a masked copy
+                # loads, blends and stores whole vectors, so neighbouring pixels of another
+                # slice, written meanwhile, would be lost.
                 with lock:
-                    np.copyto(composite[r0:r1, c0:c1], img, where=m[..., None] if img.ndim == 3 else m)
+                    cv2.copyTo(img, m, composite[r0:r1, c0:c1])
             # The half-resolution blend, on the box round the mask.
             rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
             if not len(rows):
