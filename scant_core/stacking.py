@@ -910,7 +910,11 @@ class FocusStacker:
         coarse = collapse(acc)
         del acc
         # EDOF = C + U(blend - P(C)); the last sum rounds and saturates into the output's dtype.
-        coarse -= cv2.pyrDown(composite.astype(np.float32))
+        if dtype == np.uint8:  # in 16 bit with six fractional bits: half the memory traffic of float
+            down = cv2.pyrDown(cv2.multiply(composite, 64, dtype=cv2.CV_16S))
+            coarse = cv2.addWeighted(coarse, 1.0, down, -1.0 / 64, 0.0, dtype=cv2.CV_32F)
+        else:
+            coarse -= cv2.pyrDown(composite.astype(np.float32))
         up = cv2.pyrUp(coarse, dstsize=(w, h))
         del coarse
         out = cv2.add(up, composite, dtype=cv2.CV_8U if dtype == np.uint8 else cv2.CV_16U)
