@@ -26,8 +26,10 @@ record says which rectangle every slice covers. See docs/stacking.md.
 
 from __future__ import annotations
 
+import ctypes
 import threading
 import time
+from contextlib import contextmanager
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -117,6 +119,50 @@ class StackResult:
             "common_rect": self.common_rect, "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "slices": [asdict(s) for s in self.slices],
         }
+
+
+# --------------------------------------------------------------------------- memory
+
+_GLIBC_LOCK = threading.Lock()
+_GLIBC_USERS = [0]
+
+
+def _glibc():
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+
+
+@contextmanager
+def _freed_pages_reused():
+    """While stacking, glibc serves every allocation from its heap and keeps what is freed.
+
+    By default each frame-sized array (a decoded slice, a warped box) is a fresh mmap that is
+    unmapped when freed, so every pass over it faults its pages in again: 1.2 million faults,
+    a quarter of the CPU time, at 20 MP x 30. Afterwards the defaults come back and the kept
+    memory is returned. Elsewhere than glibc this does nothing.
+    """
+    libc = _glibc()
+    if libc is None:
+        yield
+        return
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+    with _GLIBC_LOCK:
+        _GLIBC_USERS[0] += 1
+        if _GLIBC_USERS[0] == 1:
+            libc.mallopt(M_MMAP_MAX, 0)
+            libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    try:
+        yield
+    finally:
+        with _GLIBC_LOCK:
+            _GLIBC_USERS[0] -= 1
+            if _GLIBC_USERS[0] == 0:
+                libc.mallopt(M_MMAP_MAX, 65536)  # glibc's defaults
+                libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024)
+                libc.malloc_trim(0)
 
 
 # --------------------------------------------------------------------------- small pieces
@@ -931,7 +977,7 @@ class FocusStacker:
             raise StackingError("empty stack: give at least one image")
         # The stacker runs its own threads; OpenBLAS's (the alignment's small products) would
         # only spin on the cores they need.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with threadpool_limits(limits=1, user_api="blas"), _freed_pages_reused():
             return self._stack(sources)
 
     def _stack(self, sources: list) -> StackResult:
