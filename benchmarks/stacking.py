@@ -4,7 +4,7 @@ For each stack size it renders a synthetic focus stack of one view (and its
 all-in-focus ground truth), then runs, each in its own process so that peak
 RSS is that tool's alone:
 
-* scant, generic (ECC alignment): ``scant stack`` on the files;
+* scant, generic (its own alignment, no scan geometry): ``scant stack`` on the files;
 * scant with the scan geometry (each slice's known magnification), as
   ``scant process`` runs it on a project;
 * a plain NumPy/OpenCV baseline: ECC neighbour alignment, argmax of
@@ -213,7 +213,7 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
     ours = folder / "scant.tif"
     wall, rss = run_measured([py, "-m", "scant_core.cli", "stack", *files, "-o", str(ours), "--reference", str(ref),
                               "--record", str(folder / "scant.json")])
-    rows.append({"tool": "scant stack (generic, ECC)", "wall": wall, "rss": rss, "out": ours})
+    rows.append({"tool": "scant stack (generic)", "wall": wall, "rss": rss, "out": ours})
     _say(rows[-1])
     rec = json.loads((folder / "scant.json").read_text())
     if not memory_only:

@@ -422,22 +422,39 @@ def magnifications_for_stack(focus_distance_mm: float, pupil_distances_mm: Seque
 
 
 def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tuple[float, float]:
-    """Exposure correction for moving -> fixed: match robust percentiles on the overlap."""
+    """Exposure correction for moving -> fixed: the median ratio of the two where both are flat.
+
+    Defocus leaves a flat area (the dome behind the specimen, a smooth cuticle) as it is, so
+    there the ratio is the exposure change alone, whatever the gamma. Matching percentiles of the
+    whole overlap, as this did until 2026-12-14, read a defocused slice's lost contrast as a gain:
+    1.4 for the end slice of a 5-slice stack with no exposure change at all, whose darkest
+    pixels then went black. Exposure changes are multiplicative, so the offset is 0.
+    """
+    if fixed.shape[1] > 800:  # a ratio of flat areas needs no detail: half size is plenty, a quarter of the work
+        S = np.diag([0.5, 0.5, 1.0])
+        warp = (S @ _affine3(warp) @ np.linalg.inv(S))[:2]
+        moving, fixed = (cv2.resize(a, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for a in (moving, fixed))
     h, w = fixed.shape
     warped = cv2.warpAffine(moving, warp.astype(np.float32), (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
-    valid = warped >= 0
+    valid = cv2.erode((warped >= 0).view(np.uint8), np.ones((9, 9), np.uint8)).view(bool)
     if valid.mean() < 0.2:
         return 1.0, 0.0
-    a, b = warped[::3, ::3][valid[::3, ::3]], fixed[::3, ::3][valid[::3, ::3]]  # a ninth is plenty
-    pa, pb = np.percentile(a, [5, 95]), np.percentile(b, [5, 95])
-    if pa[1] - pa[0] < 1e-3:
+
+    def local_sd(img):
+        m = cv2.boxFilter(img, -1, (7, 7))
+        return cv2.sqrt(np.maximum(cv2.boxFilter(img * img, -1, (7, 7)) - m * m, 0))
+
+    sd_m, sd_f = local_sd(np.maximum(warped, 0)), local_sd(fixed)
+    ok = valid & (warped > 0.02)
+    if ok.sum() < 100:
         return 1.0, 0.0
-    g = (pb[1] - pb[0]) / (pa[1] - pa[0])
-    o = pb[0] - g * pa[0]
-    # Defocus changes percentiles a little; only a clear exposure change is corrected.
-    if abs(g - 1.0) < 0.02 and abs(o) < 0.01:
+    # The flattest third of the overlap in both images.
+    flat = ok & (sd_m <= np.percentile(sd_m[ok], 33)) & (sd_f <= np.percentile(sd_f[ok], 33))
+    if flat.sum() < 100:
         return 1.0, 0.0
-    return float(g), float(o)
+    g = float(np.median(fixed[flat] / warped[flat]))
+    # Noise and the last of the defocus move the ratio a little; only a clear change is corrected.
+    return (1.0, 0.0) if abs(g - 1.0) < 0.01 else (g, 0.0)
 
 
 def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:

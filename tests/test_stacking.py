@@ -115,6 +115,24 @@ def test_sixteen_bit_input_keeps_its_depth(stack):
                                                                           gt.astype(np.uint16) * 257, top=65535.0)
 
 
+def test_exposure_is_corrected_where_it_changed_and_left_where_only_focus_did(stack):
+    """Defocus is not an exposure change: an unchanged stack keeps gain 1 on every slice (the
+    percentile matching this replaced read the end slices' lost contrast as gains up to 1.4, and
+    their darkest pixels went black). One slice exposed 13 % darker is brought back."""
+    files, gt, _ = stack
+    imgs = [cv2.imread(str(f))[:, :, ::-1] for f in files]
+    plain = focus_stack(imgs)
+    assert all(abs(s.gain - 1.0) < 0.01 and s.offset == 0.0 for s in plain.slices), [s.gain for s in plain.slices]
+    dark = 2  # a slice away from the reference: its neighbours further out chain through it
+    imgs[dark] = np.clip(np.rint(imgs[dark] * 0.87), 0, 255).astype(np.uint8)
+    res = focus_stack(imgs)
+    gains = [s.gain for s in res.slices]
+    assert abs(gains[dark] * 0.87 - 1.0) < 0.01, gains
+    assert all(abs(g - 1.0) < 0.01 for i, g in enumerate(gains) if i != dark), gains
+    assert psnr(res.edof, gt) > psnr(plain.edof, gt) - 0.2
+    assert np.count_nonzero(res.edof.max(axis=2) == 0) == 0
+
+
 def test_unreadable_slices_are_named_and_skipped(stack, tmp_path):
     files, gt, _ = stack
     broken = tmp_path / "z+000.000.tif"
