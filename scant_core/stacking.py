@@ -5,20 +5,24 @@ Two streaming passes over the slices, so memory does not grow with their number:
 1. **Measure**, from the reference slice outwards. Each slice is decoded
    once; a sharpness score (variance of the 3x3 Laplacian per block at
    reduced scale) goes to the pre-filter; its transform to its neighbour
-   towards the reference is estimated coarse to fine with ECC (affine: the
-   magnification change along Z, shifts, small rotation), or set exactly from
-   the scan geometry when it is known, along with an exposure gain and
-   offset; its focus energy (the squared Laplacian averaged over a Gaussian
-   window), measured on the slice resampled into the reference frame, is
-   folded into a running maximum and its slice index.
+   towards the reference is estimated by inverse-compositional Gauss-Newton
+   (affine: the magnification change along Z, shifts, small rotation), or set
+   exactly from the scan geometry when it is known, along with an exposure
+   gain; its focus energy (the squared Laplacian averaged over a Gaussian
+   window) is resampled into the reference frame and folded into a running
+   maximum and its slice index. Only the alignment is sequential: pool
+   threads decode and measure the next slices meanwhile.
 2. **Blend.** The index map is cleaned (dropped slices reassigned, low-energy
    pixels, where noise would pick, filled from confident neighbours, a median
    against single-pixel picks). Each kept slice is decoded again,
-   exposure-corrected, resampled into the reference frame, and its Laplacian
-   pyramid is added to the output pyramid through the Gaussian pyramid of its
-   hard mask. Collapsing gives the EDOF: away from transitions every pixel is
-   its source's value, and transitions are blended per scale, which keeps
-   seams and halos small.
+   exposure-corrected and resampled into the reference frame: at full
+   resolution only in the tiles its mask touches, for the hard composite C,
+   and at half resolution on the box round its mask, where its Laplacian
+   pyramid is added to the output's through the Gaussian pyramid of its mask.
+   The EDOF is C - U(P(C)) + U(that blend): the Laplacian-pyramid blend of
+   the hard masks, whose finest level is each pixel's own slice's detail.
+   Away from transitions every pixel is its source's value, and transitions
+   are blended per scale, which keeps seams and halos small.
 
 Pixels a slice does not cover (after resampling) are never taken from it; the
 record says which rectangle every slice covers. See docs/stacking.md.
@@ -70,7 +74,7 @@ class StackOptions:
     #   is off by (n * step / u_f)^2, which at a 10 % magnification change is several pixels.
     # "lens": the focus ring moved (focus breathing): a plain chain of products.
     motion: str = "rail"
-    # ECC runs on the images minus their Gaussian blur at this sigma (alignment-scale px): the
+    # Alignment runs on the images minus their Gaussian blur at this sigma (alignment-scale px): the
     # in-focus detail then drives each step, not the defocused content at other depths, whose
     # scale differs (2 MP x 30: mean per-step scale error 5.6 % -> 2.2 %, worst 37 % -> 8 %). 0: raw.
     align_highpass_sigma: float = 3.0
@@ -366,9 +370,9 @@ def estimate_transform(moving: np.ndarray, fixed: np.ndarray, levels: int = 3,
 
     Gauss-Newton in inverse-compositional form (Baker and Matthews), with the fixed image's
     gain and offset fitted as it goes, so exposure differences do not matter; each level starts
-    from the coarser one. It converges to the same transform as OpenCV's ECC, which does
-    the same job but rebuilds its Jacobian every iteration: 50 ms an iteration at 1400 px against
-    about 10 here.
+    from the coarser one (or, with ``init``, from that). It converges to the same transform as
+    OpenCV's ECC (within 0.006 px on a 1400 px pair of slices), which rebuilds its Jacobian every
+    iteration: 50 ms an iteration at 1400 px, against about 4 here.
     """
     warp = np.eye(2, 3) if init is None else np.asarray(init, np.float64)
     pyr_m, pyr_f = [moving], [fixed]
@@ -673,11 +677,12 @@ class FocusStacker:
 
         Working outwards, each slice's neighbour towards the reference is
         already done, so every transform and every energy map lands directly in
-        the reference frame, and ECC's template is always the slice farther
-        out, whose own in-focus detail then drives its transform. Only the
-        alignment is sequential: the next slices are decoded and measured
-        meanwhile. The focus energy is measured in the slice's own frame (no
-        interpolation softens it) and then resampled into the reference frame.
+        the reference frame, and the alignment's template is always the slice
+        farther out, whose own in-focus detail then drives its transform. Only
+        the alignment is sequential: the next slices are decoded and measured
+        meanwhile. The focus energy is measured on the slice resampled into the
+        reference frame (from 3000 px wide, at half scale, in the slice's own
+        frame, and the energy map resampled).
         """
         opt = self.options
         n = len(sources)
@@ -687,7 +692,7 @@ class FocusStacker:
         to_ref: dict[int, np.ndarray] = {}
         gains: dict[int, tuple[float, float]] = {}
         smalls: dict[int, np.ndarray] = {}
-        details: dict[int, np.ndarray] = {}  # the high-passed smalls ECC aligns
+        details: dict[int, np.ndarray] = {}  # the high-passed smalls the alignment works on
         rail_sum: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
         shape = dtype = scale = None
         ref = None
@@ -882,7 +887,7 @@ class FocusStacker:
         def corrected(img, g, o):
             if (g, o) == (1.0, 0.0):
                 return img
-            return np.clip(img.astype(np.float32) * g + o * top, 0, top).astype(dtype)
+            return np.clip(np.rint(img.astype(np.float32) * g + o * top), 0, top).astype(dtype)
 
         def one(k):
             try:
