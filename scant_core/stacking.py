@@ -34,6 +34,7 @@ import ctypes
 import threading
 import time
 from contextlib import contextmanager
+from functools import lru_cache
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -131,6 +132,7 @@ _GLIBC_LOCK = threading.Lock()
 _GLIBC_USERS = [0]
 
 
+@lru_cache(maxsize=1)
 def _glibc():
     try:
         libc = ctypes.CDLL("libc.so.6")
@@ -205,6 +207,17 @@ def sharpness_score(grey: np.ndarray, block: int = 8) -> tuple[float, float]:
     return float(np.percentile(blocks, 99.5)), float(np.percentile(blocks, 10))
 
 
+def _squared_laplacian(grey: np.ndarray) -> np.ndarray:
+    """The squared 3x3 Laplacian as float32, in units of the image's range squared (8-bit input
+    through 16-bit integers: a quarter of float's memory traffic)."""
+    if grey.dtype == np.uint8:
+        lap = cv2.Laplacian(grey, cv2.CV_16S, ksize=3)
+        return cv2.multiply(lap, lap, dtype=cv2.CV_32F, scale=1.0 / 255**2)
+    sq = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
+    cv2.multiply(sq, sq, dst=sq, scale=1.0 / 65535**2 if grey.dtype == np.uint16 else 1.0)
+    return sq
+
+
 def focus_energy(grey: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarray:
     """Noise-robust focus measure: the squared 3x3 Laplacian, averaged over a Gaussian window.
 
@@ -214,35 +227,28 @@ def focus_energy(grey: np.ndarray, sigma: float, scale: float = 1.0) -> np.ndarr
     the energy is area-averaged down before the window (``sigma`` stays in
     full-resolution pixels): the Laplacian still sees the finest detail.
     """
-    if grey.dtype == np.uint8:  # in 0..1 units, as for float input
-        lap = cv2.multiply(*[cv2.Laplacian(grey, cv2.CV_16S, ksize=3)] * 2, dtype=cv2.CV_32F, scale=1.0 / 255**2)
-    else:
-        lap = cv2.Laplacian(grey, cv2.CV_32F, ksize=3)
-        cv2.multiply(lap, lap, dst=lap, scale=1.0 / 65535**2 if grey.dtype == np.uint16 else 1.0)  # in place
-    if scale != 1.0:
-        h, w = grey.shape
-        lap = cv2.resize(lap, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-    return cv2.GaussianBlur(lap, (0, 0), sigma * scale)
+    return _energy_map(grey, sigma, scale)
 
 
 def _energy_map(grey: np.ndarray, sigma: float, e: float, T: np.ndarray | None = None,
                 band: int = 128) -> np.ndarray:
     """``focus_energy`` of ``grey`` resampled through ``T`` (bilinear, into the same frame), at
-    scale ``e``, computed in bands of rows: each band's warp, Laplacian, square and reduction
-    stay in cache, where the whole-frame steps each wrote an 80 MB float image at 20 MP
-    (56 against 30 ms a slice). The same numbers, for ``e`` of 1 or 0.5; other scales go
-    through ``focus_energy``.
+    scale ``e``. For ``e`` of 1 or 0.5 it is computed in bands of rows, a row of margin either
+    side: each band's resampling, Laplacian, square and reduction stay in cache, where the
+    whole-frame steps each wrote an 80 MB float image at 20 MP (56 against 30 ms a slice).
     """
     h, w = grey.shape
     if e not in (1.0, 0.5) or h < 4:
         if T is not None:
             grey = cv2.warpAffine(grey, T[:2].astype(np.float32), (w, h), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REFLECT)
-        return focus_energy(grey, sigma, e)
+        sq = _squared_laplacian(grey)
+        if e != 1.0:
+            sq = cv2.resize(sq, (round(w * e), round(h * e)), interpolation=cv2.INTER_AREA)
+        return cv2.GaussianBlur(sq, (0, 0), sigma * e)
     k = int(round(1 / e))
     band = band // k * k
     out = np.empty((h // k, w // k), np.float32)
-    top = 1.0 / (255.0**2 if grey.dtype == np.uint8 else 65535.0**2 if grey.dtype == np.uint16 else 1.0)
     for r0 in range(0, h // k * k, band):
         r1 = min(r0 + band, h // k * k)
         a0, a1 = max(r0 - 1, 0), min(r1 + 1, h)  # a row either side for the Laplacian
@@ -253,13 +259,7 @@ def _energy_map(grey: np.ndarray, sigma: float, e: float, T: np.ndarray | None =
             Tb[1, 2] -= a0  # into the band's rows
             rows = cv2.warpAffine(grey, Tb.astype(np.float32), (w, a1 - a0), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REFLECT)
-        if grey.dtype == np.uint8:
-            lap = cv2.Laplacian(rows, cv2.CV_16S, ksize=3)
-            sq = cv2.multiply(lap, lap, dtype=cv2.CV_32F, scale=top)
-        else:
-            sq = cv2.Laplacian(rows, cv2.CV_32F, ksize=3)
-            cv2.multiply(sq, sq, dst=sq, scale=top)
-        sq = sq[r0 - a0:r0 - a0 + (r1 - r0)]
+        sq = _squared_laplacian(rows)[r0 - a0:r0 - a0 + (r1 - r0)]
         if k == 1:
             out[r0:r1] = sq
         else:

@@ -95,6 +95,27 @@ def test_fused_image_beats_every_slice_and_a_naive_pick(stack):
     assert all(s["transform"] is not None for s in rec["slices"] if s["kept"])
 
 
+def test_output_does_not_depend_on_the_threads(stack):
+    """Pass 1 folds energies and pass 2 adds pyramids in slice order: one worker or two, the same bytes."""
+    files, _, _ = stack
+    one, two = focus_stack(files, StackOptions(workers=1)), focus_stack(files, StackOptions(workers=2))
+    assert np.array_equal(one.edof, two.edof) and np.array_equal(one.depth, two.depth)
+
+
+def test_the_half_size_energy_map_of_large_frames_fuses_as_well(stack):
+    """From 3000 px wide the energy and index maps are half size (the 20 MP path); forced here on
+    the small stack, it must still beat every slice and stay close to the full-size path."""
+    files, gt, _ = stack
+    full, half = focus_stack(files), focus_stack(files, StackOptions(energy_scale=0.5))
+    imgs = [cv2.imread(str(f))[:, :, ::-1] for f in files]
+    assert half.depth.shape == gt.shape[:2] and set(np.unique(half.depth)) <= set(half.kept)
+    assert psnr(half.edof, gt) > max(psnr(i, gt) for i in imgs) + 0.5
+    assert psnr(half.edof, gt) > psnr(full.edof, gt) - 1.0, (psnr(half.edof, gt), psnr(full.edof, gt))
+    x, y, w, h = half.common_rect
+    fx, fy, fw, fh = full.common_rect
+    assert fx - 2 <= x and fy - 2 <= y and x + w <= fx + fw + 2 and y + h <= fy + fh + 2
+
+
 def test_prefilter_drops_slices_with_nothing_in_focus(stack):
     files, gt, extras = stack
     res = focus_stack([extras[0], *files, extras[1]])
