@@ -371,8 +371,8 @@ def estimate_transform(moving: np.ndarray, fixed: np.ndarray, levels: int = 3,
     Gauss-Newton in inverse-compositional form (Baker and Matthews), with the fixed image's
     gain and offset fitted as it goes, so exposure differences do not matter; each level starts
     from the coarser one (or, with ``init``, from that). It converges to the same transform as
-    OpenCV's ECC (within 0.006 px on a 1400 px pair of slices), which rebuilds its Jacobian every
-    iteration: 50 ms an iteration at 1400 px, against about 4 here.
+    OpenCV's ECC (within 0.02 px at the corners of a 1400 px pair), which rebuilds its Jacobian
+    every iteration: 50 ms an iteration at 1400 px, against about 4 here.
     """
     warp = np.eye(2, 3) if init is None else np.asarray(init, np.float64)
     pyr_m, pyr_f = [moving], [fixed]
