@@ -289,7 +289,7 @@ def _scale_affine(m: np.ndarray, s: float) -> np.ndarray:
 
 
 def _align_level(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray, iterations: int,
-                 tol: float, keep: float = 0.3) -> np.ndarray:
+                 tol: float, keep: float = 0.2) -> np.ndarray:
     """One level of ``estimate_transform``: inverse-compositional Gauss-Newton on the affine warp.
 
     The template is ``moving``: its gradients, steepest-descent rows and Gauss-Newton matrix are
@@ -434,10 +434,11 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
     1.4 for the end slice of a 5-slice stack with no exposure change at all, whose darkest
     pixels then went black. Exposure changes are multiplicative, so the offset is 0.
     """
-    if fixed.shape[1] > 800:  # a ratio of flat areas needs no detail: half size is plenty, a quarter of the work
-        S = np.diag([0.5, 0.5, 1.0])
+    f = 1.0 / int(np.ceil(fixed.shape[1] / 400))  # a ratio of flat areas needs no detail: 400 px wide is plenty
+    if f < 1.0:
+        S = np.diag([f, f, 1.0])
         warp = (S @ _affine3(warp) @ np.linalg.inv(S))[:2]
-        moving, fixed = (cv2.resize(a, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for a in (moving, fixed))
+        moving, fixed = (cv2.resize(a, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) for a in (moving, fixed))
     h, w = fixed.shape
     warped = cv2.warpAffine(moving, warp.astype(np.float32), (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
     valid = cv2.erode((warped >= 0).view(np.uint8), np.ones((9, 9), np.uint8)).view(bool)
