@@ -425,14 +425,14 @@ def magnifications_for_stack(focus_distance_mm: float, pupil_distances_mm: Seque
     return [focus_distance_mm / (focus_distance_mm + d_ref - d) for d in pupil_distances_mm]
 
 
-def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tuple[float, float]:
+def _exposure_gain(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> float:
     """Exposure correction for moving -> fixed: the median ratio of the two where both are flat.
 
     Defocus leaves a flat area (the dome behind the specimen, a smooth cuticle) as it is, so
     there the ratio is the exposure change alone, whatever the gamma. Matching percentiles of the
     whole overlap, as this did until 2026-12-14, read a defocused slice's lost contrast as a gain:
     1.4 for the end slice of a 5-slice stack with no exposure change at all, whose darkest
-    pixels then went black. Exposure changes are multiplicative, so the offset is 0.
+    pixels then went black. Exposure changes are multiplicative: there is no offset.
     """
     f = 1.0 / int(np.ceil(fixed.shape[1] / 400))  # a ratio of flat areas needs no detail: 400 px wide is plenty
     if f < 1.0:
@@ -443,7 +443,7 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
     warped = cv2.warpAffine(moving, warp.astype(np.float32), (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
     valid = cv2.erode((warped >= 0).view(np.uint8), np.ones((9, 9), np.uint8)).view(bool)
     if valid.mean() < 0.2:
-        return 1.0, 0.0
+        return 1.0
 
     def local_sd(img):
         m = cv2.boxFilter(img, -1, (7, 7))
@@ -452,14 +452,14 @@ def _gain_offset(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray) -> tup
     sd_m, sd_f = local_sd(np.maximum(warped, 0)), local_sd(fixed)
     ok = valid & (warped > 0.02)
     if ok.sum() < 100:
-        return 1.0, 0.0
+        return 1.0
     # The flattest third of the overlap in both images.
     flat = ok & (sd_m <= np.percentile(sd_m[ok], 33)) & (sd_f <= np.percentile(sd_f[ok], 33))
     if flat.sum() < 100:
-        return 1.0, 0.0
+        return 1.0
     g = float(np.median(fixed[flat] / warped[flat]))
     # Noise and the last of the defocus move the ratio a little; only a clear change is corrected.
-    return (1.0, 0.0) if abs(g - 1.0) < 0.01 else (g, 0.0)
+    return 1.0 if abs(g - 1.0) < 0.01 else g
 
 
 def _largest_common_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -642,7 +642,7 @@ class FocusStacker:
         detail = small - cv2.GaussianBlur(small, (0, 0), opt.align_highpass_sigma) \
             if opt.align_highpass_sigma > 0 and opt.align and opt.magnifications is None else small
         score = sharpness_score(_unit(quarter))
-        return {"bgr": bgr, "shape": shape, "dtype": dtype, "scale": scale, "small": small, "detail": detail,
+        return {"shape": shape, "dtype": dtype, "scale": scale, "small": small, "detail": detail,
                 "score": score, "grey": grey, "escale": _energy_scale(shape, opt.energy_scale)}
 
     def _energy_in_reference(self, grey: np.ndarray, T: np.ndarray, g: float, e: float):
@@ -659,12 +659,12 @@ class FocusStacker:
             # interpolation's softening of the finest detail is part of what is fused.)
             energy = _energy_map(grey, self.options.focus_sigma, e, T)
         else:
-            # At half scale that softening is below the map's resolution (20 MP x 30: 0.007 dB),
+            # At half scale (or below) that softening is below the map's resolution (20 MP x 30: 0.007 dB),
             # and resampling the energy map instead of the full-resolution grey saves most of
             # the per-slice cost of the measure (bilinear warpAffine: 120 ms of CPU at 20 MP).
-            energy = cv2.warpAffine(_energy_map(grey, self.options.focus_sigma, e), Te[:2].astype(np.float32),
-                                    (grey.shape[1] // 2, grey.shape[0] // 2), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_REFLECT)
+            own = _energy_map(grey, self.options.focus_sigma, e)
+            energy = cv2.warpAffine(own, Te[:2].astype(np.float32), (own.shape[1], own.shape[0]),
+                                    flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         if g != 1.0:
             energy *= g * g  # exposure-corrected energy
         eh, ew = energy.shape
@@ -691,7 +691,7 @@ class FocusStacker:
         want = opt.reference if opt.reference is not None else n // 2
         order = [want] + list(range(want + 1, n)) + list(range(want - 1, -1, -1))
         to_ref: dict[int, np.ndarray] = {}
-        gains: dict[int, tuple[float, float]] = {}
+        gains: dict[int, float] = {}  # exposure gain into the reference's exposure
         smalls: dict[int, np.ndarray] = {}
         details: dict[int, np.ndarray] = {}  # the high-passed smalls the alignment works on
         rail_sum: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
@@ -753,7 +753,7 @@ class FocusStacker:
                     if ref is not None else None
                 if ref is None:  # the first readable slice defines the frame
                     ref = i
-                    T, (g, o) = np.eye(3), (1.0, 0.0)
+                    T, g = np.eye(3), 1.0
                     rail_sum[i] = 0.0
                     if opt.magnifications is not None:
                         T = _centre_scaling(opt.magnifications[i], full)
@@ -779,13 +779,8 @@ class FocusStacker:
                             T, rail_sum[i] = _rail_compose(to_ref[p], T_step, rail_sum[p], full)
                         else:
                             T = to_ref[p] @ T_step
-                    if opt.correct_exposure:
-                        gs, os_ = _gain_offset(small, smalls[p], w_small)
-                        pg, po = gains[p]
-                        g, o = pg * gs, pg * os_ + po
-                    else:
-                        g, o = 1.0, 0.0
-                to_ref[i], gains[i] = T, (g, o)
+                    g = gains[p] * _exposure_gain(small, smalls[p], w_small) if opt.correct_exposure else 1.0
+                to_ref[i], gains[i] = T, g
                 # Keep only what a later neighbour can still need: the reference and the newest.
                 smalls = {k: v for k, v in smalls.items() if k == ref}
                 smalls[i] = small
@@ -885,10 +880,10 @@ class FocusStacker:
         stack_bgr = [None]  # the channel order of the output so far (that of the first slice read)
         D = np.diag([0.5, 0.5, 1.0])  # full-resolution pixels -> pyrDown's
 
-        def corrected(img, g, o):
-            if (g, o) == (1.0, 0.0):
+        def corrected(img, g):
+            if g == 1.0:
                 return img
-            return np.clip(np.rint(img.astype(np.float32) * g + o * top), 0, top).astype(dtype)
+            return np.clip(np.rint(img.astype(np.float32) * g), 0, top).astype(dtype)
 
         def one(k):
             try:
@@ -909,7 +904,7 @@ class FocusStacker:
                 src = src[..., [2, 1, 0, 3][:src.shape[2]]]
             T = to_ref[k]
             identity = np.allclose(T, np.eye(3))
-            g, o = gains[k]
+            g = gains[k]
             # The hard composite, tile by tile: only where this slice's mask is.
             mine = present[:, :, k]
             for r0, r1, c0, c1 in _tiles(mine, _BLOCK, _TILE, (h, w)):
@@ -921,7 +916,7 @@ class FocusStacker:
                     Tt[1, 2] -= r0
                     img = cv2.warpAffine(src, Tt[:2].astype(np.float32), (c1 - c0, r1 - r0), flags=cv2.INTER_LINEAR,
                                          borderMode=cv2.BORDER_REFLECT)
-                img = corrected(img, g, o)
+                img = corrected(img, g)
                 m = (idx[r0:r1, c0:c1] == k).view(np.uint8)
                 # In place, only where the mask is; under the lock all the same: a masked copy
                 # loads, blends and stores whole vectors, so neighbouring pixels of another
@@ -946,9 +941,8 @@ class FocusStacker:
             img = cv2.warpAffine(half, Th[:2].astype(np.float32), (C1 - C0, R1 - R0), flags=cv2.INTER_CUBIC,
                                  borderMode=cv2.BORDER_REFLECT).astype(np.float32)
             del half
-            if (g, o) != (1.0, 0.0):
+            if g != 1.0:
                 img *= g
-                img += o * top
             if idx_half is not None:
                 # The index is the half-resolution one enlarged twice, so pyrDown of its mask
                 # is that mask filtered by [5, 10, 1] / 16 (pyrDown's taps, summed in pairs):
@@ -1041,7 +1035,7 @@ class FocusStacker:
         gains = {k: m["gains"][k] for k in kept}
         for k in kept:
             recs[k].transform = np.round(to_ref[k][:2], 8).tolist()
-            recs[k].gain, recs[k].offset = round(gains[k][0], 6), round(gains[k][1], 6)
+            recs[k].gain = round(gains[k], 6)  # the offset stays 0: exposure changes are multiplicative
         idx_ref, idx_half = self._clean_index(m["best_i"], m["best_e"], kept, m["escale"], m["shape"])
         t2 = time.perf_counter()
         edof = self._blend(sources, kept, to_ref, gains, idx_ref, m["shape"], m["dtype"], idx_half)

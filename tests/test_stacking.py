@@ -102,11 +102,13 @@ def test_output_does_not_depend_on_the_threads(stack):
     assert np.array_equal(one.edof, two.edof) and np.array_equal(one.depth, two.depth)
 
 
-def test_the_half_size_energy_map_of_large_frames_fuses_as_well(stack):
+@pytest.mark.parametrize("scale", [0.5, 0.3])
+def test_the_half_size_energy_map_of_large_frames_fuses_as_well(stack, scale):
     """From 3000 px wide the energy and index maps are half size (the 20 MP path); forced here on
-    the small stack, it must still beat every slice and stay close to the full-size path."""
+    the small stack, it must still beat every slice and stay close to the full-size path. Other
+    scales (``energy_scale``) go through the whole-frame steps."""
     files, gt, _ = stack
-    full, half = focus_stack(files), focus_stack(files, StackOptions(energy_scale=0.5))
+    full, half = focus_stack(files), focus_stack(files, StackOptions(energy_scale=scale))
     imgs = [cv2.imread(str(f))[:, :, ::-1] for f in files]
     assert half.depth.shape == gt.shape[:2] and set(np.unique(half.depth)) <= set(half.kept)
     assert psnr(half.edof, gt) > max(psnr(i, gt) for i in imgs) + 0.5
