@@ -90,6 +90,7 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
         verts = [x for x, n in zip(bm.verts, near) if n]
         geom = list({e for x in verts for e in x.link_edges}) + list({g for x in verts for g in x.link_faces}) + verts
         bmesh.ops.bisect_plane(bm, geom=geom, dist=1e-6, plane_co=tuple(p0 + a * cut.height), plane_no=tuple(a))
+        _split_at_radius(bm, pin, cut)
     # bmesh operators reuse element indices as scratch space: tag the vertices in a layer instead.
     tag = bm.verts.layers.int.new("scant_orig")
     for i, x in enumerate(bm.verts):
@@ -127,42 +128,91 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
                       removed_points=removed, holes_filled=holes)
 
 
+def _split_at_radius(bm, pin, cut) -> int:
+    """Split the faces beyond ``cut`` that straddle the pin's cylinder along it, so the faces
+    deleted by their centres end at the cut's radius rather than at whichever triangle edge lies
+    beyond it: a long sliver reaching out of the cylinder would otherwise take body surface with
+    it (12 µm of the synthetic thorax with manifold3d 4's triangulation). Returns faces split."""
+    R, a, p0 = cut.radius, pin.axis_direction, pin.axis_point
+    crossing = []
+    for e in bm.edges:
+        p, q = (np.array(x.co) for x in e.verts)
+        if min((pin.height(np.array([p, q])) - cut.height) * cut.direction) < -1e-6:
+            continue  # not wholly beyond the cut
+        # |radial(p + t (q - p))| = R: a quadratic in t on the components across the axis.
+        dp, dq = p - p0, q - p
+        u, w = dp - (dp @ a) * a, dq - (dq @ a) * a
+        A, B, C = w @ w, 2 * (u @ w), u @ u - R * R
+        disc = B * B - 4 * A * C
+        if A < 1e-18 or disc <= 0 or C * ((w + u) @ (w + u) - R * R) >= 0:
+            continue  # both ends on one side of the cylinder
+        roots = [(-B - np.sqrt(disc)) / (2 * A), (-B + np.sqrt(disc)) / (2 * A)]
+        t = next(r for r in roots if 1e-4 < r < 1 - 1e-4) if any(1e-4 < r < 1 - 1e-4 for r in roots) else None
+        if t is not None:
+            crossing.append((e, t))
+    touched: dict = {}
+    for e, t in crossing:
+        faces = list(e.link_faces)
+        _, v = bmesh.utils.edge_split(e, e.verts[0], t)
+        for f in faces:
+            touched.setdefault(f, []).append(v)
+    split = 0
+    for f, new in touched.items():
+        if len(new) == 2 and f.is_valid:
+            bmesh.ops.connect_verts(bm, verts=new)
+            split += 1
+    return split
+
+
 def _boundary_loops(bm) -> list[list]:
-    """Closed chains of boundary edges (edges with one face)."""
-    boundary = {e for e in bm.edges if e.is_boundary}
-    loops = []
-    while boundary:
-        e = boundary.pop()
-        loop, stack = [e], [e]
-        while stack:
-            cur = stack.pop()
-            for vert in cur.verts:
-                for nxt in vert.link_edges:
-                    if nxt in boundary:
-                        boundary.discard(nxt)
-                        loop.append(nxt)
-                        stack.append(nxt)
-        loops.append(loop)
+    """Each closed chain of boundary edges (edges with one face) as its vertices in order, walked
+    against the direction the neighbouring faces use, so a face made from them continues the
+    surface's winding. Pinched chains (a vertex on four boundary edges) are left out."""
+    boundary = [e for e in bm.edges if e.is_boundary]  # index order: the same loops every run
+    # A boundary edge's one face runs a -> b; the face that closes it must run b -> a.
+    step = {}
+    for e in boundary:
+        loop = e.link_loops[0]
+        a, b = loop.vert, loop.link_loop_next.vert
+        if b in step:
+            step[b] = None  # a pinch: two boundary chains meet here
+        else:
+            step[b] = a
+    loops, seen = [], set()
+    for e in boundary:
+        start = e.link_loops[0].link_loop_next.vert
+        if start in seen:
+            continue
+        chain, v = [], start
+        while v is not None and v not in seen:
+            seen.add(v)
+            chain.append(v)
+            v = step.get(v)
+        if v is start and len(chain) >= 3:
+            loops.append(chain)
     return loops
 
 
 def _fill_boundaries(bm, mode: str, near=None, max_sides: int = 0) -> int:
+    """Close boundary loops with one face each, then fan it from its centre ("centre") or
+    triangulate it ("fill"). The face is made directly rather than with bmesh's holes_fill, which
+    silently makes nothing for a loop with a chord (an inner edge between two of its vertices), as
+    a cut through a thin sliver of triangles leaves (manifold3d 4's unions have them where the pin
+    enters the body). Triangulating such a loop could reuse the chord, so it is fanned instead."""
     filled = 0
-    for loop in _boundary_loops(bm):
-        if max_sides and len(loop) > max_sides:
+    for verts in _boundary_loops(bm):
+        if max_sides and len(verts) > max_sides:
             continue
-        if near is not None:
-            pts = np.array([v.co for e in loop for v in e.verts])
-            if not near(pts).all():
-                continue
-        res = bmesh.ops.holes_fill(bm, edges=loop, sides=0)
-        new_faces = res["faces"]
-        if not new_faces:
+        if near is not None and not near(np.array([v.co for v in verts])).all():
             continue
-        if mode == "centre":
-            bmesh.ops.poke(bm, faces=new_faces, center_mode="MEAN")
+        on_loop = set(verts)
+        chord = any(not e.is_boundary and e.other_vert(v) in on_loop for v in verts for e in v.link_edges)
+        # The neighbouring face lends its material and smooth flag, as holes_fill would.
+        face = bm.faces.new(verts, bm.edges.get(verts[:2]).link_faces[0])
+        if mode == "centre" or chord:
+            bmesh.ops.poke(bm, faces=[face], center_mode="MEAN")
         else:
-            tri = bmesh.ops.triangulate(bm, faces=new_faces, quad_method="BEAUTY", ngon_method="BEAUTY")
+            tri = bmesh.ops.triangulate(bm, faces=[face], quad_method="BEAUTY", ngon_method="BEAUTY")
             bmesh.ops.beautify_fill(bm, faces=tri["faces"], edges=tri["edges"])
         filled += 1
     return filled
