@@ -24,7 +24,7 @@ from rich.table import Table
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scant_core.batch import BatchOptions, run_batch  # noqa: E402
-from scant_core.cli import demo_config  # noqa: E402
+from scant_core.synthetic.demo import demo_config  # noqa: E402
 from scant_core.config import ScanConfig  # noqa: E402
 from scant_core.pipeline import process_project  # noqa: E402
 from scant_core.synthetic.scan import render_synthetic_scan  # noqa: E402

@@ -40,7 +40,7 @@ from stacking import run_measured  # noqa: E402
 
 
 def scan_config(kind: str, scene: str = "arthropod"):
-    from scant_core.cli import demo_config
+    from scant_core.synthetic.demo import demo_config
     from scant_core.config import ScanConfig
 
     cfg = demo_config(False, 0, scene)

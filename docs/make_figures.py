@@ -23,7 +23,7 @@ OUT = Path(__file__).resolve().parent / "img"
 
 def demo_config() -> ScanConfig:
     """The demo's camera settings at the default 1024 x 768."""
-    from scant_core.cli import demo_config as scan_demo_config
+    from scant_core.synthetic.demo import demo_config as scan_demo_config
 
     return scan_demo_config(quick=False, seed=0, scene="arthropod")
 

@@ -22,7 +22,7 @@ def pytest_collection_modifyitems(config, items):
 
 def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384), slices=5):
     """A small synthetic scan with enough views for a visual hull (3 x 8 views by default)."""
-    from scant_core.cli import demo_config
+    from scant_core.synthetic.demo import demo_config
     from scant_core.config import ScanConfig
 
     cfg = demo_config(True, 0, "arthropod")

@@ -17,7 +17,7 @@ from scant_core.project import read_image
 
 
 def tiny_config(seed):
-    from scant_core.cli import demo_config
+    from scant_core.synthetic.demo import demo_config
     from scant_core.config import ScanConfig
 
     cfg = demo_config(True, seed, "arthropod")

@@ -29,7 +29,7 @@ def addon(tmp_path):
 
 def load_config_small(path):
     """A preset for a quick scan: 2 views x 3 slices at 320 x 240."""
-    from scant_core.cli import demo_config
+    from scant_core.synthetic.demo import demo_config
 
     cfg = demo_config(True, 0, "arthropod")
     cfg.camera.width_px, cfg.camera.height_px = 320, 240

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scant_core.cli import demo_config
+from scant_core.synthetic.demo import demo_config
 from scant_core.config import load_config
 from scant_core.meshio import read_labelled_ply
 from scant_core.project import Manifest, ProjectPaths, parse_slice_name, parse_view_name, read_image, view_name

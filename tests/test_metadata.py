@@ -59,7 +59,7 @@ def test_a_missing_file_is_named(tmp_path, camera):
 @pytest.fixture(scope="module")
 def processed(tmp_path_factory):
     """A small synthetic scan, stacked and masked by `scant process`."""
-    from scant_core.cli import demo_config
+    from scant_core.synthetic.demo import demo_config
     from scant_core.synthetic.scan import render_synthetic_scan
 
     out = tmp_path_factory.mktemp("proc")

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scant_core.cli import demo_config
+from scant_core.synthetic.demo import demo_config
 from scant_core.geometry import PinholeCamera, rot_z
 from scant_core.meshio import read_labelled_ply
 from scant_core.project import ProjectPaths, read_image

@@ -1,0 +1,37 @@
+"""The demo scan (``scant demo``): its plan, and the stages that turn it into an evaluated model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from ..config import ScanConfig
+
+
+def demo_config(quick: bool, seed: int, scene: str) -> ScanConfig:
+    """The demo scan: 24 views x 11 slices at 1024 x 768, or a small quick one."""
+    cfg = ScanConfig(project_name="demo_specimen")
+    cfg.simulation.seed = seed
+    cfg.simulation.scene = scene
+    cfg.camera.gamma = 0.6
+    cfg.camera.exposure_us = 30000.0
+    if quick:
+        cfg.camera.width_px, cfg.camera.height_px = 640, 480
+        cfg.scan.x = {"min_deg": -20.0, "max_deg": 20.0, "step_deg": 40.0}
+        cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": 90.0}
+        cfg.scan.z = {"min_mm": -62.0, "max_mm": -38.0, "step_mm": 4.8}
+        cfg.reconstruction = {"resolution": 256, "faces": 20000, "texture_px": 1024, "photo_rounds": 2}
+    return ScanConfig.model_validate(cfg.model_dump())
+
+
+def demo_model(root: Path, progress: Callable[[str], None] = lambda s: None) -> dict | None:
+    """The demo's last stages: cameras, a textured model and its evaluation against the truth."""
+    from ..evaluate import evaluate_project
+    from ..poses import estimate_poses, export_poses
+    from ..reconstruct.model import reconstruct_project
+
+    progress("cameras")
+    export_poses(root, estimate_poses(root))
+    result = reconstruct_project(root, progress=progress)
+    progress("evaluating the model")
+    return {"summary": result.summary(), "evaluation": evaluate_project(root)}
