@@ -58,7 +58,8 @@ def test_alignment_recovers_scale_and_shift():
 def test_generic_alignment_finds_each_slices_focus_plane_scale(stack):
     """Without the scan geometry, the transforms still land each slice's in-focus plane in the
     reference frame: the camera moves on a rail, so neighbour scales compose in 1/s - 1."""
-    from scant_core.stacking import _centre_scaling, magnifications_for_stack
+    from scant_core.stacking import magnifications_for_stack
+    from scant_core.stacking.alignment import centre_scaling
 
     files, _, _ = stack
     cfg = _stack_config()
@@ -69,7 +70,7 @@ def test_generic_alignment_finds_each_slices_focus_plane_scale(stack):
     corners = np.array([[0, 0, 1], [639, 0, 1], [0, 479, 1], [639, 479, 1]], float).T
 
     def worst(res):
-        return max(np.abs(np.array(s.transform) @ corners - _centre_scaling(mags[s.index], (480, 640))[:2]
+        return max(np.abs(np.array(s.transform) @ corners - centre_scaling(mags[s.index], (480, 640))[:2]
                           @ corners).max() for s in res.slices if s.kept)
 
     rail, plain = worst(focus_stack(files)), worst(focus_stack(files, StackOptions(motion="lens")))
@@ -194,10 +195,10 @@ def test_stack_cli_writes_edof_depth_and_record(stack, tmp_path):
 
 
 def test_common_rect_lies_inside_every_slice():
-    from scant_core.stacking import _largest_common_rect
+    from scant_core.stacking.alignment import largest_common_rect
 
     valid = np.zeros((100, 160), bool)
     valid[10:90, 12:150] = True
     valid[10:20, 12:30] = False  # a corner cut off, as a zoomed-out slice leaves
-    x, y, w, h = _largest_common_rect(valid)
+    x, y, w, h = largest_common_rect(valid)
     assert valid[y:y + h, x:x + w].all() and w * h > 0.7 * valid.sum()

@@ -1,0 +1,231 @@
+"""Pass 2, the blend: each kept slice resampled into the reference frame, copied into the hard
+composite where its mask is, and its Laplacian pyramid added at half resolution through the
+Gaussian pyramid of its mask; the pyramids and the per-block bookkeeping it runs on."""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .options import StackOptions
+
+
+def _levels(shape, requested: int | None) -> int:
+    if requested:
+        return requested
+    return int(max(1, min(8, np.floor(np.log2(min(shape[:2]) / 32.0)))))
+
+
+_PAIRED = np.array([5.0, 10.0, 1.0], np.float32) / 16  # pyrDown's taps on an image enlarged twice by repetition
+_BLOCK = 64  # px; where each slice's pixels are is noted per block of the index map
+_TILE = 4  # blocks; the hard composite resamples a slice only in the tiles (256 px) its mask touches
+
+
+def _presence(idx: np.ndarray, top: int, block: int) -> np.ndarray:
+    """Which slices have pixels in each ``block`` x ``block`` block: bool, blocks down x across x slices."""
+    h, w = idx.shape
+    nbx = -(-w // block)
+    key = (np.arange(w, dtype=np.int32) // block * top)[None, :]
+    rows = []
+    for r0 in range(0, h, block):  # one band of blocks at a time: no frame-sized temporaries
+        counts = np.bincount((key + idx[r0:r0 + block]).ravel(), minlength=nbx * top)
+        rows.append(counts.reshape(nbx, top) > 0)
+    return np.stack(rows)
+
+
+def _tiles(present: np.ndarray, block: int, tile: int, shape) -> list[tuple[int, int, int, int]]:
+    """Rectangles (r0, r1, c0, c1) covering the blocks marked in ``present`` (blocks down x
+    across), in tiles of ``tile`` blocks, neighbouring tiles of a tile row merged into one."""
+    h, w = shape
+    nby, nbx = present.shape
+    ty, tx = -(-nby // tile), -(-nbx // tile)
+    padded = np.zeros((ty * tile, tx * tile), bool)
+    padded[:nby, :nbx] = present
+    marked = padded.reshape(ty, tile, tx, tile).any(axis=(1, 3))
+    step = tile * block
+    out = []
+    for r in range(ty):
+        cols = np.flatnonzero(marked[r])
+        if not len(cols):
+            continue
+        breaks = np.flatnonzero(np.diff(cols) > 1)
+        for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(cols) - 1]):
+            out.append((r * step, min((r + 1) * step, h), int(cols[a]) * step, min((int(cols[b]) + 1) * step, w)))
+    return out
+
+
+def laplacian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    """Laplacian pyramid, built in place over the Gaussian one (``img`` itself becomes level 0)."""
+    g = [img]
+    for _ in range(levels - 1):
+        g.append(cv2.pyrDown(g[-1]))
+    for i in range(levels - 1):
+        g[i] -= cv2.pyrUp(g[i + 1], dstsize=(g[i].shape[1], g[i].shape[0]))
+    return g
+
+
+def gaussian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    g = [img]
+    for _ in range(levels - 1):
+        g.append(cv2.pyrDown(g[-1]))
+    return g
+
+
+def collapse(pyr: list[np.ndarray]) -> np.ndarray:
+    img = pyr[-1]
+    for lap in reversed(pyr[:-1]):
+        img = cv2.pyrUp(img, dstsize=(lap.shape[1], lap.shape[0])) + lap
+    return img
+
+
+def blend(sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None, *, options: StackOptions,
+          load: Callable[[object], tuple[np.ndarray, bool]]) -> np.ndarray:
+    """Pass 2: the Laplacian-pyramid blend of the kept slices through their hard masks.
+
+    The finest level of that blend takes, at every pixel, its own slice's finest detail, so
+    it is computed as the hard composite C (each pixel copied from its slice) minus C's own
+    low-pass, U(P(C)); all coarser levels are the same blend run at half resolution on the
+    half-resolution slices, with the masks' Gaussian pyramids from P(mask) down:
+
+        EDOF = C - U(P(C)) + U(blend at half resolution)
+
+    It differs from the full-resolution blend only within a few pixels of a seam, where the
+    finest level holds C's step instead of each side's own detail, and the full-resolution
+    work per slice shrinks to resampling the tiles its mask touches. A slice's half-
+    resolution pyramid is built on the box around its mask grown by the pyramid's reach
+    (4 * 2**levels px), warped straight into that box; boxes start on multiples of
+    2**levels, so their levels line up with the output's. Slices run two at a time.
+
+    ``load`` reads a source: the image, and whether its channels are in BGR order.
+    """
+    opt = options
+    h, w = shape[:2]
+    levels = max(1, _levels(shape, opt.pyramid_levels) - 1)  # of the half-resolution blend
+    unit = 2 ** levels
+    reach = 4 * unit
+    top = 255.0 if dtype == np.uint8 else 65535.0
+    hh, hw = (h + 1) // 2, (w + 1) // 2
+    sizes = [(hh, hw)]
+    for _ in range(levels - 1):
+        sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+    ch = shape[2:] if len(shape) == 3 else ()
+    acc = [np.zeros(sz + ch, np.float32) for sz in sizes]
+    composite = np.zeros(shape, dtype)
+    present = _presence(idx, int(max(kept)) + 1, _BLOCK)
+    lock = threading.Lock()
+    turn = threading.Condition()
+    order = {k: n for n, k in enumerate(kept)}
+    added = [0]  # slices added to the pyramid so far: they are added in order, so that the
+    # float sums, and so the output, do not depend on the threads' timing
+    stack_bgr = [None]  # the channel order of the output so far (that of the first slice read)
+    D = np.diag([0.5, 0.5, 1.0])  # full-resolution pixels -> pyrDown's
+
+    def corrected(img, g):
+        if g == 1.0:
+            return img
+        return np.clip(np.rint(img.astype(np.float32) * g), 0, top).astype(dtype)
+
+    def one(k):
+        try:
+            contribute(k)
+        finally:
+            with turn:
+                while added[0] != order[k]:
+                    turn.wait()
+                added[0] += 1
+                turn.notify_all()
+
+    def contribute(k):
+        src, bgr = load(sources[k])
+        with lock:
+            if stack_bgr[0] is None:
+                stack_bgr[0] = bgr
+        if src.ndim == 3 and bgr != stack_bgr[0]:  # a list mixing files and arrays
+            src = src[..., [2, 1, 0, 3][:src.shape[2]]]
+        T = to_ref[k]
+        identity = np.allclose(T, np.eye(3))
+        g = gains[k]
+        # The hard composite, tile by tile: only where this slice's mask is.
+        mine = present[:, :, k]
+        for r0, r1, c0, c1 in _tiles(mine, _BLOCK, _TILE, (h, w)):
+            if identity:
+                img = src[r0:r1, c0:c1]
+            else:
+                Tt = T.copy()
+                Tt[0, 2] -= c0
+                Tt[1, 2] -= r0
+                img = cv2.warpAffine(src, Tt[:2].astype(np.float32), (c1 - c0, r1 - r0), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REFLECT)
+            img = corrected(img, g)
+            m = (idx[r0:r1, c0:c1] == k).view(np.uint8)
+            # In place, only where the mask is; under the lock all the same: a masked copy
+            # loads, blends and stores whole vectors, so neighbouring pixels of another
+            # slice, written meanwhile, would be lost.
+            with lock:
+                cv2.copyTo(img, m, composite[r0:r1, c0:c1])
+        # The half-resolution blend, on the box round the mask.
+        rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
+        if not len(rows):
+            return
+        # The box, at half resolution: the blocks holding the mask, grown by the reach.
+        R0 = max((rows[0] * _BLOCK // 2 - reach) // unit * unit, 0)
+        C0 = max((cols[0] * _BLOCK // 2 - reach) // unit * unit, 0)
+        R1 = min((rows[-1] + 1) * _BLOCK // 2 + reach, hh)
+        C1 = min((cols[-1] + 1) * _BLOCK // 2 + reach, hw)
+        half = cv2.pyrDown(src)
+        del src
+        Th = D @ T @ np.linalg.inv(D)
+        Th[0, 2] -= C0
+        Th[1, 2] -= R0
+        # Cubic: a linear resampling at this scale would soften the next level's detail.
+        img = cv2.warpAffine(half, Th[:2].astype(np.float32), (C1 - C0, R1 - R0), flags=cv2.INTER_CUBIC,
+                             borderMode=cv2.BORDER_REFLECT).astype(np.float32)
+        del half
+        if g != 1.0:
+            img *= g
+        if idx_half is not None:
+            # The index is the half-resolution one enlarged twice, so pyrDown of its mask
+            # is that mask filtered by [5, 10, 1] / 16 (pyrDown's taps, summed in pairs):
+            # no full-resolution mask (80 MB a slice at 20 MP) to build.
+            mask = cv2.sepFilter2D((idx_half[R0:R1, C0:C1] == k).astype(np.float32), -1, _PAIRED, _PAIRED)
+            if mask.shape != (R1 - R0, C1 - C0):  # an odd frame: its last row or column
+                mask = cv2.copyMakeBorder(mask, 0, R1 - R0 - mask.shape[0], 0, C1 - C0 - mask.shape[1],
+                                          cv2.BORDER_REPLICATE)
+        else:
+            full_mask = (idx[2 * R0:min(2 * R1, h), 2 * C0:min(2 * C1, w)] == k).astype(np.float32)
+            mask = cv2.pyrDown(full_mask, dstsize=(C1 - C0, R1 - R0))
+            del full_mask
+        lap = laplacian_pyramid(img, levels)
+        del img
+        gm = gaussian_pyramid(mask, levels)
+        del mask
+        for lp, m in zip(lap, gm):
+            lp *= m[..., None] if lp.ndim == 3 else m
+        with turn:
+            while added[0] != order[k]:
+                turn.wait()
+        for lvl, lp in enumerate(lap):
+            y, x = R0 >> lvl, C0 >> lvl
+            acc[lvl][y:y + lp.shape[0], x:x + lp.shape[1]] += lp
+
+    with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
+        list(pool.map(one, kept))
+    coarse = collapse(acc)
+    del acc
+    # EDOF = C + U(blend - P(C)); the last sum rounds and saturates into the output's dtype.
+    if dtype == np.uint8:  # in 16 bit with six fractional bits: half the memory traffic of float
+        down = cv2.pyrDown(cv2.multiply(composite, 64, dtype=cv2.CV_16S))
+        coarse = cv2.addWeighted(coarse, 1.0, down, -1.0 / 64, 0.0, dtype=cv2.CV_32F)
+    else:
+        coarse -= cv2.pyrDown(composite.astype(np.float32))
+    up = cv2.pyrUp(coarse, dstsize=(w, h))
+    del coarse
+    out = cv2.add(up, composite, dtype=cv2.CV_8U if dtype == np.uint8 else cv2.CV_16U)
+    del up
+    if stack_bgr[0] and out.ndim == 3:
+        out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB if out.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+    return out
