@@ -11,420 +11,75 @@ Three layers:
   :meth:`Tic.home` keep the command timeout alive while the motor runs, stop
   at a time bound, and raise on any error bit or a limit switch in the way.
 
-No interface is claimed and ``set_configuration()`` is never called: the
-Tic's CDC serial interfaces belong to ``cdc_acm`` on Linux and claiming would
-fail with EBUSY; vendor requests to the device need neither.
+One task per module: ``tic_protocol`` (ids, command, setting and variable
+codes, step-mode and current-limit encodings), ``tic_errors`` (``TicError``
+and its kinds), ``tic_status`` (the variables block: ``TicStatus``,
+``encode_variables``), ``tic_usb`` (``TicTransport``, ``PyUsbTransport``,
+``list_tics``, ``open_tic``; nothing is claimed, no configuration set) and this
+one (``Tic``, re-exporting the others' names).
 """
 
 from __future__ import annotations
 
-import errno as _errno
 import struct
 import time
-from dataclasses import dataclass
-from enum import IntEnum, IntFlag
-from typing import Callable, Protocol
+from typing import Callable
+
+from .tic_errors import (
+    LibUsbMissingError,
+    TicError,
+    TicFaultError,
+    TicLimitError,
+    TicMotionTimeoutError,
+    TicNotFoundError,
+    TicPermissionError,
+    TicStallError,
+    TicTimeoutError,
+    TicUnpluggedError,
+)
+from .tic_protocol import (
+    MAX_SPEED,
+    MICROSTEPS_BY_CODE,
+    MIN_ACCEL,
+    PRODUCTS,
+    REQ_IN,
+    REQ_OUT,
+    STEP_MODE_CODES,
+    T500_CURRENT_MA,
+    T500_STEP_CODES,
+    VARIABLES_SIZE,
+    VENDOR_ID,
+    Command,
+    MiscFlags,
+    OperationState,
+    PlanningMode,
+    Setting,
+    TicErrorBits,
+    current_code,
+    current_ma,
+    step_mode_code,
+)
+from .tic_status import TicStatus, encode_variables
+from .tic_usb import UDEV_HINT, UDEV_RULE, USB_TIMEOUT_MS, PyUsbTransport, TicInfo, TicTransport, list_tics, open_tic
+
+# The names the single-module scant_core.hardware.tic had without a leading underscore.
+__all__ = [
+    # tic_protocol
+    "VENDOR_ID", "PRODUCTS", "REQ_OUT", "REQ_IN", "VARIABLES_SIZE", "Command", "OperationState", "MiscFlags",
+    "TicErrorBits", "PlanningMode", "Setting", "STEP_MODE_CODES", "MICROSTEPS_BY_CODE", "T500_STEP_CODES",
+    "T500_CURRENT_MA", "MAX_SPEED", "MIN_ACCEL", "current_code", "current_ma", "step_mode_code",
+    # tic_errors
+    "TicError", "TicPermissionError", "TicUnpluggedError", "TicTimeoutError", "TicStallError",
+    "LibUsbMissingError", "TicNotFoundError", "TicFaultError", "TicLimitError", "TicMotionTimeoutError",
+    # tic_usb
+    "UDEV_RULE", "UDEV_HINT", "USB_TIMEOUT_MS", "TicTransport", "PyUsbTransport", "TicInfo", "list_tics",
+    "open_tic",
+    # tic_status
+    "TicStatus", "encode_variables",
+    # here
+    "FAULT_BITS", "Tic",
+]
 
-VENDOR_ID = 0x1FFB
-PRODUCTS = {0x00B3: "T825", 0x00B5: "T834", 0x00BD: "T500", 0x00C3: "N825", 0x00C9: "T249", 0x00CB: "36v4"}
-
-UDEV_RULE = 'SUBSYSTEM=="usb", ATTRS{idVendor}=="1ffb", MODE="0666"'
-UDEV_HINT = (f"install the udev rule {UDEV_RULE} in /etc/udev/rules.d/99-pololu-tic.rules, then run "
-             "'sudo udevadm control --reload-rules && sudo udevadm trigger' and replug the Tic")
-
-REQ_OUT = 0x40  # vendor, host to device
-REQ_IN = 0xC0  # vendor, device to host
-VARIABLES_SIZE = 0x55
-USB_TIMEOUT_MS = 500
-
-
-class Command(IntEnum):
-    SET_TARGET_POSITION = 0xE0
-    SET_TARGET_VELOCITY = 0xE3
-    HALT_AND_SET_POSITION = 0xEC
-    HALT_AND_HOLD = 0x89
-    GO_HOME = 0x97
-    RESET_COMMAND_TIMEOUT = 0x8C
-    DEENERGIZE = 0x86
-    ENERGIZE = 0x85
-    EXIT_SAFE_START = 0x83
-    ENTER_SAFE_START = 0x8F
-    RESET = 0xB0
-    CLEAR_DRIVER_ERROR = 0x8A
-    SET_MAX_SPEED = 0xE6
-    SET_STARTING_SPEED = 0xE5
-    SET_MAX_ACCEL = 0xEA
-    SET_MAX_DECEL = 0xE9
-    SET_STEP_MODE = 0x94
-    SET_CURRENT_LIMIT = 0x91
-    SET_DECAY_MODE = 0x92
-    GET_VARIABLE = 0xA1
-    GET_VARIABLE_AND_CLEAR_ERRORS_OCCURRED = 0xA2
-    GET_SETTING = 0xA8
-    SET_SETTING = 0x13
-    REINITIALIZE = 0x10
-
-
-class OperationState(IntEnum):
-    RESET = 0
-    DEENERGIZED = 2
-    SOFT_ERROR = 4
-    WAITING_FOR_ERR_LINE = 6
-    STARTING_UP = 8
-    NORMAL = 10
-
-
-class MiscFlags(IntFlag):
-    ENERGIZED = 1 << 0
-    POSITION_UNCERTAIN = 1 << 1
-    FORWARD_LIMIT_ACTIVE = 1 << 2
-    REVERSE_LIMIT_ACTIVE = 1 << 3
-    HOMING_ACTIVE = 1 << 4
-
-
-class TicErrorBits(IntFlag):
-    INTENTIONALLY_DEENERGIZED = 1 << 0
-    MOTOR_DRIVER_ERROR = 1 << 1
-    LOW_VIN = 1 << 2
-    KILL_SWITCH = 1 << 3
-    REQUIRED_INPUT_INVALID = 1 << 4
-    SERIAL_ERROR = 1 << 5
-    COMMAND_TIMEOUT = 1 << 6
-    SAFE_START_VIOLATION = 1 << 7
-    ERR_LINE_HIGH = 1 << 8
-
-
-class PlanningMode(IntEnum):
-    OFF = 0
-    TARGET_POSITION = 1
-    TARGET_VELOCITY = 2
-
-
-class Setting(IntEnum):
-    CONTROL_MODE = 0x01
-    OPTIONS = 0x02  # bit1 auto-homing, bit2 auto-homing forward
-    DISABLE_SAFE_START = 0x03
-    COMMAND_TIMEOUT = 0x09  # u16 ms
-    PIN_CONFIG_SCL = 0x3B
-    PIN_CONFIG_SDA = 0x3C
-    PIN_CONFIG_TX = 0x3D
-    PIN_CONFIG_RX = 0x3E
-    PIN_CONFIG_RC = 0x3F
-    LIMIT_SWITCH_FORWARD_MAP = 0x5F
-    LIMIT_SWITCH_REVERSE_MAP = 0x60
-    HOMING_SPEED_TOWARDS = 0x61  # u32
-    HOMING_SPEED_AWAY = 0x65  # u32
-
-
-# Step-mode codes by microsteps per full step.
-STEP_MODE_CODES = {1: 0, 2: 1, 4: 2, 8: 3, 16: 4, 32: 5, 64: 7, 128: 8, 256: 9}
-MICROSTEPS_BY_CODE = {v: k for k, v in STEP_MODE_CODES.items()}
-T500_STEP_CODES = (0, 1, 2, 3)
-# The T500's current limit is non-linear: code -> mA.
-T500_CURRENT_MA = (0, 1, 174, 343, 495, 634, 762, 880, 990, 1092, 1189, 1281, 1368, 1452, 1532, 1611, 1687,
-                   1762, 1835, 1909, 1982, 2056, 2131, 2207, 2285, 2366, 2451, 2540, 2634, 2734, 2843, 2962, 3093)
-
-MAX_SPEED = 500_000_000  # microsteps per 10,000 s
-MIN_ACCEL = 100  # microsteps per 100 s^2
-
-
-def current_code(product: str, milliamps: float) -> int:
-    """The largest current-limit code whose current does not exceed ``milliamps``."""
-    if milliamps < 0:
-        raise ValueError(f"current limit must be >= 0 mA (got {milliamps})")
-    if product == "T500":
-        code = max(i for i, ma in enumerate(T500_CURRENT_MA) if ma <= milliamps)
-        return code
-    unit = 40 if product == "T249" else 32
-    return min(int(milliamps // unit), 127)
-
-
-def current_ma(product: str, code: int) -> int:
-    if product == "T500":
-        return T500_CURRENT_MA[min(code, len(T500_CURRENT_MA) - 1)]
-    return code * (40 if product == "T249" else 32)
-
-
-def step_mode_code(product: str, microsteps: int) -> int:
-    """Step-mode code for 1/N stepping, refusing modes the model does not have."""
-    if microsteps not in STEP_MODE_CODES:
-        raise ValueError(f"1/{microsteps} stepping does not exist (allowed: {sorted(STEP_MODE_CODES)})")
-    code = STEP_MODE_CODES[microsteps]
-    if product == "T500" and code not in T500_STEP_CODES:
-        raise ValueError(f"the Tic T500 supports full to 1/8 stepping only (asked for 1/{microsteps})")
-    return code
-
-
-# --------------------------------------------------------------------------- errors
-
-
-class TicError(RuntimeError):
-    """A Tic problem, worded as one line naming the device and what to do."""
-
-
-class TicPermissionError(TicError):
-    pass
-
-
-class TicUnpluggedError(TicError):
-    pass
-
-
-class TicTimeoutError(TicError):
-    pass
-
-
-class TicStallError(TicError):
-    pass
-
-
-class LibUsbMissingError(TicError):
-    pass
-
-
-class TicNotFoundError(TicError):
-    pass
-
-
-class TicFaultError(TicError):
-    """The Tic reports an error bit."""
-
-    def __init__(self, message: str, bits: TicErrorBits):
-        super().__init__(message)
-        self.bits = bits
-
-
-class TicLimitError(TicError):
-    """A limit switch is active in the direction of motion."""
-
-
-class TicMotionTimeoutError(TicError):
-    """A move or homing run did not finish within its time bound."""
-
-
-# --------------------------------------------------------------------------- transport
-
-
-class TicTransport(Protocol):
-    """Vendor control transfers on endpoint 0."""
-
-    serial_number: str
-    product: str
-
-    def control_out(self, request: int, value: int = 0, index: int = 0) -> None: ...
-
-    def control_in(self, request: int, value: int, index: int, length: int) -> bytes: ...
-
-
-def _describe_usb_error(exc, who: str) -> TicError:
-    import usb.core
-
-    code = getattr(exc, "backend_error_code", None)
-    err = getattr(exc, "errno", None)
-    if isinstance(exc, usb.core.USBTimeoutError) or code == -7 or err == _errno.ETIMEDOUT:
-        return TicTimeoutError(f"{who}: USB request timed out; check the cable and hub power, then retry")
-    if code == -4 or err == _errno.ENODEV:
-        return TicUnpluggedError(f"{who}: device unplugged (no such device); reconnect it and resume the scan")
-    if code == -3 or err == _errno.EACCES:
-        return TicPermissionError(f"{who}: permission denied; {UDEV_HINT}")
-    if code == -9 or err == _errno.EPIPE:
-        return TicStallError(f"{who}: the device stalled the request (unsupported command or setting); "
-                             "check the Tic model and firmware")
-    if code == -6 or err == _errno.EBUSY:
-        return TicError(f"{who}: device busy; close other programs using it (Pololu Tic Control Center)")
-    return TicError(f"{who}: USB error {exc}")
-
-
-class PyUsbTransport:
-    """A Tic found through pyusb. Nothing is claimed and no configuration is set."""
-
-    def __init__(self, device, product: str, serial_number: str):
-        self.device = device
-        self.product = product
-        self.serial_number = serial_number
-
-    @property
-    def name(self) -> str:
-        return f"Tic {self.product} #{self.serial_number}"
-
-    def control_out(self, request: int, value: int = 0, index: int = 0) -> None:
-        import usb.core
-
-        try:
-            self.device.ctrl_transfer(REQ_OUT, request, value, index, None, USB_TIMEOUT_MS)
-        except usb.core.USBError as exc:
-            raise _describe_usb_error(exc, self.name) from None
-
-    def control_in(self, request: int, value: int, index: int, length: int) -> bytes:
-        import usb.core
-
-        try:
-            data = self.device.ctrl_transfer(REQ_IN, request, value, index, length, USB_TIMEOUT_MS)
-        except usb.core.USBError as exc:
-            raise _describe_usb_error(exc, self.name) from None
-        return bytes(data)
-
-    def close(self) -> None:
-        import usb.util
-
-        usb.util.dispose_resources(self.device)
-
-
-def _usb_find(backend=None):
-    try:
-        import usb.core
-    except ImportError:  # pragma: no cover - pyusb is a dependency
-        raise LibUsbMissingError("pyusb is not installed: pip install pyusb") from None
-    try:
-        return list(usb.core.find(find_all=True, idVendor=VENDOR_ID, backend=backend) or [])
-    except usb.core.NoBackendError:
-        raise LibUsbMissingError(
-            "libusb is not installed: install it (Debian: apt-get install libusb-1.0-0) and retry") from None
-
-
-@dataclass(frozen=True)
-class TicInfo:
-    product: str
-    serial_number: str | None
-    bus: int | None
-    address: int | None
-    problem: str | None = None  # why the serial number could not be read
-
-
-def list_tics(backend=None) -> list[TicInfo]:
-    """Every Tic on the USB bus, with a note where its serial number cannot be read."""
-    out = []
-    for dev in _usb_find(backend):
-        product = PRODUCTS.get(dev.idProduct)
-        if product is None:
-            continue
-        try:
-            serial, problem = dev.serial_number, None
-        except ValueError:  # "The device has no langid": no permission to open it
-            serial, problem = None, f"permission denied; {UDEV_HINT}"
-        except Exception as exc:  # noqa: BLE001 - usb errors differ per backend
-            serial, problem = None, str(_describe_usb_error(exc, f"Tic {product}"))
-        out.append(TicInfo(product, serial, dev.bus, dev.address, problem))
-    return out
-
-
-def open_tic(serial_number: str | None = None, backend=None) -> PyUsbTransport:
-    """The Tic with this serial number (or the only Tic when None)."""
-    found = []
-    for dev in _usb_find(backend):
-        product = PRODUCTS.get(dev.idProduct)
-        if product is None:
-            continue
-        try:
-            serial = dev.serial_number
-        except ValueError:
-            raise TicPermissionError(f"Tic {product} on bus {dev.bus} address {dev.address}: permission denied; "
-                                     f"{UDEV_HINT}") from None
-        except Exception as exc:  # noqa: BLE001
-            raise _describe_usb_error(exc, f"Tic {product} on bus {dev.bus}") from None
-        if serial_number is None or serial == serial_number:
-            found.append(PyUsbTransport(dev, product, serial))
-    if serial_number is not None and not found:
-        raise TicNotFoundError(f"Tic #{serial_number}: not connected (see 'scant devices'); check USB and power")
-    if not found:
-        raise TicNotFoundError("no Tic connected; check USB and power ('scant devices' lists what is seen)")
-    if serial_number is None and len(found) > 1:
-        serials = ", ".join(t.serial_number for t in found)
-        raise TicNotFoundError(f"{len(found)} Tics connected ({serials}): give the serial number of each axis "
-                               "in hardware.<axis>.serial_number")
-    return found[0]
-
-
-# --------------------------------------------------------------------------- status
-
-
-_VARIABLES = struct.Struct("<BBHI x B i i I I I I i i i I B H I")  # 0x00 .. 0x38
-
-
-@dataclass(frozen=True)
-class TicStatus:
-    operation_state: OperationState
-    misc_flags: MiscFlags
-    errors: TicErrorBits
-    errors_occurred: int
-    planning_mode: PlanningMode
-    target_position: int
-    target_velocity: int
-    starting_speed: int
-    max_speed: int
-    max_decel: int
-    max_accel: int
-    current_position: int
-    current_velocity: int
-    acting_target_position: int
-    time_since_last_step: int
-    reset_cause: int
-    vin_mv: int
-    uptime_ms: int
-    digital_readings: int
-    step_mode: int
-    current_limit_code: int
-    decay_mode: int
-    input_state: int
-
-    @classmethod
-    def decode(cls, block: bytes) -> "TicStatus":
-        if len(block) < VARIABLES_SIZE:
-            raise TicError(f"variables block is {len(block)} bytes, expected {VARIABLES_SIZE}")
-        (state, flags, errors, occurred, planning, target_pos, target_vel, start_speed, max_speed, max_decel,
-         max_accel, pos, vel, acting, since_step, reset_cause, vin, uptime) = _VARIABLES.unpack_from(block, 0)
-        try:
-            op = OperationState(state)
-        except ValueError:
-            op = OperationState.RESET
-        return cls(
-            op, MiscFlags(flags), TicErrorBits(errors & 0x1FF), occurred, PlanningMode(planning % 3), target_pos,
-            target_vel, start_speed, max_speed, max_decel, max_accel, pos, vel, acting, since_step, reset_cause,
-            vin, uptime, block[0x47], block[0x49], block[0x4A], block[0x4B], block[0x4C],
-        )
-
-    @property
-    def energized(self) -> bool:
-        return bool(self.misc_flags & MiscFlags.ENERGIZED)
-
-    @property
-    def position_uncertain(self) -> bool:
-        return bool(self.misc_flags & MiscFlags.POSITION_UNCERTAIN)
-
-    @property
-    def forward_limit_active(self) -> bool:
-        return bool(self.misc_flags & MiscFlags.FORWARD_LIMIT_ACTIVE)
-
-    @property
-    def reverse_limit_active(self) -> bool:
-        return bool(self.misc_flags & MiscFlags.REVERSE_LIMIT_ACTIVE)
-
-    @property
-    def homing_active(self) -> bool:
-        return bool(self.misc_flags & MiscFlags.HOMING_ACTIVE)
-
-    @property
-    def microsteps(self) -> int:
-        return MICROSTEPS_BY_CODE.get(self.step_mode, 1)
-
-
-def encode_variables(status: TicStatus) -> bytes:
-    """The 85-byte block for a status (used by the simulator; inverse of decode)."""
-    block = bytearray(VARIABLES_SIZE)
-    _VARIABLES.pack_into(
-        block, 0, int(status.operation_state), int(status.misc_flags), int(status.errors), status.errors_occurred,
-        int(status.planning_mode), status.target_position, status.target_velocity, status.starting_speed,
-        status.max_speed, status.max_decel, status.max_accel, status.current_position, status.current_velocity,
-        status.acting_target_position, status.time_since_last_step, status.reset_cause, status.vin_mv,
-        status.uptime_ms,
-    )
-    block[0x47] = status.digital_readings
-    block[0x49], block[0x4A], block[0x4B], block[0x4C] = (status.step_mode, status.current_limit_code,
-                                                          status.decay_mode, status.input_state)
-    return bytes(block)
-
-
-# --------------------------------------------------------------------------- driver
 
 # Errors that stop motion; "intentionally de-energized" is a state, not a fault.
 FAULT_BITS = ~TicErrorBits.INTENTIONALLY_DEENERGIZED & TicErrorBits(0x1FF)

@@ -1,0 +1,399 @@
+"""A simulated Tic's firmware: :class:`TicFirmware` models what the driver can observe (operation
+states, energize and safe start, the command timeout, trapezoidal motion with starting speed,
+acceleration and deceleration, limit switches at physical positions on an :class:`Axis`, homing,
+the T500's step-mode and non-linear current rules, the 85-byte variables block) on a
+:class:`SimClock`: the firmware advances its physics to the clock's time at every transfer and the
+driver's ``sleep`` advances the clock, so a 20 s homing run takes milliseconds of real time."""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+
+from .tic_protocol import (
+    MAX_SPEED,
+    PRODUCTS,
+    T500_STEP_CODES,
+    Command,
+    MiscFlags,
+    OperationState,
+    PlanningMode,
+    Setting,
+    TicErrorBits,
+)
+from .tic_status import TicStatus, encode_variables
+
+PRODUCT_IDS = {name: pid for pid, name in PRODUCTS.items()}
+PHYSICS_DT = 0.002  # s; motion integration step
+
+
+class SimClock:
+    """Virtual time shared by the simulated Tics and the code driving them."""
+
+    def __init__(self, t: float = 0.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += max(seconds, 0.0)
+
+
+def default_settings() -> bytearray:
+    s = bytearray(256)
+    s[Setting.CONTROL_MODE] = 0  # serial / I2C / USB
+    struct.pack_into("<H", s, Setting.COMMAND_TIMEOUT, 1000)
+    struct.pack_into("<I", s, Setting.HOMING_SPEED_TOWARDS, 1_000_000)  # 100 microsteps/s
+    struct.pack_into("<I", s, Setting.HOMING_SPEED_AWAY, 1_000_000)
+    return s
+
+
+@dataclass
+class Axis:
+    """The mechanics behind a Tic: where its switches are, in physical microsteps."""
+
+    forward_switch: float | None = None  # active at or beyond this physical position
+    reverse_switch: float | None = None  # active at or below this physical position
+    switch_broken: bool = False  # wired but never triggers
+    physical: float = 0.0  # where the carriage really is
+
+
+@dataclass
+class TicFirmware:
+    product: str = "T500"
+    clock: SimClock = field(default_factory=SimClock)
+    axis: Axis = field(default_factory=Axis)
+    vin_mv: int = 12000
+
+    def __post_init__(self):
+        if self.product not in PRODUCT_IDS:
+            raise ValueError(f"unknown Tic product {self.product!r}")
+        self.eeprom = default_settings()
+        if self.axis.forward_switch is not None:
+            self.eeprom[Setting.PIN_CONFIG_RX] = 8  # limit forward on RX
+            self.eeprom[Setting.LIMIT_SWITCH_FORWARD_MAP] = 1 << 3
+        if self.axis.reverse_switch is not None:
+            self.eeprom[Setting.PIN_CONFIG_TX] = 9  # limit reverse on TX
+            self.eeprom[Setting.LIMIT_SWITCH_REVERSE_MAP] = 1 << 2
+        self.boot_time = self.clock()
+        self.transfers = 0
+        self.motion: list[list] = []
+        self._power_on()
+
+    # ------------------------------------------------------------------ state
+
+    def _power_on(self) -> None:
+        self.settings = bytearray(self.eeprom)
+        self.energized = False
+        self.safe_start = True
+        self.errors = TicErrorBits.INTENTIONALLY_DEENERGIZED
+        self.errors_occurred = 0
+        self.position_uncertain = True
+        self.offset = self.axis.physical  # counter = physical - offset
+        self.velocity = 0.0  # microsteps/s
+        self.planning = PlanningMode.OFF
+        self.target_position = 0
+        self.target_velocity = 0
+        self.starting_speed = 0
+        self.max_speed = 2_000_000
+        self.max_accel = 40_000
+        self.max_decel = 0
+        self.step_mode = 0
+        self.current_code = 0
+        self.decay_mode = 0
+        self.homing: str | None = None  # None, "towards", "pause", "away"
+        self.homing_forward = False
+        self.homing_pause_until = 0.0
+        self.last_step_time = self.clock()
+        self.last_keepalive = self.clock()
+        self.now = self.clock()
+        self.reset_cause = 0
+
+    @property
+    def position(self) -> int:
+        return int(round(self.axis.physical - self.offset))
+
+    def forward_limit(self) -> bool:
+        a = self.axis
+        return a.forward_switch is not None and not a.switch_broken and a.physical >= a.forward_switch
+
+    def reverse_limit(self) -> bool:
+        a = self.axis
+        return a.reverse_switch is not None and not a.switch_broken and a.physical <= a.reverse_switch
+
+    def _set_error(self, bit: TicErrorBits) -> None:
+        self.errors |= bit
+        self.errors_occurred |= int(bit)
+        if bit is not TicErrorBits.INTENTIONALLY_DEENERGIZED:
+            # An error abandons the current target; the driver must command again.
+            self.planning = PlanningMode.OFF
+            self.homing = None
+
+    def operation_state(self) -> OperationState:
+        if not self.energized:
+            return OperationState.DEENERGIZED
+        if self.errors & ~TicErrorBits.INTENTIONALLY_DEENERGIZED:
+            return OperationState.SOFT_ERROR
+        return OperationState.NORMAL
+
+    def _can_move(self) -> bool:
+        return self.operation_state() is OperationState.NORMAL
+
+    def timeout_s(self) -> float:
+        return struct.unpack_from("<H", self.settings, Setting.COMMAND_TIMEOUT)[0] / 1000.0
+
+    # ------------------------------------------------------------------ physics
+
+    def advance(self) -> None:
+        """Run the motion model up to the clock's time."""
+        end = self.clock()
+        while self.now < end:
+            dt = min(PHYSICS_DT, end - self.now)
+            self.now += dt
+            t = self.timeout_s()
+            if t > 0 and self.now - self.last_keepalive > t and not (self.errors & TicErrorBits.COMMAND_TIMEOUT):
+                self._set_error(TicErrorBits.COMMAND_TIMEOUT)
+            self._step(dt)
+
+    def _accel(self) -> float:
+        return self.max_accel / 100.0
+
+    def _decel(self) -> float:
+        return (self.max_decel or self.max_accel) / 100.0
+
+    def _step(self, dt: float) -> None:
+        if not self.energized:
+            self._log_motion(0.0)
+            self.velocity = 0.0
+        elif not self._can_move() or self.planning is PlanningMode.OFF and self.homing is None:
+            self._velocity_towards(0.0, dt)  # soft errors decelerate to a hold
+        elif self.homing is not None:
+            self._homing_step(dt)
+        elif self.planning is PlanningMode.TARGET_POSITION:
+            self._position_step(dt)
+        else:
+            self._velocity_towards(self.target_velocity / 10000.0, dt)
+
+    def _velocity_towards(self, v_target: float, dt: float) -> None:
+        """Ramp the velocity towards ``v_target`` with the acceleration limits, then move."""
+        v = self.velocity
+        vmax = self.max_speed / 10000.0
+        v_target = max(-vmax, min(vmax, v_target))
+        start = self.starting_speed / 10000.0
+        if v_target != v:
+            slowing = abs(v_target) < abs(v) or v_target * v < 0
+            dv = (self._decel() if slowing else self._accel()) * dt
+            v = v_target if abs(v_target - v) <= dv else v + math.copysign(dv, v_target - v)
+            # Below the starting speed the Tic jumps straight to it (and stops from it).
+            if 0 < abs(v) < start:
+                v = math.copysign(start, v_target) if abs(v_target) >= start else 0.0
+        self._move(v, dt)
+
+    def _move(self, v: float, dt: float) -> None:
+        if v > 0 and self.forward_limit() or v < 0 and self.reverse_limit():
+            v = 0.0  # a limit switch blocks motion towards it, abruptly
+        self._log_motion(v)
+        self.velocity = v
+        if v:
+            self.axis.physical += v * dt
+            self.last_step_time = self.now
+
+    def _stop(self) -> None:
+        self._log_motion(0.0)
+        self.velocity = 0.0
+
+    def _log_motion(self, v: float) -> None:
+        """Intervals of motion, for checks such as 'one axis at a time'."""
+        if v and not self.velocity:
+            self.motion.append([self.now, None])
+        elif not v and self.velocity and self.motion and self.motion[-1][1] is None:
+            self.motion[-1][1] = self.now
+
+    def _position_step(self, dt: float) -> None:
+        """Trapezoidal profile: the fastest speed from which the target can still be reached."""
+        d = self.target_position - (self.axis.physical - self.offset)
+        v = self.velocity
+        slow = max(math.sqrt(2 * self._decel()) + self._decel() * dt, self.starting_speed / 10000.0)
+        if v * d >= 0 and abs(d) <= abs(v) * dt + 0.5 and abs(v) <= slow:
+            if not (d > 0 and self.forward_limit() or d < 0 and self.reverse_limit()):
+                self.axis.physical = self.offset + self.target_position
+            self._log_motion(0.0)
+            self.velocity = 0.0
+            return
+        # Never slower than the starting speed: from it the Tic can stop at once.
+        v_reach = max(math.sqrt(2 * self._decel() * abs(d)), self.starting_speed / 10000.0)
+        self._velocity_towards(math.copysign(min(self.max_speed / 10000.0, v_reach), d), dt)
+
+    def _homing_step(self, dt: float) -> None:
+        toward_sign = 1.0 if self.homing_forward else -1.0
+        on_switch = self.forward_limit() if self.homing_forward else self.reverse_limit()
+        speed_towards = struct.unpack_from("<I", self.settings, Setting.HOMING_SPEED_TOWARDS)[0] / 10000.0
+        speed_away = struct.unpack_from("<I", self.settings, Setting.HOMING_SPEED_AWAY)[0] / 10000.0
+        if self.homing == "towards":
+            if on_switch:
+                self._log_motion(0.0)
+                self.velocity = 0.0
+                self.homing = "pause"
+                self.homing_pause_until = self.now + 0.020
+            else:
+                self._log_motion(toward_sign * speed_towards)
+                self.velocity = toward_sign * speed_towards
+                self.axis.physical += self.velocity * dt
+        elif self.homing == "pause":
+            if self.now >= self.homing_pause_until:
+                self.homing = "away"
+        elif self.homing == "away":
+            if on_switch:
+                self._log_motion(-toward_sign * speed_away)
+                self.velocity = -toward_sign * speed_away
+                self.axis.physical += self.velocity * dt
+            else:
+                self._log_motion(0.0)
+                self.velocity = 0.0
+                self.homing = None
+                self.offset = self.axis.physical  # position 0 here
+                self.position_uncertain = False
+                self.planning = PlanningMode.OFF
+                self.target_position = 0
+
+    # ------------------------------------------------------------------ commands
+
+    KEEPALIVE = {Command.SET_TARGET_POSITION, Command.SET_TARGET_VELOCITY, Command.HALT_AND_SET_POSITION,
+                 Command.HALT_AND_HOLD, Command.ENERGIZE, Command.EXIT_SAFE_START, Command.RESET,
+                 Command.RESET_COMMAND_TIMEOUT}
+
+    def control_out(self, request: int, value: int, index: int) -> bool:
+        """Handle an OUT request; False means stall (unknown request)."""
+        self.advance()
+        try:
+            cmd = Command(request)
+        except ValueError:
+            return False
+        if cmd in self.KEEPALIVE:
+            self.last_keepalive = self.now
+            self.errors &= ~TicErrorBits.COMMAND_TIMEOUT
+        v32 = (value & 0xFFFF) | ((index & 0xFFFF) << 16)
+        s32 = v32 - (1 << 32) if v32 & 0x80000000 else v32
+        if cmd is Command.RESET_COMMAND_TIMEOUT:
+            pass  # handled above: every keep-alive command resets the timer
+        elif cmd is Command.SET_TARGET_POSITION:
+            self.homing = None
+            self.planning, self.target_position = PlanningMode.TARGET_POSITION, s32
+        elif cmd is Command.SET_TARGET_VELOCITY:
+            if abs(s32) > MAX_SPEED:
+                return False
+            self.homing = None
+            self.planning, self.target_velocity = PlanningMode.TARGET_VELOCITY, s32
+        elif cmd is Command.HALT_AND_SET_POSITION:
+            self.homing = None
+            self._stop()
+            self.offset = self.axis.physical - s32
+            self.planning, self.target_position = PlanningMode.OFF, s32
+            self.position_uncertain = False
+        elif cmd is Command.HALT_AND_HOLD:
+            self.homing = None
+            self._stop()
+            self.planning = PlanningMode.OFF
+            self.position_uncertain = True
+        elif cmd is Command.GO_HOME:
+            if value not in (0, 1):
+                return False
+            self.planning = PlanningMode.OFF
+            self.homing, self.homing_forward = "towards", bool(value)
+            self.position_uncertain = True
+        elif cmd is Command.DEENERGIZE:
+            self.energized = False
+            self._stop()
+            self.homing = None
+            self.planning = PlanningMode.OFF
+            self.position_uncertain = True
+            self._set_error(TicErrorBits.INTENTIONALLY_DEENERGIZED)
+        elif cmd is Command.ENERGIZE:
+            self.energized = True
+            self.errors &= ~TicErrorBits.INTENTIONALLY_DEENERGIZED
+            if self.safe_start and not self.settings[Setting.DISABLE_SAFE_START]:
+                self._set_error(TicErrorBits.SAFE_START_VIOLATION)
+        elif cmd is Command.EXIT_SAFE_START:
+            self.safe_start = False
+            self.errors &= ~TicErrorBits.SAFE_START_VIOLATION
+        elif cmd is Command.ENTER_SAFE_START:
+            self.safe_start = True
+            if self.energized:
+                self._set_error(TicErrorBits.SAFE_START_VIOLATION)
+        elif cmd is Command.RESET:
+            physical = self.axis.physical
+            self._power_on()
+            self.axis.physical = physical
+            self.offset = physical  # position counter back to 0
+            self.reset_cause = 0
+        elif cmd is Command.REINITIALIZE:
+            self.settings = bytearray(self.eeprom)
+        elif cmd is Command.CLEAR_DRIVER_ERROR:
+            self.errors &= ~TicErrorBits.MOTOR_DRIVER_ERROR
+        elif cmd is Command.SET_MAX_SPEED:
+            if v32 > MAX_SPEED:
+                return False
+            self.max_speed = v32
+        elif cmd is Command.SET_STARTING_SPEED:
+            self.starting_speed = v32
+        elif cmd is Command.SET_MAX_ACCEL:
+            self.max_accel = max(v32, 100)
+        elif cmd is Command.SET_MAX_DECEL:
+            self.max_decel = v32 if v32 == 0 else max(v32, 100)
+        elif cmd is Command.SET_STEP_MODE:
+            allowed = T500_STEP_CODES if self.product == "T500" else (0, 1, 2, 3, 4, 5, 7, 8, 9)
+            if value in allowed:  # the T500 ignores modes it does not have
+                self.step_mode = value
+        elif cmd is Command.SET_CURRENT_LIMIT:
+            top = 32 if self.product == "T500" else 127
+            self.current_code = min(value, top)
+        elif cmd is Command.SET_DECAY_MODE:
+            self.decay_mode = value
+        elif cmd is Command.SET_SETTING:
+            if index > 255 or value > 255:
+                return False
+            self.eeprom[index] = value  # takes effect on Reinitialize or Reset
+        else:
+            return False
+        return True
+
+    def control_in(self, request: int, value: int, index: int, length: int) -> bytes | None:
+        self.advance()
+        if request in (Command.GET_VARIABLE, Command.GET_VARIABLE_AND_CLEAR_ERRORS_OCCURRED):
+            block = encode_variables(self.status())[index:index + length]
+            if request == Command.GET_VARIABLE_AND_CLEAR_ERRORS_OCCURRED:
+                self.errors_occurred = 0
+            return block
+        if request == Command.GET_SETTING:
+            return bytes(self.settings[index:index + length])
+        return None
+
+    def status(self) -> TicStatus:
+        flags = MiscFlags(0)
+        if self.energized:
+            flags |= MiscFlags.ENERGIZED
+        if self.position_uncertain:
+            flags |= MiscFlags.POSITION_UNCERTAIN
+        if self.forward_limit():
+            flags |= MiscFlags.FORWARD_LIMIT_ACTIVE
+        if self.reverse_limit():
+            flags |= MiscFlags.REVERSE_LIMIT_ACTIVE
+        if self.homing is not None:
+            flags |= MiscFlags.HOMING_ACTIVE
+        since = int((self.now - self.last_step_time) * 1000) & 0xFFFFFFFF  # ms in this model
+        return TicStatus(
+            operation_state=self.operation_state(), misc_flags=flags, errors=self.errors,
+            errors_occurred=self.errors_occurred, planning_mode=self.planning,
+            target_position=self.target_position, target_velocity=self.target_velocity,
+            starting_speed=self.starting_speed, max_speed=self.max_speed, max_decel=self.max_decel,
+            max_accel=self.max_accel, current_position=self.position,
+            current_velocity=int(round(self.velocity * 10000)),
+            acting_target_position=self.target_position if self.planning is PlanningMode.TARGET_POSITION
+            else self.position,
+            time_since_last_step=since, reset_cause=self.reset_cause, vin_mv=self.vin_mv,
+            uptime_ms=int((self.now - self.boot_time) * 1000) & 0xFFFFFFFF,
+            digital_readings=0, step_mode=self.step_mode, current_limit_code=self.current_code,
+            decay_mode=self.decay_mode, input_state=0,
+        )
