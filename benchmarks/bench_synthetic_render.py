@@ -25,10 +25,13 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+# The Cycles driver sits beside its Blender script; imported from that folder, not through the
+# add-on package (whose __init__ loads bpy), so neither this process nor its workers load bpy.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "blender_addon" / "helpers"))
 
 from _scan_plans import grid_config  # noqa: E402
+from reference_render import render_with_cycles  # noqa: E402
 from scant_core.synthetic import SyntheticCamera  # noqa: E402
-from scant_core.synthetic.reference_render import render_with_cycles  # noqa: E402
 from scant_core.synthetic.scan import render_synthetic_scan  # noqa: E402
 
 

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -124,3 +125,63 @@ def test_spinnaker_through_rotpy_reports_no_camera_plainly():
     with pytest.raises(CameraError, match="no FLIR camera found; check the USB 3 cable"):
         cam.open()
     cam.close()  # closing after a failed open is safe
+
+
+BACKEND_MODULES = ("scant_core.hardware.cameras.gphoto", "scant_core.hardware.cameras.opencv",
+                   "scant_core.hardware.cameras.spinnaker", "scant_core.hardware.cameras.simulated",
+                   "gphoto2", "rotpy", "PySpin", "cv2")
+
+
+@pytest.mark.parametrize("module", ["scant_core.hardware.cameras.base", "scant_core.hardware.cameras"])
+def test_the_camera_protocol_imports_no_backend(module):
+    """The protocol and the registry import no backend: each is imported when a configuration chooses it."""
+    script = (f"import json, sys\nimport {module}\n"
+              f"print(json.dumps(sorted(m for m in {list(BACKEND_MODULES)!r} if m in sys.modules)))")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads(run.stdout.strip().splitlines()[-1]) == []
+
+
+def test_choosing_a_backend_imports_only_that_one():
+    script = ("import json, sys\nfrom scant_core.config import ScanConfig\n"
+              "from scant_core.hardware.cameras import open_camera\n"
+              "cfg = ScanConfig()\ncfg.camera.backend = 'spinnaker'\ncam = open_camera(cfg)\n"
+              f"print(json.dumps([type(cam).__name__, sorted(m for m in {list(BACKEND_MODULES)!r} if m in sys.modules)]))")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    name, loaded = json.loads(run.stdout.strip().splitlines()[-1])
+    assert name == "SpinnakerCamera"
+    assert loaded == ["scant_core.hardware.cameras.spinnaker"]  # rotpy itself waits for open()
+
+
+def test_every_configurable_backend_is_registered():
+    from scant_core.config import CameraBackend
+    from scant_core.hardware.cameras import backend_names
+
+    assert backend_names() == sorted(b.value for b in CameraBackend)
+
+
+def test_unknown_or_uninstallable_backends_are_one_line_errors(monkeypatch):
+    from scant_core.hardware.cameras import registry
+
+    monkeypatch.setattr(registry, "_BACKENDS", dict(registry._BACKENDS))
+    cfg = SimpleNamespace(camera=SimpleNamespace(backend="lomo"))  # a name the config itself would refuse
+    with pytest.raises(CameraError, match=r"^camera.backend 'lomo' is not known \(known: gphoto2, opencv, "
+                                          r"simulated, spinnaker\)$"):
+        open_camera(cfg)
+    registry.register_backend("lomo", "scant_no_such_camera_sdk.driver:from_config", install="pip install lomo-sdk")
+    with pytest.raises(CameraError) as exc:
+        open_camera(cfg)
+    assert str(exc.value) == "camera.backend 'lomo': cannot import scant_no_such_camera_sdk; pip install lomo-sdk"
+    with pytest.raises(ValueError, match="already registered"):
+        registry.register_backend("lomo", lambda config, pose: None)
+    made = []
+    registry.register_backend("lomo", lambda config, pose: made.append((config, pose)) or "a camera", replace=True)
+    assert open_camera(cfg, pose="here") == "a camera" and made == [(cfg, "here")]
+
+
+def test_the_simulated_backend_needs_the_simulated_scanner():
+    with pytest.raises(CameraError, match=r"simulated camera: needs the simulated scanner's position"):
+        open_camera(ScanConfig())
+    cam = open_camera(ScanConfig(), pose=lambda: (0.0, 0.0, -50.0))
+    assert type(cam).__name__ == "SimulatedCamera"

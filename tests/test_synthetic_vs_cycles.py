@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+from blender_addon.helpers.reference_render import render_with_cycles
 from scant_core.config import ScanConfig
 from scant_core.synthetic import SyntheticCamera
-from scant_core.synthetic.reference_render import render_with_cycles
 
 
 

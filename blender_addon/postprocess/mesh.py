@@ -246,7 +246,8 @@ def smooth(obj, method: str = "taubin", iterations: int = 10, factor: float = 0.
 
     Taubin alternates a shrinking step (lambda) with an inflating one (mu,
     slightly larger in magnitude), which removes noise without the shrinkage
-    of plain Laplacian smoothing. Boundary vertices stay where they are.
+    of plain Laplacian smoothing (``scant_core.postprocess.smooth.taubin_smooth``
+    on the vertex array). Boundary vertices stay where they are.
     """
     require_mesh(obj)
     bm = bmesh.new()
@@ -260,17 +261,12 @@ def smooth(obj, method: str = "taubin", iterations: int = 10, factor: float = 0.
             bmesh.ops.smooth_laplacian_vert(bm, verts=verts, lambda_factor=factor, lambda_border=0.0,
                                             use_x=True, use_y=True, use_z=True, preserve_volume=True)
     elif method == "taubin":
+        from scant_core.postprocess.smooth import taubin_smooth
+
         bm.verts.index_update()
         idx = np.array([v.index for v in verts])
         ends = np.array([(e.verts[0].index, e.verts[1].index) for e in bm.edges]).reshape(-1, 2)
-        i, j = np.r_[ends[:, 0], ends[:, 1]], np.r_[ends[:, 1], ends[:, 0]]
-        deg = np.maximum(np.bincount(i, minlength=len(bm.verts)), 1)[:, None]
-        co = np.array([v.co for v in bm.verts])
-        lam, mu = factor, -factor / (1.0 - 0.1 * factor)  # pass band k_PB = 0.1
-        for _ in range(iterations):
-            for w in (lam, mu):
-                total = np.stack([np.bincount(i, co[j, k], len(co)) for k in range(3)], axis=1)
-                co[idx] += w * (total[idx] / deg[idx] - co[idx])
+        co = taubin_smooth(np.array([v.co for v in bm.verts]), ends, idx, iterations, factor)
         for v, c in zip(verts, co[idx]):
             v.co = c
     else:

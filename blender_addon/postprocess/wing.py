@@ -6,7 +6,9 @@ wing's depth (the nearest reconstructed surface behind those pixels, else the
 focus distance) or fitted to that surface, with its vertices on the rays
 through the crop's pixel grid, so seen from the source camera the plane
 covers exactly the wing's pixels. Its material takes colour and alpha from
-the image and renders the membrane's transparency.
+the image and renders the membrane's transparency. The geometry (rays,
+plane, the vertices behind it) is ``scant_core.postprocess.wing`` on arrays;
+this module reads the mesh and the cut-out and makes the Blender objects.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ import bmesh
 import bpy
 import numpy as np
 
-from .mesh import PostprocessError, mesh_arrays
+from scant_core.postprocess import wing as geom
+
+from .mesh import PostprocessError
+from .scene import world_arrays
 
 
 @dataclass
@@ -45,27 +50,7 @@ def _visible_points(cam, region: np.ndarray, crop, mesh_obj, max_rays: int = 600
     """The mesh surface seen through the wing's pixels: first hits of rays through them (Embree)."""
     if mesh_obj is None:
         return np.zeros((0, 3))
-    import trimesh
-
-    v, f = mesh_arrays(mesh_obj)
-    M = np.array(mesh_obj.matrix_world)
-    mesh = trimesh.Trimesh(v @ M[:3, :3].T + M[:3, 3], f, process=False)
-    rows, cols = np.nonzero(region)
-    if len(rows) > max_rays:
-        pick = np.random.default_rng(0).choice(len(rows), max_rays, replace=False)
-        rows, cols = rows[pick], cols[pick]
-    x0, y0 = crop[0], crop[1]
-    dirs = cam.pixel_rays((rows + y0).astype(float), (cols + x0).astype(float))
-    origins = np.broadcast_to(cam.center, dirs.shape)
-    loc, _, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
-    return np.asarray(loc)
-
-
-def _fit_plane(points: np.ndarray, camera_centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid and unit normal (facing the camera) of the best plane through the points."""
-    c = points.mean(axis=0)
-    n = np.linalg.svd(points - c, full_matrices=False)[2][-1]
-    return c, (n if n @ (camera_centre - c) > 0 else -n)
+    return geom.visible_points(cam, region, crop, *world_arrays(mesh_obj), max_rays=max_rays)
 
 
 def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = None,
@@ -123,31 +108,16 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
     tmp.replace(image_path)
 
     seen = _visible_points(cam, region, (x0, y0, x1, y1), mesh_obj)
-    centre_cam = cam.center
-    axis = cam.R[2]  # the optical axis in world coordinates
-    if len(seen) >= 3:
-        depth = float(np.median((seen - centre_cam) @ axis))
-    else:
-        depth = float(cam.t[2])  # the rotation centre's depth: the focus plane
-    point, normal = centre_cam + depth * axis, -axis
-    if orient == "fit":
-        if len(seen) < 10:
-            raise PostprocessError("fitting the wing plane needs the reconstructed wing: select the specimen mesh")
-        point, normal = _fit_plane(seen, centre_cam)
-    Kinv = np.linalg.inv(cam.K)
-    us, vs = np.linspace(x0, x1, grid + 1), np.linspace(y0, y1, grid + 1)
-    rays = np.array([cam.R.T @ (Kinv @ np.array([u, v, 1.0])) for v in vs for u in us])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    facing = rays @ normal
-    if orient == "fit" and np.abs(facing).min() < np.cos(np.radians(80)):
+    if orient == "fit" and len(seen) < 10:
+        raise PostprocessError("fitting the wing plane needs the reconstructed wing: select the specimen mesh")
+    depth, point, normal = geom.place_plane(cam, seen, orient)
+    rays = geom.grid_rays(cam, (x0, y0, x1, y1), grid)
+    if orient == "fit" and geom.seen_edge_on(rays, normal):
         raise PostprocessError(f"the wing is seen almost edge-on in view {view}; fit it from a view that sees "
                                "it face-on, or use orient='view'")
-    t = ((point - centre_cam) @ normal) / facing
-    verts = centre_cam + rays * t[:, None]
-    faces = [(j * (grid + 1) + i, j * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i)
-             for j in range(grid) for i in range(grid)]
-    # Texture coordinates from the pixel grid; image row 0 is the texture's top.
-    uvs = [((u - x0) / (x1 - x0), 1.0 - (v - y0) / (y1 - y0)) for v in vs for u in us]
+    verts = geom.intersect_plane(cam.center, rays, point, normal)
+    faces = geom.grid_quads(grid)
+    uvs = geom.grid_uvs((x0, y0, x1, y1), grid)
 
     me = bpy.data.meshes.new(f"{name} {view}")
     me.from_pydata(verts.tolist(), [], faces)
@@ -187,17 +157,8 @@ def _wing_material(name: str, image_path: Path):
 def _remove_behind(mesh_obj, cam, region: np.ndarray, crop, point: np.ndarray, normal: np.ndarray,
                    band_fraction: float = 0.04) -> int:
     """Delete vertices that project into the wing's pixels within a thin band around its plane."""
-    v, _ = mesh_arrays(mesh_obj)
-    M = np.array(mesh_obj.matrix_world)
-    world = v @ M[:3, :3].T + M[:3, 3]
-    uv, z = cam.project(world)
-    x0, y0, x1, y1 = crop
-    c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    inside = (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
-    inside[inside] &= region[r[inside] - y0, c[inside] - x0]
-    depth = float((point - cam.center) @ cam.R[2])
-    band = band_fraction * depth * max(x1 - x0, y1 - y0) / cam.K[0, 0] + 0.05
-    doomed = np.flatnonzero(inside & (np.abs((world - point) @ normal) < band))
+    world, _ = world_arrays(mesh_obj)
+    doomed = geom.vertices_behind(world, cam, region, crop, point, normal, band_fraction)
     if not len(doomed):
         return 0
     bm = bmesh.new()

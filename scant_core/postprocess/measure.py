@@ -1,4 +1,4 @@
-"""Measurements on a specimen mesh: distance, area, volume, gauge-block step heights, CSV export.
+"""Measurements on a specimen mesh: distance, area, volume, plane fits, gauge-block step heights, CSV export.
 
 The gauge-block measurement follows the reference scanner's validation (its
 paper's Table 5): the tread tops are fitted with parallel planes, and a step's
@@ -28,13 +28,27 @@ def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(abs(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum()) / 6.0)
 
 
-def plane_fit(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Total least-squares plane: unit normal (pointing +Z where it can), offset d (n.x = d), RMS."""
+def fit_plane(points: np.ndarray, facing: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Total least-squares plane through the points: their centroid and the plane's unit normal.
+
+    The normal points towards the point ``facing`` (a camera centre) when it
+    is given, otherwise towards +Z where it can.
+    """
     p = np.asarray(points, float)
     c = p.mean(axis=0)
     n = np.linalg.svd(p - c, full_matrices=False)[2][-1]
-    if n[2] < 0:
+    if facing is None:
+        if n[2] < 0:
+            n = -n
+    elif not n @ (np.asarray(facing, float) - c) > 0:
         n = -n
+    return c, n
+
+
+def plane_fit(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Total least-squares plane: unit normal (pointing +Z where it can), offset d (n.x = d), RMS."""
+    p = np.asarray(points, float)
+    c, n = fit_plane(p)
     d = float(n @ c)
     return n, d, float(np.sqrt(np.mean((p @ n - d) ** 2)))
 

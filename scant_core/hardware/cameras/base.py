@@ -1,4 +1,4 @@
-"""The camera protocol every backend implements.
+"""The camera protocol every backend implements (``registry`` picks the backend; this imports none).
 
 Setters return the value the camera actually applied (cameras round,
 clamp or ignore); callers record that value, never the one they asked for.
@@ -71,27 +71,3 @@ class Camera(Protocol):
     def set_gain(self, db: float) -> float: ...
 
     def set_white_balance(self, red: float, blue: float) -> tuple[float, float]: ...
-
-
-def open_camera(config, pose=None) -> Camera:
-    """The camera the configuration names. ``pose`` feeds the simulated camera its gimbal position."""
-    backend = config.camera.backend.value
-    if backend == "simulated":
-        from .simulated import SimulatedCamera
-
-        if pose is None:
-            raise CameraError("simulated camera: needs the simulated scanner's position (run with --simulate)")
-        return SimulatedCamera(config, pose)
-    if backend == "opencv":
-        from .opencv import OpenCVCamera
-
-        return OpenCVCamera(config.camera)
-    if backend == "gphoto2":
-        from .gphoto import GPhoto2Camera
-
-        return GPhoto2Camera(config.camera)
-    if backend == "spinnaker":
-        from .spinnaker import SpinnakerCamera
-
-        return SpinnakerCamera(config.camera)
-    raise CameraError(f"camera.backend {backend!r} is not known")

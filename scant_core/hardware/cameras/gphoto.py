@@ -186,3 +186,8 @@ class GPhoto2Camera:
     def set_white_balance(self, red: float, blue: float) -> tuple[float, float]:
         raise CameraUnsupported(f"{self.name}: white-balance ratios cannot be set over gphoto2; choose a preset "
                                 "(camera.dslr.whitebalance) and correct in processing")
+
+
+def from_config(config, pose=None) -> GPhoto2Camera:
+    """The registry's factory (camera.backend gphoto2)."""
+    return GPhoto2Camera(config.camera)

@@ -93,3 +93,8 @@ class OpenCVCamera:
 
     def set_white_balance(self, red: float, blue: float) -> tuple[float, float]:
         raise CameraUnsupported(f"{self.name}: white-balance ratios are not exposed by UVC through OpenCV")
+
+
+def from_config(config, pose=None) -> OpenCVCamera:
+    """The registry's factory (camera.backend opencv)."""
+    return OpenCVCamera(config.camera)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from ...config import ScanConfig
-from .base import CameraCapabilities, CameraInfo, Frame
+from .base import CameraCapabilities, CameraError, CameraInfo, Frame
 
 EXPOSURE_RANGE_US = (10.0, 10_000_000.0)
 GAIN_RANGE_DB = (0.0, 24.0)
@@ -50,8 +50,6 @@ class SimulatedCamera:
                 c.white_balance.blue], "gamma": c.gamma, "camera_pose": {"x_deg": x, "y_deg": y, "z_mm": z}}
 
     def capture(self) -> Frame:
-        from .base import CameraError
-
         if not self.is_open:
             raise CameraError("simulated camera: not open")
         if self.fail_captures > 0:
@@ -83,3 +81,10 @@ class SimulatedCamera:
         wb = self.config.camera.white_balance
         wb.red, wb.blue = round(min(max(red, 0.25), 4.0), 2), round(min(max(blue, 0.25), 4.0), 2)
         return wb.red, wb.blue
+
+
+def from_config(config: ScanConfig, pose=None) -> SimulatedCamera:
+    """The registry's factory (camera.backend simulated): needs the simulated gimbal's position."""
+    if pose is None:
+        raise CameraError("simulated camera: needs the simulated scanner's position (run with --simulate)")
+    return SimulatedCamera(config, pose)

@@ -176,3 +176,8 @@ class SpinnakerCamera:
             sel.set_node_value_from_str(channel)
             applied.append(self._set_float("BalanceRatio", value))
         return applied[0], applied[1]
+
+
+def from_config(config, pose=None) -> SpinnakerCamera:
+    """The registry's factory (camera.backend spinnaker)."""
+    return SpinnakerCamera(config.camera)

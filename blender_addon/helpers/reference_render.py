@@ -1,7 +1,14 @@
 """Render synthetic scenes with Blender Cycles, in a subprocess, as an independent reference.
 
 Used to check the synthetic camera's conventions (tests) and as the
-rendering benchmark's anchor. bpy is loaded only by the child process.
+rendering benchmark's anchor. This module is the caller's half and never
+imports bpy: it writes a job next to the mesh and runs ``cycles_render.py``
+(beside it) in a child process, which alone loads bpy. Importing it as
+``blender_addon.helpers.reference_render`` runs the add-on package's
+``__init__`` (which imports bpy); a process that must stay free of bpy
+(the rendering benchmark, whose spawned workers re-import it) puts this
+folder on ``sys.path`` and imports ``reference_render`` directly, so it
+uses absolute imports only.
 """
 
 from __future__ import annotations
@@ -13,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ScanConfig
-from ..geometry import PinholeCamera
-from .specimen import Specimen
+from scant_core.config import ScanConfig
+from scant_core.geometry import PinholeCamera
+from scant_core.synthetic.specimen import Specimen
 
-SCRIPT = Path(__file__).resolve().parents[2] / "blender_addon" / "helpers" / "cycles_render.py"
+SCRIPT = Path(__file__).resolve().with_name("cycles_render.py")
 
 
 def render_with_cycles(config: ScanConfig, specimen: Specimen, cameras: list[PinholeCamera], out: Path,

@@ -1,0 +1,120 @@
+"""Wing-plane geometry on arrays: where a wing's plane lies and the grid of rays that spans it.
+
+A wing the reconstruction cannot hold is shown as a textured plane seen
+from one view (the Blender add-on reads the mesh and makes the object).
+The plane either faces the source camera at the wing's depth or is fitted
+to the surface seen through the wing's pixels; its vertices are where the
+rays through a grid over the wing's crop meet it, so seen from the source
+camera it covers exactly the crop. Cameras are
+:class:`scant_core.geometry.PinholeCamera` (world = specimen frame, mm).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .measure import fit_plane
+
+EDGE_ON_DEG = 80.0  # a ray meeting the plane this far from its normal sees it edge-on
+
+
+def visible_points(cam, region: np.ndarray, crop, vertices: np.ndarray, faces: np.ndarray,
+                   max_rays: int = 6000) -> np.ndarray:
+    """The surface seen through the wing's pixels: first hits (Embree) of the rays through them.
+
+    ``region`` is the wing's pixels (bool) inside ``crop`` (x0, y0, ...);
+    ``vertices`` are world coordinates. At most ``max_rays`` pixels, a fixed
+    random pick, are cast.
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    rows, cols = np.nonzero(region)
+    if len(rows) > max_rays:
+        pick = np.random.default_rng(0).choice(len(rows), max_rays, replace=False)
+        rows, cols = rows[pick], cols[pick]
+    x0, y0 = crop[0], crop[1]
+    dirs = cam.pixel_rays((rows + y0).astype(float), (cols + x0).astype(float))
+    origins = np.broadcast_to(cam.center, dirs.shape)
+    loc, _, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    return np.asarray(loc)
+
+
+def view_depth(cam, seen: np.ndarray) -> float:
+    """The wing's depth along the optical axis: the median of the surface seen behind it (three
+    points or more), else the rotation centre's depth (the focus plane)."""
+    if len(seen) >= 3:
+        return float(np.median((seen - cam.center) @ cam.R[2]))
+    return float(cam.t[2])
+
+
+def place_plane(cam, seen: np.ndarray, orient: str = "view") -> tuple[float, np.ndarray, np.ndarray]:
+    """The wing's depth, a point on its plane and the plane's unit normal (towards the camera).
+
+    ``orient="view"``: perpendicular to the optical axis at :func:`view_depth`;
+    ``"fit"``: the total least-squares plane through ``seen``.
+    """
+    if orient not in ("view", "fit"):
+        raise ValueError(f"unknown wing-plane orientation {orient!r} (allowed: view, fit)")
+    centre_cam = cam.center
+    axis = cam.R[2]  # the optical axis in world coordinates
+    depth = view_depth(cam, seen)
+    point, normal = centre_cam + depth * axis, -axis
+    if orient == "fit":
+        if len(seen) < 3:
+            raise ValueError(f"fitting a plane needs three points or more, not {len(seen)}")
+        point, normal = fit_plane(seen, facing=centre_cam)
+    return depth, point, normal
+
+
+def grid_pixels(crop, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel coordinates (columns, rows) of a ``grid`` x ``grid`` mesh over the crop's edges."""
+    x0, y0, x1, y1 = crop
+    return np.linspace(x0, x1, grid + 1), np.linspace(y0, y1, grid + 1)
+
+
+def grid_rays(cam, crop, grid: int) -> np.ndarray:
+    """Unit world-frame rays through the grid's pixel coordinates, row by row ((grid + 1)², 3)."""
+    us, vs = grid_pixels(crop, grid)
+    Kinv = np.linalg.inv(cam.K)
+    rays = np.array([cam.R.T @ (Kinv @ np.array([u, v, 1.0])) for v in vs for u in us])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return rays
+
+
+def seen_edge_on(rays: np.ndarray, normal: np.ndarray, max_deg: float = EDGE_ON_DEG) -> bool:
+    """Whether some ray meets the plane more than ``max_deg`` from its normal."""
+    return bool(np.abs(rays @ normal).min() < np.cos(np.radians(max_deg)))
+
+
+def intersect_plane(origin: np.ndarray, rays: np.ndarray, point: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Where the rays from ``origin`` meet the plane through ``point`` with ``normal``."""
+    t = ((point - origin) @ normal) / (rays @ normal)
+    return origin + rays * t[:, None]
+
+
+def grid_quads(grid: int) -> list[tuple[int, int, int, int]]:
+    """The grid's quads as vertex indices (row-major vertices, as :func:`grid_rays`)."""
+    return [(j * (grid + 1) + i, j * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i + 1, (j + 1) * (grid + 1) + i)
+            for j in range(grid) for i in range(grid)]
+
+
+def grid_uvs(crop, grid: int) -> list[tuple[float, float]]:
+    """Texture coordinates of the grid's vertices in the crop's image; image row 0 is the texture's top."""
+    x0, y0, x1, y1 = crop
+    us, vs = grid_pixels(crop, grid)
+    return [((u - x0) / (x1 - x0), 1.0 - (v - y0) / (y1 - y0)) for v in vs for u in us]
+
+
+def vertices_behind(world: np.ndarray, cam, region: np.ndarray, crop, point: np.ndarray, normal: np.ndarray,
+                    band_fraction: float = 0.04) -> np.ndarray:
+    """Indices of the (world) vertices that project into the wing's pixels within a thin band around
+    its plane: the band is ``band_fraction`` of the crop's size at the plane's depth, plus 0.05 mm."""
+    uv, z = cam.project(world)
+    x0, y0, x1, y1 = crop
+    c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (c >= x0) & (c < x1) & (r >= y0) & (r < y1)
+    inside[inside] &= region[r[inside] - y0, c[inside] - x0]
+    depth = float((point - cam.center) @ cam.R[2])
+    band = band_fraction * depth * max(x1 - x0, y1 - y0) / cam.K[0, 0] + 0.05
+    return np.flatnonzero(inside & (np.abs((world - point) @ normal) < band))
