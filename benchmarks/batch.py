@@ -79,13 +79,13 @@ def main() -> int:
         for workers in (1, 2):
             ps = fresh(f"batch{workers}")
             t = time.perf_counter()
-            r = run_batch(ps, BatchOptions(workers=workers, stages=("stack", "mask")))
+            r = run_batch(ps, BatchOptions(workers=workers, stages=("stack", "mask", "metadata")))
             dt = time.perf_counter() - t
             assert r.count("failed") == 0, r.summary()
             busy = sum(o.seconds for o in r.outcomes)  # time inside the tasks, summed over the workers
             rows.append((f"scant batch, LocalCluster {workers} worker{'s' if workers > 1 else ''}", dt, busy))
         tab = Table(title=f"{args.projects} projects x {args.views_y} views x {args.slices} slices at "
-                          f"{args.width} x {args.width * 3 // 4} (stack + mask), same run")
+                          f"{args.width} x {args.width * 3 // 4} (stack + mask + metadata), same run")
         for c in ("run", "wall s", "views / min", "vs scant process", "task s / view"):
             tab.add_column(c, justify="right" if c != "run" else "left")
         for name, dt, busy in rows:

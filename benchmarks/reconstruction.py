@@ -71,6 +71,7 @@ def main() -> int:
 
     from scant_core.evaluate import camera_errors, evaluate_project
     from scant_core.poses import CalibrationCorrection, estimate_poses, load_cameras_json
+    from scant_core.project import ProjectPaths
     from scant_core.refine import refine_poses
 
     tmp = Path(tempfile.mkdtemp(prefix="scant-bench-rec-"))
@@ -91,16 +92,16 @@ def main() -> int:
     w_poses, r_poses = run_measured(py + ["poses", str(root), "--refine"])
     w_rec, r_rec = run_measured(py + ["reconstruct", str(root)])
     ours = evaluate_project(root)
-    rec = json.loads((root / "model" / "reconstruction.json").read_text())
+    rec = json.loads(ProjectPaths(root).reconstruction_json.read_text())
     rows.append(("scant (hull + free-space carving + photo-consistency)", w_poses, w_rec, max(r_poses, r_rec),
                  ours["mesh"], rec))
-    shutil.move(str(root / "model"), str(tmp / "model_full"))
+    shutil.move(str(ProjectPaths(root).model_dir), str(tmp / "model_full"))
     w_hull, r_hull = run_measured(py + ["reconstruct", str(root), "--hull-only"])
     hull = evaluate_project(root)
     rows.append(("visual hull only (anchor)", w_poses, w_hull, max(r_poses, r_hull), hull["mesh"],
-                 json.loads((root / "model" / "reconstruction.json").read_text())))
+                 json.loads(ProjectPaths(root).reconstruction_json.read_text())))
     # Refinement from a perturbed calibration.
-    truth = load_cameras_json(root / "ground_truth" / "cameras.json")
+    truth = load_cameras_json(ProjectPaths(root).gt_cameras)
     prior = CalibrationCorrection(x_offset_deg=2.0, distance_scale=1.02)
     before = camera_errors(estimate_poses(root, prior).cameras(), truth)
     t = time.perf_counter()

@@ -1,17 +1,19 @@
 """Collections at scale: every stage of many projects as tasks on a Dask cluster.
 
-Stacking and masking are one task per view, poses and reconstruction one per
-project; a view's mask waits for its stack, a project's poses for all its
-masks. Tasks take and return paths and small records, never images: the
-projects live on storage every worker sees, as they would on a cluster.
+Stacking, masking and camera metadata are one task per view, poses and
+reconstruction one per project; a view's mask waits for its stack, its
+metadata for its mask, a project's poses for all its views. Tasks take and
+return paths and small records, never images: the projects live on storage
+every worker sees, as they would on a cluster.
 
 Resuming is by content: when a task finishes it writes
 ``batch/done/<task>.json`` (atomically) holding a hash of everything it read
-(the raw files' bytes, the EDOF, the masks, the config section that steers
-it). A rerun skips a task whose record matches its inputs today and whose
-outputs exist, so a second run does no work, a run killed midway picks up
-where it stopped, and a changed option or a retaken capture redoes exactly
-what depends on it. ``batch/log.jsonl`` lists every start and finish, for
+(the raw files' bytes, the EDOF image's pixels, the masks, the config section
+that steers it; for the metadata task, which tags files in place, the files
+as it left them). A rerun skips a task whose record matches its inputs today
+and whose outputs exist, so a second run does no work, a run killed midway
+picks up where it stopped, and a changed option or a retaken capture redoes
+exactly what depends on it. ``batch/log.jsonl`` lists every start and finish, for
 the record (and for the test that no view is done twice).
 
 A failing task is reported with its error and does not stop the others; what
@@ -28,7 +30,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-STAGES = ("stack", "mask", "poses", "reconstruct")
+STAGES = ("stack", "mask", "metadata", "poses", "reconstruct")
 
 
 @dataclass
@@ -77,20 +79,36 @@ def _hash_files(h, files) -> None:
                 h.update(chunk)
 
 
-def _digest(files, *parts) -> str:
+def _hash_pixels(h, images) -> None:
+    """Decoded images, not their files: the EDOF's bytes change when the metadata stage writes its
+    EXIF (after masking), its pixels only when it is stacked anew."""
+    from .project import read_image
+
+    for f in images:
+        img = read_image(Path(f), bgr=True)
+        h.update(f"{Path(f).name} {img.dtype} {img.shape}".encode())
+        h.update(img.tobytes())
+
+
+def _digest(files, *parts, images=()) -> str:
     h = hashlib.sha256()
     _hash_files(h, sorted(files))
+    _hash_pixels(h, sorted(images))
     for p in parts:
         h.update(json.dumps(p, sort_keys=True, default=str).encode())
     return h.hexdigest()
 
 
 def _task_file(root: Path, task: str) -> Path:
-    return Path(root) / "batch" / "done" / f"{task.replace(':', '__')}.json"
+    from .project import ProjectPaths
+
+    return ProjectPaths(Path(root)).batch_done_dir / f"{task.replace(':', '__')}.json"
 
 
 def _log(root: Path, event: dict) -> None:
-    path = Path(root) / "batch" / "log.jsonl"
+    from .project import ProjectPaths
+
+    path = ProjectPaths(Path(root)).batch_log
     path.parent.mkdir(parents=True, exist_ok=True)
     line = json.dumps({**event, "time": time.time(), "pid": os.getpid()}) + "\n"
     # One short write in append mode is atomic enough for a log several processes share.
@@ -126,8 +144,13 @@ def _view_records(root: Path, view: str) -> list[dict]:
     return [r for r in Manifest(ProjectPaths(root).manifest).read() if r["view"] == view]
 
 
-def _run(root: str, task: str, inputs_fn, work_fn, outputs_fn, force: bool, run_id: str) -> dict:
-    """The shape of every task: hash the inputs, skip if recorded, else do the work and record it."""
+def _run(root: str, task: str, inputs_fn, work_fn, outputs_fn, force: bool, run_id: str,
+         in_place: bool = False) -> dict:
+    """The shape of every task: hash the inputs, skip if recorded, else do the work and record it.
+
+    ``in_place``: the task rewrites what it hashes (the metadata task tags its images), so the record
+    keeps the hash of them as the task left them; anything that rewrites them later redoes it.
+    """
     root = Path(root)
     t0 = time.perf_counter()
     try:
@@ -140,6 +163,8 @@ def _run(root: str, task: str, inputs_fn, work_fn, outputs_fn, force: bool, run_
         missing = [o for o in outputs if not (root / o).exists()]
         if missing:
             raise RuntimeError(f"{task}: finished without writing {missing[0]}")
+        if in_place:
+            inputs = inputs_fn()
         dt = time.perf_counter() - t0
         _record(root, task, inputs, outputs, dt)
         _log(root, {"event": "finish", "task": task, "run": run_id, "seconds": dt})
@@ -175,7 +200,8 @@ def stack_task(root: str, view: str, force: bool = False, run_id: str = "") -> d
         return _digest([paths.root / r["file"] for r in recs], cfg.stacking.model_dump(mode="json"))
 
     return _run(root, f"stack:{view}", inputs, lambda: stack_view(paths.root, cfg, view, recs),
-                lambda: [f"edof/{view}.tif", f"edof/{view}.json"], force, run_id)
+                lambda: [paths.relative(paths.edof_image(view)), paths.relative(paths.edof_record(view))], force,
+                run_id)
 
 
 def mask_task(root: str, view: str, stacked: dict | None = None, force: bool = False, run_id: str = "") -> dict:
@@ -189,19 +215,38 @@ def mask_task(root: str, view: str, stacked: dict | None = None, force: bool = F
     cfg = load_config(paths.config)
     if not cfg.masking.enabled:
         return {"task": f"mask:{view}", "status": "skipped", "seconds": 0.0}
-    recs = _view_records(paths.root, view)
 
     def inputs():
-        # The stack's record, not the EDOF's bytes: masking writes the camera's EXIF into the EDOF, so
-        # its bytes change under the mask task's feet; the record changes whenever the stack is redone.
+        # The EDOF image itself, by its pixels: the metadata task writes EXIF into the file afterwards.
         from .pipeline import mask_source
 
-        record = paths.root / "edof" / f"{view}.json"
-        return _digest([record if record.exists() else mask_source(paths, view)], cfg.masking.model_dump(mode="json"),
-                       cfg.metadata.model_dump(mode="json"), cfg.camera.model_dump(mode="json"))
+        return _digest([], cfg.masking.model_dump(mode="json"), images=[mask_source(paths, view)])
 
-    return _run(root, f"mask:{view}", inputs, lambda: mask_view(paths.root, cfg, view, recs),
-                lambda: [f"masks/{view}.png", f"cutouts/{view}.png"], force, run_id)
+    return _run(root, f"mask:{view}", inputs, lambda: mask_view(paths.root, cfg, view),
+                lambda: [paths.relative(paths.mask(view)), paths.relative(paths.cutout_png(view))], force, run_id)
+
+
+def metadata_task(root: str, view: str, masked: dict | None = None, force: bool = False, run_id: str = "") -> dict:
+    from .config import load_config
+    from .pipeline import tag_files, tag_view
+    from .project import ProjectPaths
+
+    if masked is not None and (b := _blocked(f"metadata:{view}", [masked])):
+        return b
+    paths = ProjectPaths(Path(root))
+    cfg = load_config(paths.config)
+    if not cfg.masking.enabled:  # as `scant process` does: the metadata stage tags what masking wrote
+        return {"task": f"metadata:{view}", "status": "skipped", "seconds": 0.0}
+    recs = _view_records(paths.root, view)
+    exposure = {k: recs[0].get(k) for k in ("exposure_us", "gain_db")} if recs else {}
+
+    def inputs():
+        # The files it tags and the record it writes, as they are: hashed again once tagged (in_place).
+        files = [f for f in (*tag_files(paths, view), paths.mask_record(view)) if f.exists()]
+        return _digest(files, cfg.metadata.model_dump(mode="json"), cfg.camera.model_dump(mode="json"), exposure)
+
+    return _run(root, f"metadata:{view}", inputs, lambda: tag_view(paths.root, cfg, view, recs),
+                lambda: [paths.relative(paths.mask_record(view))], force, run_id, in_place=True)
 
 
 def poses_task(root: str, masked: list[dict] | None = None, force: bool = False, run_id: str = "") -> dict:
@@ -215,11 +260,11 @@ def poses_task(root: str, masked: list[dict] | None = None, force: bool = False,
     cfg = load_config(paths.config)
 
     def inputs():
-        return _digest([paths.manifest, *sorted((paths.root / "masks").glob("*.png"))],
+        return _digest([paths.manifest, *paths.masks()],
                        cfg.hardware.model_dump(mode="json"), cfg.camera.model_dump(mode="json"))
 
     return _run(root, "poses", inputs, lambda: export_poses(paths.root, estimate_poses(paths.root)),
-                lambda: ["cameras/cameras.json", "cameras/cameras.sfm"], force, run_id)
+                lambda: [paths.relative(paths.cameras_json), paths.relative(paths.cameras_sfm)], force, run_id)
 
 
 def reconstruct_task(root: str, posed: dict | None = None, force: bool = False, run_id: str = "") -> dict:
@@ -233,18 +278,19 @@ def reconstruct_task(root: str, posed: dict | None = None, force: bool = False, 
     cfg = load_config(paths.config)
 
     def inputs():
-        files = [paths.root / "cameras" / "cameras.json", *sorted((paths.root / "masks").glob("*.png")),
-                 *sorted((paths.root / "edof").glob("*.json"))]  # stack records: see mask_task
-        return _digest(files, cfg.reconstruction.model_dump(mode="json"))
+        # The EDOF images by their pixels, as for a mask (their EXIF does not steer the model).
+        return _digest([paths.cameras_json, *paths.masks()], cfg.reconstruction.model_dump(mode="json"),
+                       images=paths.edof_images())
 
     def work():
         reconstruct_project(paths.root)
-        if (paths.root / "ground_truth").is_dir():
+        if paths.ground_truth.is_dir():
             from .evaluate import evaluate_project
 
             evaluate_project(paths.root)
 
-    return _run(root, "reconstruct", inputs, work, lambda: ["model/specimen.glb", "model/specimen.obj"], force,
+    return _run(root, "reconstruct", inputs, work,
+                lambda: [paths.relative(paths.model_file("glb")), paths.relative(paths.model_file("obj"))], force,
                 run_id)
 
 
@@ -296,11 +342,14 @@ def run_batch(projects: list[Path], options: BatchOptions | None = None, progres
                       for v in views} if "stack" in o.stages else {}
             masks = {v: client.submit(mask_task, r, v, stacks.get(v), o.force, run_id, key=f"mask-{run_id}-{r}-{v}")
                      for v in views} if "mask" in o.stages else {}
-            poses = client.submit(poses_task, r, list(masks.values()) or list(stacks.values()), o.force, run_id,
-                                  key=f"poses-{run_id}-{r}") if "poses" in o.stages else None
+            tags = {v: client.submit(metadata_task, r, v, masks.get(v, stacks.get(v)), o.force, run_id,
+                                     key=f"metadata-{run_id}-{r}-{v}")
+                    for v in views} if "metadata" in o.stages else {}
+            poses = client.submit(poses_task, r, list(tags.values()) or list(masks.values()) or list(stacks.values()),
+                                  o.force, run_id, key=f"poses-{run_id}-{r}") if "poses" in o.stages else None
             rec = client.submit(reconstruct_task, r, poses, o.force, run_id,
                                 key=f"reconstruct-{run_id}-{r}") if "reconstruct" in o.stages else None
-            for f in [*stacks.values(), *masks.values(), poses, rec]:
+            for f in [*stacks.values(), *masks.values(), *tags.values(), poses, rec]:
                 if f is not None:
                     futures[f] = r
         total = len(futures)

@@ -191,10 +191,10 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
     if not paths.gt_mesh.exists():
         raise ProjectError(f"{paths.ground_truth}: no ground truth (only synthetic scans have one)")
     out: dict = {}
-    cams = paths.root / "cameras" / "cameras.json"
+    cams = paths.cameras_json
     if cams.exists():
         out["cameras"] = camera_errors(load_cameras_json(cams), load_cameras_json(paths.gt_cameras))
-    model = paths.root / "model" / "specimen.ply"
+    model = paths.model_file("ply")
     if model.exists():
         v, f, labels, names = read_labelled_ply(paths.gt_mesh)
         truth = trimesh.Trimesh(v, f, process=False)
@@ -209,7 +209,7 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
             out["gauge_steps"] = gauge_steps(pred, truth, labels, names, info["steps_mm"])
     if not out:
         raise ProjectError(f"{paths.root}: nothing to evaluate yet; run `scant poses` and `scant reconstruct`")
-    write_json(paths.root / "model" / "evaluation.json", out)
+    write_json(paths.evaluation_json, out)
     return out
 
 

@@ -1,28 +1,26 @@
 """Processing stages on a project folder: what each needs, what it writes, and skipping what is done.
 
-Per view: stacking (``raw/`` -> ``edof/``), then masking and metadata
-(``edof/`` -> ``masks/``, ``cutouts/``, EXIF in both). Poses come with a
-later issue. The CLI (``scant process``), the scan runner's
-processing-while-scanning queue and the add-on all call these functions.
+Per view: stacking (``raw/`` -> ``edof/``), masking (``edof/`` -> ``masks/``,
+``cutouts/``; the EDOF is only read), then camera metadata (EXIF/XMP written
+into the EDOF image and both cut-outs, listed in ``masks/<view>.json``). Every
+path comes from :class:`~scant_core.project.ProjectPaths`. The CLI (``scant
+process``), the batch runner, the scan runner's processing-while-scanning
+queue and the add-on all call these functions.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .config import ScanConfig, load_config
 from .geometry import reference_slice
-from .project import Manifest, ProjectPaths, parse_slice_name, write_image, write_json
+from .project import Manifest, ProjectError, ProjectPaths, parse_slice_name, write_image, write_json
 from .stacking import StackOptions, StackResult, focus_stack, magnifications_for_stack
 
-STAGES = ("stack", "mask")
-
-
-def edof_paths(paths: ProjectPaths, view: str) -> dict[str, Path]:
-    base = paths.root / "edof"
-    return {"edof": base / f"{view}.tif", "depth": base / f"{view}.depth.png", "record": base / f"{view}.json"}
+STAGES = ("stack", "mask", "metadata")
 
 
 def stack_options(config: ScanConfig, records: list[dict]) -> tuple[StackOptions, list[Path]]:
@@ -51,56 +49,83 @@ def stack_view(root: Path, config: ScanConfig, view: str, records: list[dict] | 
         records = [r for r in Manifest(paths.manifest).read() if r["view"] == view]
     opts, files = stack_options(config, records)
     result = focus_stack([paths.root / f for f in files], opts)
-    out = edof_paths(paths, view)
-    write_image(out["edof"], result.edof)
-    write_image(out["depth"], result.depth)
+    write_image(paths.edof_image(view), result.edof)
+    write_image(paths.depth_map(view), result.depth)
     rec = result.record()
     rec["view"] = view
     rec["slices_z_mm"] = [parse_slice_name(f.name) for f in files]
-    write_json(out["record"], rec)
+    write_json(paths.edof_record(view), rec)
     return result
-
-
-def mask_paths(paths: ProjectPaths, view: str) -> dict[str, Path]:
-    return {"mask": paths.root / "masks" / f"{view}.png", "record": paths.root / "masks" / f"{view}.json",
-            "cutout": paths.root / "cutouts" / f"{view}.png", "cutout_jpg": paths.root / "cutouts" / f"{view}.jpg"}
 
 
 def mask_source(paths: ProjectPaths, view: str) -> Path:
     """The EDOF image of a view; on a synthetic scan without stacking, its ground-truth EDOF."""
-    edof = edof_paths(paths, view)["edof"]
+    edof = paths.edof_image(view)
     if edof.is_file() or not paths.gt_edof(view).is_file():
         return edof
     return paths.gt_edof(view)
 
 
-def mask_view(root: Path, config: ScanConfig, view: str, records: list[dict] | None = None) -> dict:
-    """Mask one view's EDOF image into masks/, cutouts/ (RGBA + black JPEG), then tag both with EXIF."""
+def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
+    """Mask one view's EDOF image into masks/ and cutouts/ (RGBA + black JPEG); the EDOF is only read."""
     from .masking import MaskOptions, mask_image, write_cutouts
-    from .metadata import CameraMetadata, write_metadata
     from .project import read_image
 
     paths = ProjectPaths(Path(root))
     src = mask_source(paths, view)
     image = read_image(src)
     result = mask_image(image, MaskOptions.from_config(config.masking))
-    out = mask_paths(paths, view)
-    write_image(out["mask"], result.mask)
-    write_cutouts(image, result.mask, out["cutout"], out["cutout_jpg"], config.masking.jpeg_quality)
-    tagged = []
+    write_image(paths.mask(view), result.mask)
+    write_cutouts(image, result.mask, paths.cutout_png(view), paths.cutout_jpg(view), config.masking.jpeg_quality)
+    rec = {"view": view, "source": paths.relative(src), **result.record()}
+    # The record goes last: a view counts as masked only once its files are complete.
+    write_json(paths.mask_record(view), rec)
+    return rec
+
+
+def tag_files(paths: ProjectPaths, view: str) -> list[Path]:
+    """What the metadata stage writes into: the image the view was masked from (``edof/<view>.tif``; on a
+    synthetic scan without stacking, its ground-truth EDOF, as masking always tagged it) and both cut-outs."""
+    return [mask_source(paths, view), paths.cutout_png(view), paths.cutout_jpg(view)]
+
+
+@dataclass
+class TagResult:
+    view: str
+    tagged: list[Path]  # the files that now carry the camera's metadata; none when metadata.write_exif is off
+    seconds: float
+
+
+def tag_view(root: Path, config: ScanConfig, view: str, records: list[dict] | None = None) -> TagResult:
+    """The metadata stage, after masking: the camera's EXIF/XMP into a view's EDOF image and cut-outs.
+
+    Its options are ``config.metadata`` (``write_exif``, ``extra``) and the camera; exposure and gain
+    come from the view's first capture in the manifest (``records``, read from it when not given).
+    All files are tagged in one exiftool run, which writes each to a temporary copy and renames it;
+    then the list goes into ``masks/<view>.json`` as ``tagged``, last: a view counts as tagged once
+    its mask record says so.
+    """
+    from .metadata import CameraMetadata, write_metadata
+
+    t0 = time.perf_counter()
+    paths = ProjectPaths(Path(root))
+    record = paths.mask_record(view)
+    try:
+        rec = json.loads(record.read_text())
+    except FileNotFoundError:
+        raise ProjectError(f"{record}: no mask record; mask the view before writing its metadata") from None
+    tagged: list[Path] = []
     if config.metadata.write_exif:
         if records is None:
             records = [r for r in Manifest(paths.manifest).read() if r["view"] == view]
         exposure = records[0].get("exposure_us") if records else None
         gain = records[0].get("gain_db") if records else None
         meta = CameraMetadata.from_camera(config.camera, exposure, gain)
-        tagged = [f for f in (src if src.parent.name == "edof" else None, out["cutout"], out["cutout_jpg"]) if f]
+        tagged = tag_files(paths, view)
         write_metadata(tagged, meta, config.metadata.extra)
-    rec = {"view": view, "source": str(src.relative_to(paths.root)), **result.record(),
-           "tagged": [str(f.relative_to(paths.root)) for f in tagged]}
-    # The record goes last: a view counts as masked only once its files and tags are complete.
-    write_json(out["record"], rec)
-    return rec
+    rec["tagged"] = [paths.relative(f) for f in tagged]
+    write_json(record, rec)
+    return TagResult(view, tagged, time.perf_counter() - t0)
 
 
 @dataclass
@@ -110,22 +135,32 @@ class ProcessSummary:
     failed: dict[str, str]
     masked: list[str] = field(default_factory=list)
     warnings: dict[str, list[str]] = field(default_factory=dict)
+    tagged: list[str] = field(default_factory=list)
 
 
 def _stack_done(paths: ProjectPaths, view: str, n: int) -> bool:
-    out = edof_paths(paths, view)
-    if not (out["edof"].is_file() and out["record"].is_file()):
+    edof, record = paths.edof_image(view), paths.edof_record(view)
+    if not (edof.is_file() and record.is_file()):
         return False
-    return len(json.loads(out["record"].read_text()).get("slices", [])) == n
+    return len(json.loads(record.read_text()).get("slices", [])) == n
 
 
 def _mask_done(paths: ProjectPaths, view: str) -> bool:
-    out = mask_paths(paths, view)
-    if not out["record"].is_file() or not out["mask"].is_file():
+    record = paths.mask_record(view)
+    if not record.is_file() or not paths.mask(view).is_file():
         return False
     src = mask_source(paths, view)
-    # A newer EDOF (re-stacked) makes the mask stale.
-    return not src.is_file() or src.stat().st_mtime <= out["record"].stat().st_mtime
+    # A newer EDOF (re-stacked) makes the mask stale. The metadata stage rewrites the EDOF, but
+    # rewrites this record after it.
+    return not src.is_file() or src.stat().st_mtime <= record.stat().st_mtime
+
+
+def _tag_done(paths: ProjectPaths, view: str, config: ScanConfig) -> bool:
+    try:
+        rec = json.loads(paths.mask_record(view).read_text())
+    except (OSError, ValueError):
+        return False
+    return "tagged" in rec and (bool(rec["tagged"]) or not config.metadata.write_exif)
 
 
 def process_project(root: Path, force: bool = False, progress=None, stages: tuple[str, ...] = STAGES
@@ -153,10 +188,16 @@ def process_project(root: Path, force: bool = False, progress=None, stages: tupl
                     did = True
             if "mask" in stages and config.masking.enabled:
                 if force or did or not _mask_done(paths, view):
-                    rec = mask_view(paths.root, config, view, recs)
+                    rec = mask_view(paths.root, config, view)
                     summary.masked.append(view)
                     if rec["warnings"]:
                         summary.warnings[view] = rec["warnings"]
+                    did = True
+            # Metadata follows masking: it tags the cut-outs and records what it tagged in the mask record.
+            if "metadata" in stages and config.masking.enabled:
+                if force or did or not _tag_done(paths, view, config):
+                    tag_view(paths.root, config, view, recs)
+                    summary.tagged.append(view)
                     did = True
             if not did:
                 summary.skipped.append(view)
@@ -168,13 +209,14 @@ def process_project(root: Path, force: bool = False, progress=None, stages: tupl
 
 
 def view_stages(root: Path, config: ScanConfig):
-    """Processing while scanning: each complete view is stacked, then masked and tagged."""
+    """Processing while scanning: each complete view is stacked, masked, then its camera metadata written."""
 
     def stage(view: str, files: list[Path]) -> None:
         if config.stacking.enabled:
             stack_view(root, config, view)
         if config.masking.enabled:
             mask_view(root, config, view)
+            tag_view(root, config, view)
 
     return stage
 

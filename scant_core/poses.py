@@ -91,17 +91,17 @@ def camera_for_position(config: ScanConfig, x_deg: float, y_deg: float, z_mm: fl
 
 
 def _image_for(paths: ProjectPaths, view: str) -> tuple[Path, str] | None:
-    edof = paths.root / "edof" / f"{view}.tif"
+    edof = paths.edof_image(view)
     if edof.exists():
-        return edof, "edof"
+        return edof, paths.relative(edof.parent)  # "edof"
     gt = paths.gt_edof(view)
     if gt.exists():
-        return gt, "ground_truth/edof"
+        return gt, paths.relative(gt.parent)  # "ground_truth/edof"
     return None
 
 
 def _mask_for(paths: ProjectPaths, view: str) -> Path | None:
-    for p in (paths.root / "masks" / f"{view}.png", paths.gt_mask(view)):
+    for p in (paths.mask(view), paths.gt_mask(view)):
         if p.exists():
             return p
     return None
@@ -109,7 +109,7 @@ def _mask_for(paths: ProjectPaths, view: str) -> Path | None:
 
 def _reference_record(paths: ProjectPaths, config: ScanConfig, view: str, records: list[dict]) -> dict:
     """The manifest record of the capture whose frame the view's image is in."""
-    stack_record = paths.root / "edof" / f"{view}.json"
+    stack_record = paths.edof_record(view)
     if stack_record.exists():
         try:
             rec = json.loads(stack_record.read_text())
@@ -141,16 +141,15 @@ def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCo
     if not by_view:
         raise PoseError(f"{paths.manifest}: no captures recorded")
     # Images that no recorded view explains are refused too: they would get no camera.
-    strays = sorted(p.name for p in (paths.root / "edof").glob("*.tif") if p.stem not in by_view) \
-        if (paths.root / "edof").is_dir() else []
+    strays = sorted(p.name for p in paths.edof_images() if p.stem not in by_view)
     if strays:
-        raise PoseError(f"{paths.root / 'edof'}: {len(strays)} image(s) with no recorded view in manifest.jsonl "
+        raise PoseError(f"{paths.edof_dir}: {len(strays)} image(s) with no recorded view in manifest.jsonl "
                         f"({', '.join(strays[:3])}{', ...' if len(strays) > 3 else ''}); remove them or restore "
                         "the manifest")
     missing = [v for v in by_view if _image_for(paths, v) is None]
     if missing:
         raise PoseError(f"{len(missing)} of {len(by_view)} recorded views have no EDOF image in "
-                        f"{paths.root / 'edof'} ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); "
+                        f"{paths.edof_dir} ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); "
                         "run `scant process` first")
     views, sources, warnings = [], set(), []
     for view, records in by_view.items():
@@ -304,10 +303,10 @@ def _write_text(path: Path, lines: list[str]) -> None:
 
 def export_poses(root: Path, result: PoseResult) -> dict[str, Path]:
     """cameras/cameras.json, cameras/cameras.sfm and cameras/colmap/ for a project."""
-    folder = Path(root) / "cameras"
-    written = {"json": write_cameras_json(result, folder / "cameras.json"),
-               "sfm": write_sfm(result, root, folder / "cameras.sfm")}
-    written.update({f"colmap {k}": p for k, p in write_colmap(result, folder / "colmap").items()})
+    paths = ProjectPaths(Path(root))
+    written = {"json": write_cameras_json(result, paths.cameras_json),
+               "sfm": write_sfm(result, root, paths.cameras_sfm)}
+    written.update({f"colmap {k}": p for k, p in write_colmap(result, paths.colmap_dir).items()})
     return written
 
 

@@ -5,8 +5,19 @@
     <project>/
       scan.yaml                  the configuration used
       manifest.jsonl             one line per capture
+      scan_state.json            how the last scan run ended
       raw/<view>/<slice>.tif     captures
+      edof/<view>.tif            stacked (+ .depth.png, .json record)
+      masks/<view>.png           masks (+ .json record)
+      cutouts/<view>.png         RGBA cut-outs (+ .jpg on black)
+      cameras/                   cameras.json, cameras.sfm, colmap/, refinement.json
+      model/                     specimen.glb/.obj/.mtl/.png/.ply, reconstruction.json, evaluation.json
+      report/index.html          the report
+      batch/                     `scant batch`: done/<task>.json, log.jsonl
       ground_truth/              synthetic scans only
+
+Every path of it comes from :class:`ProjectPaths`; no stage spells a folder
+or file name itself.
 
 View names keep sign and unit: ``x+045.0_y+090.0`` (degrees); slice names
 the Z position in millimetres: ``z-050.000``. Files are written to a
@@ -75,14 +86,154 @@ class ProjectPaths:
         return self.raw / view / f"{slice_}.tif"
 
     @property
+    def scan_state(self) -> Path:
+        """How the last scan run ended, and the plan it pinned."""
+        return self.root / "scan_state.json"
+
+    # -- stacking: edof/
+
+    @property
+    def edof_dir(self) -> Path:
+        return self.root / "edof"
+
+    def edof_image(self, view: str) -> Path:
+        """The stacked (EDOF) image of a view, in the frame of its reference slice."""
+        return self.edof_dir / f"{view}.tif"
+
+    def depth_map(self, view: str) -> Path:
+        """Source slice per pixel of the EDOF image."""
+        return self.edof_dir / f"{view}.depth.png"
+
+    def edof_record(self, view: str) -> Path:
+        """The per-stack record (slices, scores, reference, timings)."""
+        return self.edof_dir / f"{view}.json"
+
+    def edof_images(self) -> list[Path]:
+        """Every EDOF image there is, sorted."""
+        return sorted(self.edof_dir.glob("*.tif"))
+
+    # -- masking: masks/, cutouts/
+
+    @property
+    def masks_dir(self) -> Path:
+        return self.root / "masks"
+
+    def mask(self, view: str) -> Path:
+        return self.masks_dir / f"{view}.png"
+
+    def mask_record(self, view: str) -> Path:
+        """Threshold, coverage, warnings, timings, and the files the metadata stage tagged."""
+        return self.masks_dir / f"{view}.json"
+
+    def masks(self) -> list[Path]:
+        """Every mask image there is, sorted."""
+        return sorted(self.masks_dir.glob("*.png"))
+
+    @property
+    def cutouts_dir(self) -> Path:
+        return self.root / "cutouts"
+
+    def cutout_png(self, view: str) -> Path:
+        """RGBA: the EDOF's colours, the mask as alpha."""
+        return self.cutouts_dir / f"{view}.png"
+
+    def cutout_jpg(self, view: str) -> Path:
+        """The cut-out on black, for tools that ignore alpha."""
+        return self.cutouts_dir / f"{view}.jpg"
+
+    # -- poses: cameras/
+
+    @property
+    def cameras_dir(self) -> Path:
+        return self.root / "cameras"
+
+    @property
+    def cameras_json(self) -> Path:
+        return self.cameras_dir / "cameras.json"
+
+    @property
+    def cameras_sfm(self) -> Path:
+        """Meshroom / AliceVision."""
+        return self.cameras_dir / "cameras.sfm"
+
+    @property
+    def colmap_dir(self) -> Path:
+        """COLMAP text model: cameras.txt, images.txt, points3D.txt."""
+        return self.cameras_dir / "colmap"
+
+    @property
+    def refinement_json(self) -> Path:
+        """What ``scant poses --refine`` estimated."""
+        return self.cameras_dir / "refinement.json"
+
+    # -- reconstruction: model/
+
+    @property
+    def model_dir(self) -> Path:
+        return self.root / "model"
+
+    def model_file(self, ext: str, name: str = "specimen") -> Path:
+        """``model/specimen.<ext>``: glb, obj, mtl, png (the texture), ply."""
+        return self.model_dir / f"{name}.{ext.lstrip('.')}"
+
+    @property
+    def reconstruction_json(self) -> Path:
+        return self.model_dir / "reconstruction.json"
+
+    @property
+    def evaluation_json(self) -> Path:
+        """Synthetic scans: the model and cameras against the ground truth."""
+        return self.model_dir / "evaluation.json"
+
+    # -- report/, batch/, the add-on's outputs
+
+    @property
+    def report_dir(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def report_html(self) -> Path:
+        return self.report_dir / "index.html"
+
+    @property
+    def batch_dir(self) -> Path:
+        return self.root / "batch"
+
+    @property
+    def batch_done_dir(self) -> Path:
+        """``scant batch``: one record per finished task (its input hash and outputs)."""
+        return self.batch_dir / "done"
+
+    @property
+    def batch_log(self) -> Path:
+        return self.batch_dir / "log.jsonl"
+
+    def wing_texture(self, view: str, name: str) -> Path:
+        """The Blender add-on's wing-plane texture (an RGBA crop of a cut-out)."""
+        return self.root / "wings" / f"{view}_{name}.png"
+
+    @property
+    def measurements_csv(self) -> Path:
+        """The Blender add-on's measurements (appended)."""
+        return self.root / "measurements.csv"
+
+    def relative(self, path: Path) -> str:
+        """A project path as the records write it: relative to the root."""
+        return str(Path(path).relative_to(self.root))
+
+    @property
     def ground_truth(self) -> Path:
         return self.root / "ground_truth"
 
     def gt_edof(self, view: str) -> Path:
         return self.ground_truth / "edof" / f"{view}.png"
 
+    @property
+    def gt_masks_dir(self) -> Path:
+        return self.ground_truth / "masks"
+
     def gt_mask(self, view: str) -> Path:
-        return self.ground_truth / "masks" / f"{view}.png"
+        return self.gt_masks_dir / f"{view}.png"
 
     def gt_labels(self, view: str) -> Path:
         """Segment label of the nearest surface per pixel (index into specimen.json labels; 255 = none)."""

@@ -290,4 +290,4 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
 
 
 def write_refinement(root: Path, result: RefineResult) -> Path:
-    return write_json(ProjectPaths(Path(root)).root / "cameras" / "refinement.json", result.record())
+    return write_json(ProjectPaths(Path(root)).refinement_json, result.record())

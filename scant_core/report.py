@@ -4,9 +4,10 @@ Everything the page shows is in the one file (pictures as embedded JPEG/PNG,
 charts as inline SVG), so it can be mailed, archived with the specimen, or
 opened from a file share without a server. It reads only what the stages
 wrote (the project folder is the contract): the stacks' records for the focus
-curves and timings, the masks' records, the cameras (and the refinement's
-before and after), the model's records and, on synthetic scans, the scores
-against the ground truth.
+curves and timings, the masks' records, the cameras as ``cameras/cameras.json``
+holds them (never estimated again here; the refinement's "before" is the same
+recorded positions under the prior correction), the model's records and, on
+synthetic scans, the scores against the ground truth.
 """
 
 from __future__ import annotations
@@ -167,12 +168,12 @@ def _timings(paths: ProjectPaths, stacks: list[dict], masks: list[dict]) -> list
     m = [r.get("timings_s", {}).get("total") for r in masks if isinstance(r.get("timings_s"), dict)]
     if m:
         rows.append(("masking", f"{sum(m):.1f} s", f"{len(m)} views, {np.mean(m):.2f} s each"))
-    ref = _read_json(paths.root / "cameras" / "refinement.json")
+    ref = _read_json(paths.refinement_json)
     if ref and isinstance(ref.get("seconds"), dict) and ref["seconds"]:
         t = ref["seconds"]
         rows.append(("pose refinement", f"{t.get('total', sum(t.values())):.1f} s",
                      ", ".join(f"{k} {v:.0f} s" for k, v in t.items() if k != "total")))
-    rec = _read_json(paths.root / "model" / "reconstruction.json")
+    rec = _read_json(paths.reconstruction_json)
     if rec and rec.get("timings_s"):
         t = rec["timings_s"]
         total = t.get("total", sum(v for v in t.values() if isinstance(v, (int, float))))
@@ -183,7 +184,7 @@ def _timings(paths: ProjectPaths, stacks: list[dict], masks: list[dict]) -> list
 
 def _model_preview(paths: ProjectPaths, width: int = 640) -> np.ndarray | None:
     """The textured model from an oblique camera, by the project's own ray-cast renderer."""
-    model = paths.root / "model" / "specimen.obj"
+    model = paths.model_file("obj")
     if not model.exists():
         return None
     import trimesh
@@ -208,10 +209,24 @@ def _model_preview(paths: ProjectPaths, width: int = 640) -> np.ndarray | None:
                         height=h)
     uv = getattr(m.visual, "uv", None)
     tex = None
-    png = paths.root / "model" / "specimen.png"
+    png = paths.model_file("png")
     if uv is not None and png.exists():
         tex = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
     return render_mesh(v, np.asarray(m.faces), cam, uv=uv if tex is not None else None, texture=tex)
+
+
+def _prior_centres(cfg, cams: dict, prior: dict) -> dict[str, np.ndarray]:
+    """Camera centres before refinement: the recorded positions cameras.json lists, under the prior
+    correction (the scanner model of ``poses.camera_for_position``; nothing is estimated again)."""
+    from .poses import CalibrationCorrection, camera_for_position
+
+    corr = CalibrationCorrection(**prior)
+    out = {}
+    for v in cams["views"]:
+        pos = v["position"]
+        cam = camera_for_position(cfg, pos["x_deg"], pos["y_deg"], pos["z_mm"], corr, (v["width"], v["height"]))
+        out[v["view"]] = cam.center
+    return out
 
 
 CSS = """body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1400px}
@@ -230,22 +245,22 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
     from .config import load_config
 
     cfg = load_config(paths.config)
-    views = sorted({p.stem for p in (paths.root / "edof").glob("*.tif")})
-    stacks = [r for r in (_read_json(paths.root / "edof" / f"{v}.json") for v in views) if r]
-    masks = [r for r in (_read_json(paths.root / "masks" / f"{v}.json") for v in views) if r]
+    views = sorted({p.stem for p in paths.edof_images()})
+    stacks = [r for r in (_read_json(paths.edof_record(v)) for v in views) if r]
+    masks = [r for r in (_read_json(paths.mask_record(v)) for v in views) if r]
     sections, body = [], []
     body.append(f"<h1>{html.escape(cfg.project_name)}</h1>")
     body.append(f'<p class="note">{html.escape(str(paths.root))} · {len(cfg.views())} views × '
                 f"{len(cfg.slices())} slices planned · {len(views)} stacked · report written "
                 f"{time.strftime('%Y-%m-%d %H:%M')}</p>")
 
-    sheet = contact_sheet([paths.root / "edof" / f"{v}.tif" for v in views], views)
+    sheet = contact_sheet([paths.edof_image(v) for v in views], views)
     if sheet is not None:
         sections.append("edof")
         body.append("<h2>EDOF images</h2>" + f'<img alt="EDOF contact sheet" src="{_data_uri(sheet)}">')
-    mviews = [v for v in views if (paths.root / "masks" / f"{v}.png").exists()]
-    msheet = contact_sheet([paths.root / "cutouts" / f"{v}.jpg" if (paths.root / "cutouts" / f"{v}.jpg").exists()
-                            else paths.root / "masks" / f"{v}.png" for v in mviews], mviews)
+    mviews = [v for v in views if paths.mask(v).exists()]
+    msheet = contact_sheet([paths.cutout_jpg(v) if paths.cutout_jpg(v).exists() else paths.mask(v) for v in mviews],
+                           mviews)
     if msheet is not None:
         sections.append("masks")
         body.append("<h2>Masks (cut-outs on black)</h2>" + f'<img alt="mask contact sheet" src="{_data_uri(msheet)}">')
@@ -261,19 +276,15 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
                     f'<p class="note">sharpness (variance of the Laplacian) against Z per view; filled: kept, '
                     f"hollow: dropped, dashed: the stack's threshold. {kept} of {total} slices kept.</p>"
                     f'<div class="curves">{"".join(curves)}</div>')
-    cams = _read_json(paths.root / "cameras" / "cameras.json")
+    cams = _read_json(paths.cameras_json)
     if cams:
         sections.append("cameras")
         after = {v["view"]: np.asarray(v["center"], float) for v in cams["views"]}
-        ref = _read_json(paths.root / "cameras" / "refinement.json")
+        ref = _read_json(paths.refinement_json)
         before = after
         if ref and ref.get("prior"):
-            # The cameras before refinement: the same recorded positions under the prior calibration.
-            from .poses import CalibrationCorrection, estimate_poses
-
             try:
-                prior = estimate_poses(paths.root, CalibrationCorrection(**ref["prior"]))
-                before = {v.view: v.camera.center for v in prior.views}
+                before = _prior_centres(cfg, cams, ref["prior"])
             except Exception:  # noqa: BLE001 - a report shows what it can
                 before = after
         svg = cameras_svg(before, after if before is not after else None)
@@ -285,13 +296,16 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
                      ("refined: distance scale", ref.get("correction", {}).get("distance_scale"))]
             svg += '<p class="note">grey rings: cameras from the prior calibration; green dots: refined.</p>'
         body.append("<h2>Cameras</h2>" + svg + _table(rows))
-    ev = _read_json(paths.root / "model" / "evaluation.json")
-    if masks and (paths.root / "ground_truth" / "masks").is_dir():
+    else:
+        body.append("<h2>Cameras</h2>" + f'<p class="note">no {html.escape(paths.relative(paths.cameras_json))} '
+                    "(or not readable): run <code>scant poses</code> to write the cameras.</p>")
+    ev = _read_json(paths.evaluation_json)
+    if masks and paths.gt_masks_dir.is_dir():
         from .evaluate import iou
 
         scores = []
         for v in mviews:
-            pred = cv2.imread(str(paths.root / "masks" / f"{v}.png"), cv2.IMREAD_GRAYSCALE)
+            pred = cv2.imread(str(paths.mask(v)), cv2.IMREAD_GRAYSCALE)
             truth = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_GRAYSCALE)
             if pred is not None and truth is not None and pred.shape == truth.shape:
                 scores.append(iou(pred > 127, truth > 127))
@@ -325,7 +339,7 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
              "document.body.dataset.broken=i.filter(x=>!(x.complete&&x.naturalWidth>0)).length;});</script>")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(cfg.project_name)} · scant"
             f"</title><style>{CSS}</style></head><body>{''.join(body)}{check}</body></html>")
-    out = paths.root / "report" / "index.html"
+    out = paths.report_html
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(".index.html.partial")
     tmp.write_text(page, encoding="utf-8")

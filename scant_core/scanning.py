@@ -194,7 +194,7 @@ class ScanRunner:
     # ------------------------------------------------------------------ state
 
     def _state(self, state: str, message: str | None = None) -> None:
-        write_json(self.paths.root / "scan_state.json", {
+        write_json(self.paths.scan_state, {
             "state": state, "message": message, "plan": plan_digest(self.config), "planned": len(self.plan),
             "time": time.time(),
         })
@@ -202,7 +202,7 @@ class ScanRunner:
     def _prepare_folder(self) -> set[tuple[str, str]]:
         root = self.paths.root
         root.mkdir(parents=True, exist_ok=True)
-        state_file = root / "scan_state.json"
+        state_file = self.paths.scan_state
         if state_file.exists():
             old = json.loads(state_file.read_text())
             if old.get("plan") != plan_digest(self.config):
@@ -210,7 +210,7 @@ class ScanRunner:
                                 "resume it with its own scan.yaml or scan into a new folder")
         if not self.paths.config.exists():
             save_config(self.config, self.paths.config)
-        for stale in root.glob("raw/*/.*.partial*"):
+        for stale in self.paths.raw.glob("*/.*.partial*"):
             stale.unlink()  # an interrupted write; the capture is retaken
         manifest = Manifest(self.paths.manifest)
         records = manifest.read()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from scant_core.cli import main as scant
-from scant_core.project import read_image
+from scant_core.project import ProjectPaths, read_image
 
 
 def tiny_config(seed):
@@ -68,20 +68,21 @@ def test_batch_matches_process_and_a_second_run_does_nothing(raw_projects, tmp_p
     for p in single:
         assert scant(["process", str(p), "--no-report"]) == 0
     capsys.readouterr()
-    args = ["batch", *map(str, batch), "--workers", "2", "--stages", "stack,mask", "--json", "--no-report"]
+    args = ["batch", *map(str, batch), "--workers", "2", "--stages", "stack,mask,metadata", "--json", "--no-report"]
     assert scant(args) == 0
     first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert first["workers"] == 2 and first["done"] == 3 * 4 * 2 and first["failed"] == 0
-    for b, s in zip(batch, single):
-        for view in sorted(p.stem for p in (s / "edof").glob("*.tif")):
-            assert np.array_equal(read_image(b / "edof" / f"{view}.tif"), read_image(s / "edof" / f"{view}.tif"))
-            assert np.array_equal(read_image(b / "masks" / f"{view}.png"), read_image(s / "masks" / f"{view}.png"))
-            assert np.array_equal(read_image(b / "cutouts" / f"{view}.png"),
-                                  read_image(s / "cutouts" / f"{view}.png"))
+    assert first["workers"] == 2 and first["done"] == 3 * 4 * 3 and first["failed"] == 0
+    for b, s in zip(map(ProjectPaths, batch), map(ProjectPaths, single)):
+        for view in sorted(p.stem for p in s.edof_images()):
+            assert np.array_equal(read_image(b.mask(view)), read_image(s.mask(view)))
+            # The same pixels and the same camera metadata: the very same bytes.
+            for f in (ProjectPaths.edof_image, ProjectPaths.cutout_png, ProjectPaths.cutout_jpg):
+                assert f(b, view).read_bytes() == f(s, view).read_bytes(), f(b, view)
     assert scant(args) == 0
     second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert second["done"] == 0 and second["skipped"] == 24
-    # A changed option redoes exactly what depends on it: the masks, not the stacks.
+    assert second["done"] == 0 and second["skipped"] == 36
+    # A changed option redoes exactly what depends on it: the masks (and the tags of their cut-outs), not the
+    # stacks.
     from scant_core.config import load_config, save_config
 
     cfg = load_config(batch[0] / "scan.yaml")
@@ -89,13 +90,13 @@ def test_batch_matches_process_and_a_second_run_does_nothing(raw_projects, tmp_p
     save_config(cfg, batch[0] / "scan.yaml")
     assert scant(args) == 0
     third = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert third["done"] == 4 and third["skipped"] == 20
+    assert third["done"] == 4 + 4 and third["skipped"] == 28
 
 
 def test_killed_batch_resumes_and_does_every_view_once(raw_projects, tmp_path):
     projects = copies(raw_projects, tmp_path)
     cmd = [sys.executable, "-m", "scant_core.cli", "batch", *map(str, projects), "--workers", "1",
-           "--stages", "stack,mask", "--no-report"]
+           "--stages", "stack,mask,metadata", "--no-report"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     t0 = time.monotonic()
     while sum(sum(finished(p).values()) for p in projects) < 5:
@@ -105,14 +106,15 @@ def test_killed_batch_resumes_and_does_every_view_once(raw_projects, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)  # the driver, the scheduler and the workers, mid-task
     proc.wait()
     done_before = sum(sum(finished(p).values()) for p in projects)
-    assert done_before < 24
-    assert scant(["batch", *map(str, projects), "--workers", "2", "--stages", "stack,mask", "--no-report"]) == 0
+    assert done_before < 36
+    assert scant(["batch", *map(str, projects), "--workers", "2", "--stages", "stack,mask,metadata",
+                  "--no-report"]) == 0
     for p in projects:
         counts = finished(p)
         views = {json.loads(line)["view"] for line in (p / "manifest.jsonl").read_text().splitlines()}
-        assert set(counts) == {f"{s}:{v}" for v in views for s in ("stack", "mask")}
-        assert set(counts.values()) == {1}  # every view stacked and masked exactly once, over both runs
-        assert all((p / "masks" / f"{v}.png").exists() for v in views)
+        assert set(counts) == {f"{s}:{v}" for v in views for s in ("stack", "mask", "metadata")}
+        assert set(counts.values()) == {1}  # every view stacked, masked and tagged exactly once, over both runs
+        assert all(ProjectPaths(p).mask(v).exists() for v in views)
 
 
 def test_a_failing_view_is_reported_and_the_others_go_on(raw_projects, tmp_path, capsys):
@@ -130,7 +132,7 @@ def test_a_failing_view_is_reported_and_the_others_go_on(raw_projects, tmp_path,
     assert victim.name in fails[(projects[0].name, f"stack:{bad.name}")]
     assert "needs stack" in fails[(projects[0].name, f"mask:{bad.name}")]
     assert out["done"] == (3 + 3) + (4 + 4 + 1)  # every other view, and the healthy project's poses
-    assert (projects[1] / "cameras" / "cameras.json").exists()
+    assert ProjectPaths(projects[1]).cameras_json.exists()
 
 
 def test_bad_input_is_exit_code_2(tmp_path, capsys):

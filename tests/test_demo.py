@@ -130,9 +130,9 @@ def test_demo_ends_with_edof_images_better_than_their_reference_slice(project):
     gains = []
     for entry in cams["views"]:
         v = entry["view"]
-        edof = read_image(out / "edof" / f"{v}.tif")
-        depth = cv2.imread(str(out / "edof" / f"{v}.depth.png"), cv2.IMREAD_UNCHANGED)
-        rec = json.loads((out / "edof" / f"{v}.json").read_text())
+        edof = read_image(paths.edof_image(v))
+        depth = cv2.imread(str(paths.depth_map(v)), cv2.IMREAD_UNCHANGED)
+        rec = json.loads(paths.edof_record(v).read_text())
         gt = read_image(paths.gt_edof(v)).astype(float)
         ref_file = out / "raw" / v / f"{entry['slices'][rec['reference']]['slice']}.tif"
         psnr = lambda a: 10 * np.log10(255**2 / np.mean((a.astype(float) - gt) ** 2))  # noqa: E731
@@ -164,17 +164,17 @@ def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
     names = json.loads(paths.gt_specimen.read_text())["labels"]
     for x, y in cfg.views():
         v = view_name(x, y)
-        mask = cv2.imread(str(out / "masks" / f"{v}.png"), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(paths.mask(v)), cv2.IMREAD_UNCHANGED)
         truth = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_UNCHANGED)
         labels = cv2.imread(str(paths.gt_labels(v)), cv2.IMREAD_UNCHANGED).astype(np.int16)
         scores = mask_scores(mask, truth, labels, names)
         assert scores["iou"] > 0.95 and scores["thin_recall"] > 0.9, (v, scores)
-        cut = read_image(out / "cutouts" / f"{v}.png")
+        cut = read_image(paths.cutout_png(v))
         assert cut.shape[2] == 4 and np.array_equal(cut[:, :, 3], mask)
-        assert (out / "cutouts" / f"{v}.jpg").is_file()
-        rec = json.loads((out / "masks" / f"{v}.json").read_text())
+        assert paths.cutout_jpg(v).is_file()
+        rec = json.loads(paths.mask_record(v).read_text())
         assert rec["source"] == f"edof/{v}.tif"
-    tags = read_metadata(out / "edof" / f"{v}.tif")
+    tags = read_metadata(paths.edof_image(v))
     assert tags["IFD0:Make"] == cfg.camera.make and tags["ExifIFD:SerialNumber"] == cfg.camera.serial
 
 

@@ -1,4 +1,4 @@
-"""Camera metadata written with exiftool and read back by exiftool; masking and tagging in `scant process`."""
+"""Camera metadata written with exiftool and read back by exiftool; masking, then the metadata stage, in `scant process`."""
 
 import json
 import math
@@ -10,7 +10,7 @@ import pytest
 
 from scant_core.config import ScanConfig
 from scant_core.metadata import CameraMetadata, MetadataError, focal_length_35mm, read_metadata, write_metadata
-from scant_core.project import write_image
+from scant_core.project import ProjectPaths, write_image
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,13 +76,14 @@ def test_process_masks_every_view_and_tags_edof_and_cutouts(processed):
     out, cfg, log = processed
     assert "2 masked and tagged" in " ".join(log.split())
     serials = set()
+    paths = ProjectPaths(out)
     for view in ("x+000.0_y+030.0", "x+000.0_y+210.0"):
-        for f in (out / "edof" / f"{view}.tif", out / "cutouts" / f"{view}.png", out / "cutouts" / f"{view}.jpg"):
+        for f in (paths.edof_image(view), paths.cutout_png(view), paths.cutout_jpg(view)):
             tags = read_metadata(f)
             assert tags["IFD0:Model"] == cfg.camera.model
             assert tags["ExifIFD:ExposureTime"] == pytest.approx(cfg.camera.exposure_us / 1e6)
             serials.add(str(tags["ExifIFD:SerialNumber"]))
-        rec = json.loads((out / "masks" / f"{view}.json").read_text())
+        rec = json.loads(paths.mask_record(view).read_text())
         assert len(rec["tagged"]) == 3 and 0.01 < rec["coverage"] < 0.5
     assert serials == {cfg.camera.serial}  # one body serial across the scan: shared intrinsics
 
@@ -90,13 +91,33 @@ def test_process_masks_every_view_and_tags_edof_and_cutouts(processed):
 def test_process_skips_views_already_done_and_redoes_stale_masks(processed):
     out, _, _ = processed
     view = "x+000.0_y+030.0"
-    mask = out / "masks" / f"{view}.png"
+    mask = ProjectPaths(out).mask(view)
     before = mask.stat().st_mtime_ns
     run = subprocess.run([str(ROOT / ".venv/bin/scant"), "process", str(out)], capture_output=True, text=True)
     assert run.returncode == 0 and "2 already done" in " ".join((run.stdout + run.stderr).split())
     assert mask.stat().st_mtime_ns == before
     # A re-stacked EDOF makes its mask stale.
-    edof = out / "edof" / f"{view}.tif"
+    edof = ProjectPaths(out).edof_image(view)
     edof.touch()
     run = subprocess.run([str(ROOT / ".venv/bin/scant"), "process", str(out)], capture_output=True, text=True)
     assert "1 masked and tagged" in " ".join((run.stdout + run.stderr).split()) and mask.stat().st_mtime_ns != before
+
+
+def test_masking_leaves_the_edof_alone_and_the_metadata_stage_tags_it(processed):
+    from scant_core.pipeline import mask_view, stack_view, tag_view
+
+    out, cfg, _ = processed
+    paths, view = ProjectPaths(out), "x+000.0_y+210.0"
+    stack_view(out, cfg, view)
+    stacked = paths.edof_image(view).read_bytes()
+    assert "IFD0:Model" not in read_metadata(paths.edof_image(view))
+    rec = mask_view(out, cfg, view)
+    assert paths.edof_image(view).read_bytes() == stacked  # masking only reads the EDOF
+    assert "tagged" not in rec and "tagged" not in json.loads(paths.mask_record(view).read_text())
+    assert "IFD0:Model" not in read_metadata(paths.cutout_png(view))
+    result = tag_view(out, cfg, view)
+    assert result.tagged == [paths.edof_image(view), paths.cutout_png(view), paths.cutout_jpg(view)]
+    assert paths.edof_image(view).read_bytes() != stacked
+    for f in result.tagged:
+        assert read_metadata(f)["IFD0:Model"] == cfg.camera.model
+    assert json.loads(paths.mask_record(view).read_text())["tagged"] == [paths.relative(f) for f in result.tagged]

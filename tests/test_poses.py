@@ -28,7 +28,7 @@ def gt_mesh(small_scan):
 @pytest.fixture(scope="module")
 def exported(small_scan):
     assert scant(["poses", str(small_scan)]) == 0
-    return small_scan / "cameras"
+    return ProjectPaths(small_scan).cameras_dir
 
 
 def _silhouette_ious(project, mesh, result):
@@ -129,6 +129,20 @@ def test_the_json_camera_file_round_trips(small_scan, exported):
         assert np.allclose(ours[k].t, truth[k].t)
 
 
+def test_the_report_draws_the_prior_cameras_from_cameras_json_alone(small_scan, exported):
+    from dataclasses import asdict
+
+    from scant_core.config import load_config
+    from scant_core.report import _prior_centres
+
+    paths = ProjectPaths(small_scan)
+    prior = CalibrationCorrection(x_offset_deg=1.5, distance_scale=1.02, focal_scale=0.99)
+    before = _prior_centres(load_config(paths.config), json.loads(paths.cameras_json.read_text()), asdict(prior))
+    again = estimate_poses(small_scan, prior)  # what the report used to compute
+    assert before.keys() == {v.view for v in again.views}
+    assert all(np.allclose(before[v.view], v.camera.center, atol=1e-9) for v in again.views)
+
+
 @pytest.fixture()
 def copy_of(small_scan, tmp_path):
     dst = tmp_path / "copy"
@@ -186,10 +200,10 @@ def test_scant_poses_refine_writes_the_refinement_and_refined_cameras(small_scan
     dst = tmp_path / "p"
     shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("cutouts", "model"))
     assert scant(["poses", str(dst), "--refine"]) == 0
-    rec = json.loads((dst / "cameras" / "refinement.json").read_text())
+    rec = json.loads(ProjectPaths(dst).refinement_json.read_text())
     assert rec["reprojection_after_px"] <= rec["reprojection_before_px"] * 1.01  # robust loss, not RMS
     # Unperturbed geometry: the corrections are small, and the exported cameras carry them.
     c = rec["correction"]
     assert abs(c["x_offset_deg"]) < 0.05 and abs(c["distance_scale"] - 1) < 0.002
-    cams = json.loads((dst / "cameras" / "cameras.json").read_text())
+    cams = json.loads(ProjectPaths(dst).cameras_json.read_text())
     assert cams["correction"] == c

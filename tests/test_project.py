@@ -6,6 +6,7 @@ import pytest
 from scant_core.project import (
     Manifest,
     ProjectError,
+    ProjectPaths,
     parse_slice_name,
     parse_view_name,
     read_image,
@@ -24,6 +25,29 @@ def test_names_keep_sign_and_unit():
     assert parse_slice_name("z-012.500.tif") == -12.5
     with pytest.raises(ValueError):
         parse_view_name("_x_00050_y_00080_")  # the reference scanner's unsigned names
+
+
+def test_project_paths_name_every_file_of_the_contract(tmp_path):
+    p, v = ProjectPaths(tmp_path), "x+045.0_y+090.0"
+    rel = {
+        p.config: "scan.yaml", p.manifest: "manifest.jsonl", p.scan_state: "scan_state.json",
+        p.raw_image(v, "z-050.000"): f"raw/{v}/z-050.000.tif",
+        p.edof_image(v): f"edof/{v}.tif", p.depth_map(v): f"edof/{v}.depth.png", p.edof_record(v): f"edof/{v}.json",
+        p.mask(v): f"masks/{v}.png", p.mask_record(v): f"masks/{v}.json",
+        p.cutout_png(v): f"cutouts/{v}.png", p.cutout_jpg(v): f"cutouts/{v}.jpg",
+        p.cameras_json: "cameras/cameras.json", p.cameras_sfm: "cameras/cameras.sfm", p.colmap_dir: "cameras/colmap",
+        p.refinement_json: "cameras/refinement.json",
+        p.model_file("glb"): "model/specimen.glb", p.model_file(".obj"): "model/specimen.obj",
+        p.reconstruction_json: "model/reconstruction.json", p.evaluation_json: "model/evaluation.json",
+        p.report_html: "report/index.html", p.batch_log: "batch/log.jsonl", p.batch_done_dir: "batch/done",
+        p.wing_texture(v, "left"): f"wings/{v}_left.png", p.measurements_csv: "measurements.csv",
+        p.gt_edof(v): f"ground_truth/edof/{v}.png", p.gt_mask(v): f"ground_truth/masks/{v}.png",
+    }
+    for path, want in rel.items():
+        assert p.relative(path) == want
+    for view in ("x+000.0_y+090.0", "x+000.0_y+000.0"):
+        write_image(p.edof_image(view), np.zeros((4, 4, 3), np.uint8))
+    assert [f.stem for f in p.edof_images()] == ["x+000.0_y+000.0", "x+000.0_y+090.0"] and p.masks() == []
 
 
 def test_manifest_survives_a_cut_last_line(tmp_path):

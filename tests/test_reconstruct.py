@@ -32,7 +32,7 @@ def inputs(small_scan):
 
 @pytest.fixture(scope="module")
 def reconstructed(small_model):
-    return small_model / "model"
+    return ProjectPaths(small_model).model_dir
 
 
 def test_hull_contains_the_specimen_and_fits_it_closely(small_scan, inputs, truth):
@@ -193,7 +193,7 @@ def test_reconstruction_is_watertight_textured_in_mm_and_roughly_right(reconstru
 
 def test_evaluation_scores_the_model_and_finds_every_leg_and_antenna(small_scan, reconstructed):
     assert scant(["evaluate", str(small_scan)]) == 0
-    ev = json.loads((small_scan / "model" / "evaluation.json").read_text())
+    ev = json.loads(ProjectPaths(small_scan).evaluation_json.read_text())
     m = ev["mesh"]
     assert m["tau_mm"] == pytest.approx(0.005 * m["specimen_length_mm"])
     # Loose bounds for 24 views at 512 x 384 (the 72-view benchmark holds the real targets).

@@ -8,6 +8,7 @@ import cv2
 import pytest
 
 from scant_core.cli import main as scant
+from scant_core.project import ProjectPaths
 
 
 def chromium():
@@ -18,10 +19,11 @@ def chromium():
 
 
 def test_report_has_every_section_and_renders_in_chromium(small_model, tmp_path):
-    if not (small_model / "model" / "evaluation.json").exists():
+    paths = ProjectPaths(small_model)
+    if not paths.evaluation_json.exists():
         assert scant(["evaluate", str(small_model)]) == 0  # as `scant demo` and `scant batch` do
     assert scant(["report", str(small_model)]) == 0
-    page = small_model / "report" / "index.html"
+    page = paths.report_html
     text = page.read_text()
     # Self-contained: no file or network references, every picture embedded.
     assert not re.search(r"""src=["'](?!data:)""", text) and "http" not in text.replace("http://www.w3.org", "")
@@ -50,7 +52,9 @@ def test_report_on_a_bare_project_and_bad_input(tmp_path, capsys):
 
     save_config(ScanConfig(project_name="empty"), tmp_path / "p" / "scan.yaml")
     assert scant(["report", str(tmp_path / "p"), "--json"]) == 0
-    assert "<h1>empty</h1>" in (tmp_path / "p" / "report" / "index.html").read_text()
+    text = ProjectPaths(tmp_path / "p").report_html.read_text()
+    assert "<h1>empty</h1>" in text
+    assert "<h2>Cameras</h2>" in text and "no cameras/cameras.json" in text  # said, not estimated
     assert scant(["report", str(tmp_path / "nothing")]) == 2
     cap = capsys.readouterr()
     assert "not a scan project" in cap.out + cap.err

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from ..batch import STAGES
 from .common import EXIT_PROCESSING, _err, _write_report, console
 
 
@@ -41,15 +42,16 @@ def cmd_batch(args) -> int:
 
 
 def add_parsers(sub) -> None:
-    bt = sub.add_parser("batch", help="process many projects on a Dask cluster (one task per view for stacking and "
-                        "masking, one per project for poses and reconstruction); writes each project's edof/, "
-                        "masks/, cutouts/, cameras/, model/, report/ and batch/ (done/ records and log.jsonl)")
+    bt = sub.add_parser("batch", help="process many projects on a Dask cluster (one task per view for stacking, "
+                        "masking and camera metadata, one per project for poses and reconstruction); writes each "
+                        "project's edof/, masks/, cutouts/, cameras/, model/, report/ and batch/ (done/ records "
+                        "and log.jsonl)")
     bt.add_argument("projects", nargs="+", help="project folders (on storage every worker sees)")
     bt.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler (default: a local cluster "
                     "on 127.0.0.1)")
     bt.add_argument("--workers", type=int, default=2, help="worker processes of the local cluster")
-    bt.add_argument("--stages", default="stack,mask,poses,reconstruct", help="comma-separated subset of "
-                    "stack, mask, poses, reconstruct")
+    bt.add_argument("--stages", default=",".join(STAGES), help="comma-separated subset of "
+                    f"{', '.join(STAGES)}")
     bt.add_argument("--force", action="store_true", help="redo tasks whose inputs have not changed")
     bt.add_argument("--no-report", action="store_true", help="do not write report/index.html")
     bt.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -8,6 +8,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from ..config import load_config
+from ..project import ProjectPaths
 from ..synthetic.demo import demo_config, demo_model
 from .common import console
 
@@ -40,16 +41,18 @@ def cmd_demo(args) -> int:
         t.add_row(k, str(v), WRITTEN_WHERE.get(k, ""))
     t.add_row("manifest", str(result.captures), "manifest.jsonl")
     t.add_row("config", "1", "scan.yaml")
-    t.add_row("cameras", str(len(result.views)), "ground_truth/cameras.json")
+    paths = ProjectPaths(result.root)
+    t.add_row("cameras", str(len(result.views)), paths.relative(paths.gt_cameras))
     if model:
         t.add_row("estimated cameras", str(len(result.views)), "cameras/cameras.json, .sfm, colmap/")
         t.add_row("textured model", model["summary"], "model/specimen.glb, .obj, .ply")
         m = model["evaluation"]["mesh"]
-        t.add_row("model vs truth", f"F {m['f_score']:.2f} at {m['tau_mm']:.2f} mm", "model/evaluation.json")
+        t.add_row("model vs truth", f"F {m['f_score']:.2f} at {m['tau_mm']:.2f} mm",
+                  paths.relative(paths.evaluation_json))
     from ..report import write_report
 
     rep = write_report(result.root)
-    t.add_row("report", f"{len(rep.sections)} sections", "report/index.html")
+    t.add_row("report", f"{len(rep.sections)} sections", paths.relative(rep.path))
     console.print(t)
     return 0
 

@@ -8,6 +8,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from ..config import ConfigError, ScanConfig, load_config
+from ..project import ProjectPaths
 from .common import _emit, _err, console, out
 
 
@@ -81,13 +82,13 @@ def cmd_scan(args) -> int:
 
     if args.resume:
         root = Path(args.resume)
-        cfg = load_config(root / "scan.yaml")
+        cfg = load_config(ProjectPaths(root).config)
     else:
         if not args.config:
             return _err("give a scan.yaml, or --resume DIR")
         cfg = load_config(args.config)
         root = Path(args.out or cfg.project_name)
-        if (root / "manifest.jsonl").exists():
+        if ProjectPaths(root).manifest.exists():
             return _err(f"{root}: already holds a scan; resume it with 'scant scan --resume {root}'")
     scanner, camera, rig = _rig_or_real(cfg, args.simulate)
     total = len(cfg.views()) * len(cfg.slices())

@@ -86,14 +86,15 @@ def cmd_process(args) -> int:
     for view, warnings in summary.warnings.items():
         for w in warnings:
             console.print(f"[yellow]warning:[/] {view}: {w}", highlight=False)
-    console.print(f"{len(summary.stacked)} views stacked (edof/), {len(summary.masked)} masked and tagged "
-                  f"(masks/, cutouts/), {len(summary.skipped)} already done, {len(summary.failed)} not processed",
-                  highlight=False)
+    masked = f"{len(summary.masked)} masked and tagged (masks/, cutouts/)" if summary.tagged == summary.masked \
+        else f"{len(summary.masked)} masked (masks/, cutouts/), {len(summary.tagged)} tagged (EXIF)"
+    console.print(f"{len(summary.stacked)} views stacked (edof/), {masked}, {len(summary.skipped)} already done, "
+                  f"{len(summary.failed)} not processed", highlight=False)
     if not args.no_report:
         _write_report(root)
     if getattr(args, "json", False):
-        print(json.dumps({"stacked": summary.stacked, "masked": summary.masked, "skipped": summary.skipped,
-                          "failed": summary.failed, "warnings": summary.warnings}))
+        print(json.dumps({"stacked": summary.stacked, "masked": summary.masked, "tagged": summary.tagged,
+                          "skipped": summary.skipped, "failed": summary.failed, "warnings": summary.warnings}))
     return EXIT_PROCESSING if summary.failed else 0
 
 
@@ -123,7 +124,8 @@ def add_parsers(sub) -> None:
     mk.add_argument("--json", action="store_true", help="print the result as one JSON line")
     mk.set_defaults(func=cmd_mask)
 
-    pr = sub.add_parser("process", help="run the processing stages on a project: stacking (edof/), masks, cut-outs, EXIF")
+    pr = sub.add_parser("process", help="run the processing stages on a project: stacking (edof/), masks and "
+                        "cut-outs, then the camera's EXIF in the EDOF images and cut-outs")
     pr.add_argument("project")
     pr.add_argument("--force", action="store_true", help="redo views that are already done")
     pr.add_argument("--no-report", action="store_true", help="do not write report/index.html at the end")

@@ -17,7 +17,7 @@ def cmd_report(args) -> int:
     from ..report import write_report
 
     root = Path(args.project)
-    if not (root / "scan.yaml").exists():
+    if not ProjectPaths(root).config.exists():
         return _err(f"{root}: not a scan project (no scan.yaml)")
     r = write_report(root, preview=not args.no_preview)
     if args.json:
@@ -78,9 +78,9 @@ def cmd_reconstruct(args) -> int:
             result = reconstruct_project(root, opts, progress=lambda s: bar.update(task, description=s))
         except ReconstructionError as exc:
             return _err(str(exc))
-    console.print(f"wrote {root / 'model'}/specimen.glb, .obj (+ .mtl, .png), .ply: {result.summary()}",
-                  highlight=False)
-    _emit(args, {"model": str(root / "model" / "specimen.glb"), "summary": result.summary()})
+    glb = ProjectPaths(root).model_file("glb")
+    console.print(f"wrote {glb}, .obj (+ .mtl, .png), .ply: {result.summary()}", highlight=False)
+    _emit(args, {"model": str(glb), "summary": result.summary()})
     return 0
 
 

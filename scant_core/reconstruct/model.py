@@ -74,7 +74,7 @@ class _ViewInput:
 def _views(paths: ProjectPaths) -> list[_ViewInput]:
     from ..poses import PoseError, estimate_poses, export_poses, load_cameras_json
 
-    cams = paths.root / "cameras" / "cameras.json"
+    cams = paths.cameras_json
     try:
         if not cams.exists():
             export_poses(paths.root, estimate_poses(paths.root))
@@ -124,13 +124,13 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     tviews = [TextureView(v.camera, img, m, v.name) for v, img, m in zip(views, images, masks)]
     textured = bake_texture(verts, faces, tviews, TextureOptions(size=options.texture_px))
     timings["texture"] = time.perf_counter() - t
-    written = write_model(textured, paths.root / "model")
+    written = write_model(textured, paths.model_dir)
     timings["total"] = time.perf_counter() - t0
     record.update(faces=len(faces), vertices=len(verts), watertight=watertight,
                   texture={"size": options.texture_px, "coverage": textured.coverage}, units="mm",
                   timings_s={k: round(v, 2) for k, v in timings.items()},
                   options=json.loads(json.dumps(asdict(options), default=str)))
-    written["record"] = write_json(paths.root / "model" / "reconstruction.json", record)
+    written["record"] = write_json(paths.reconstruction_json, record)
     return ReconstructionResult(written, len(verts), len(faces), watertight, len(views), timings, record)
 
 

@@ -130,7 +130,7 @@ def _clear_simulated_scan(paths: ProjectPaths) -> None:
     for folder in (paths.raw, paths.ground_truth):
         if folder.exists():
             shutil.rmtree(folder)
-    for f in (paths.manifest, paths.root / "scan_state.json"):
+    for f in (paths.manifest, paths.scan_state):
         f.unlink(missing_ok=True)
 
 
