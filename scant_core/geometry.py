@@ -101,15 +101,25 @@ def specimen_to_lab(x_deg: float, y_deg: float) -> np.ndarray:
     return rot_x(x_deg) @ rot_z(y_deg)
 
 
-def gimbal_camera(config: ScanConfig, x_deg: float, y_deg: float, z_mm: float) -> PinholeCamera:
-    """The camera, in the specimen frame, for gimbal angles and slider position."""
-    distance = config.hardware.geometry.pupil_distance.at(z_mm)
+def gimbal_camera(config: ScanConfig, x_deg: float, y_deg: float, z_mm: float, *, x_offset_deg: float = 0.0,
+                  distance_scale: float = 1.0, focal_scale: float = 1.0,
+                  size: tuple[int, int] | None = None) -> PinholeCamera:
+    """The camera, in the specimen frame, for gimbal angles and slider position.
+
+    The one constructor of scanner cameras: the synthetic scanner renders through it, and pose
+    estimation (``poses.camera_for_position``) calls it with a calibration correction (an X home
+    offset, a distance and a focal-length scale) and, for resized images, their ``size``.
+    """
+    distance = config.hardware.geometry.pupil_distance.at(z_mm) * distance_scale
     if distance <= 0:
-        raise ValueError(f"pupil distance at z={z_mm:g} mm is {distance:g} mm: check hardware.geometry")
-    R = R_CAM_FROM_LAB @ specimen_to_lab(x_deg, y_deg)
-    t = np.array([0.0, 0.0, distance])
-    cam = config.camera
-    return PinholeCamera(K=intrinsics(cam), R=R, t=t, width=cam.width_px, height=cam.height_px)
+        raise ValueError(f"pupil distance at z={z_mm:g} mm is {distance:g} mm: check hardware.geometry in scan.yaml")
+    R = R_CAM_FROM_LAB @ specimen_to_lab(x_deg + x_offset_deg, y_deg)
+    K = intrinsics(config.camera)
+    K[0, 0] *= focal_scale
+    K[1, 1] *= focal_scale
+    w, h = size or (config.camera.width_px, config.camera.height_px)
+    K[0, 2], K[1, 2] = w / 2.0, h / 2.0
+    return PinholeCamera(K=K, R=R, t=np.array([0.0, 0.0, distance]), width=w, height=h)
 
 
 def circle_of_confusion_px(camera: CameraConfig, depth_mm: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ScanConfig, load_config
-from .geometry import R_CAM_FROM_LAB, PinholeCamera, intrinsics, reference_slice, specimen_to_lab
+from .geometry import PinholeCamera, gimbal_camera, reference_slice
 from .project import Manifest, ProjectPaths, parse_view_name, slice_name, write_json
 
 ANGLE_TOLERANCE_DEG = 0.05  # recorded vs named angle, beyond the axis's own microstep rounding
@@ -78,16 +78,11 @@ def camera_for_position(config: ScanConfig, x_deg: float, y_deg: float, z_mm: fl
                         correction: CalibrationCorrection = CalibrationCorrection(),
                         size: tuple[int, int] | None = None) -> PinholeCamera:
     """The pinhole camera (specimen frame, mm) of recorded axis positions under a correction."""
-    distance = config.hardware.geometry.pupil_distance.at(z_mm) * correction.distance_scale
-    if distance <= 0:
-        raise PoseError(f"pupil distance at z={z_mm:g} mm is {distance:g} mm: check hardware.geometry in scan.yaml")
-    R = R_CAM_FROM_LAB @ specimen_to_lab(x_deg + correction.x_offset_deg, y_deg)
-    K = intrinsics(config.camera)
-    K[0, 0] *= correction.focal_scale
-    K[1, 1] *= correction.focal_scale
-    w, h = size or (config.camera.width_px, config.camera.height_px)
-    K[0, 2], K[1, 2] = w / 2.0, h / 2.0
-    return PinholeCamera(K=K, R=R, t=np.array([0.0, 0.0, distance]), width=w, height=h)
+    try:
+        return gimbal_camera(config, x_deg, y_deg, z_mm, x_offset_deg=correction.x_offset_deg,
+                             distance_scale=correction.distance_scale, focal_scale=correction.focal_scale, size=size)
+    except ValueError as exc:
+        raise PoseError(str(exc)) from None
 
 
 def _image_for(paths: ProjectPaths, view: str) -> tuple[Path, str] | None:

@@ -4,6 +4,8 @@ from pathlib import Path
 
 import bpy
 
+from scant_core.project import ProjectPaths
+
 from ..postprocess import lighting, measure, mesh, rig, scene, wing
 from .base import ScantOperator
 
@@ -131,7 +133,7 @@ class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
         s.distance_mm = measure.distance_mm(pts[0], pts[1]) if len(pts) == 2 else 0.0
         msg = f"area {s.area_mm2:.2f} mm², volume {s.volume_mm3:.2f} mm³"
         if s.project_dir:
-            path = measure.export_measurements(obj, _project(s) / "measurements.csv",
+            path = measure.export_measurements(obj, ProjectPaths(_project(s)).measurements_csv,
                                                specimen=s.project_name or obj.name)
             msg += f"; written to {path}"
         return msg
@@ -154,7 +156,7 @@ class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
         if project is not None:
             from scant_core.postprocess.measure import step_rows, write_measurements_csv
 
-            write_measurements_csv(project / "measurements.csv", s.project_name or obj.name, step_rows(rows))
+            write_measurements_csv(ProjectPaths(project).measurements_csv, s.project_name or obj.name, step_rows(rows))
         worst = max((abs(r.error_um) for r in rows if r.error_um is not None), default=float("nan"))
         return f"{len(rows)} steps measured, worst error {worst:.1f} µm (table in the text 'scant gauge steps')"
 

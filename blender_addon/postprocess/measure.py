@@ -9,6 +9,8 @@ import bmesh
 import bpy
 import numpy as np
 
+from scant_core.project import ProjectPaths
+
 from .mesh import PostprocessError, require_mesh
 from .scene import world_arrays
 
@@ -100,11 +102,11 @@ def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None
     else:
         if project is None:
             raise PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... or use a synthetic project")
-        spec = Path(project) / "ground_truth" / "specimen.json"
+        spec = ProjectPaths(project).gt_specimen
         info = json.loads(spec.read_text()) if spec.exists() else {}
         if info.get("kind") != "gauge_blocks":
             raise PostprocessError(f"{spec}: not a gauge-block scene; mark the tread tops as vertex groups gauge_0, ...")
-        gv, gf, gl, names = read_labelled_ply(Path(project) / "ground_truth" / "specimen.ply")
+        gv, gf, gl, names = read_labelled_ply(ProjectPaths(project).gt_mesh)
         regions = gauge_regions_from_truth(gv, gf, gl, names)
         normals = _vertex_normals_world(obj)
         tops = [region_points(v, normals, r) for r in regions]

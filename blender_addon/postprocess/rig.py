@@ -9,6 +9,8 @@ import bpy
 import numpy as np
 from mathutils import Vector
 
+from scant_core.project import ProjectPaths
+
 from .mesh import PostprocessError, mesh_arrays, require_mesh
 
 
@@ -69,13 +71,13 @@ def rig_specimen(mesh_obj, joints: dict | None = None, project: Path | None = No
     if joints is None:
         if project is None:
             raise PostprocessError("rigging needs joint positions: place an armature, or use a synthetic project")
-        spec = Path(project) / "ground_truth" / "specimen.json"
+        spec = ProjectPaths(project).gt_specimen
         if not spec.exists():
             raise PostprocessError(f"{spec}: no joint positions (not a synthetic project); place an armature instead")
         joints = json.loads(spec.read_text()).get("joints")
         if not joints:
             raise PostprocessError(f"{spec}: holds no joints (the scene is not an arthropod)")
-        gv, gf, gl, names = read_labelled_ply(Path(project) / "ground_truth" / "specimen.ply")
+        gv, gf, gl, names = read_labelled_ply(ProjectPaths(project).gt_mesh)
         M = np.array(mesh_obj.matrix_world)
         labels = labels_from_truth(v @ M[:3, :3].T + M[:3, 3], gv, gf, gl, names)
     bones = skeleton_from_joints(joints)

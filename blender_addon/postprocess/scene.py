@@ -16,6 +16,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from scant_core.project import ProjectPaths
+
 from .mesh import PostprocessError
 
 CAMERA_COLLECTION = "scan cameras"
@@ -53,7 +55,7 @@ def set_camera_intrinsics(cam_data, K, width: int, height: int, sensor_width_mm:
 def import_model(project: Path, name: str = "specimen"):
     """Import ``model/specimen.obj`` (texture and all) in mm; returns the mesh object."""
     project = Path(bpy.path.abspath(str(project)))
-    obj_path = project / "model" / f"{name}.obj"
+    obj_path = ProjectPaths(project).model_file("obj", name)
     if not obj_path.exists():
         raise PostprocessError(f"{obj_path}: no reconstructed model; run `scant reconstruct {project}` first")
     use_millimetres(bpy.context.scene)
@@ -89,7 +91,7 @@ def import_cameras(project: Path, link_images: bool = True) -> list:
     from scant_core.project import ProjectPaths
 
     project = Path(bpy.path.abspath(str(project)))
-    path = ProjectPaths(project).root / "cameras" / "cameras.json"
+    path = ProjectPaths(project).cameras_json
     if not path.exists():
         raise PostprocessError(f"{path}: no scan cameras; run `scant poses {project}` first")
     cams = load_cameras_json(path)  # validates; the raw file adds the sensor and the image paths

@@ -21,6 +21,7 @@ import bpy
 import numpy as np
 
 from scant_core.postprocess import wing as geom
+from scant_core.project import ProjectPaths
 
 from .mesh import PostprocessError
 from .scene import world_arrays
@@ -40,7 +41,7 @@ class WingPlane:
 def _camera(project: Path, view: str):
     from scant_core.poses import load_cameras_json
 
-    cams = load_cameras_json(project / "cameras" / "cameras.json")
+    cams = load_cameras_json(ProjectPaths(project).cameras_json)
     if view not in cams:
         raise PostprocessError(f"no camera for view {view!r} in {project / 'cameras' / 'cameras.json'}")
     return cams[view]
@@ -76,7 +77,7 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
 
     project = Path(bpy.path.abspath(str(project)))
     cam = _camera(project, view)
-    path = project / "cutouts" / f"{view}.png"
+    path = ProjectPaths(project).cutout_png(view)
     rgba = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if rgba is None or rgba.ndim != 3 or rgba.shape[2] != 4:
         raise PostprocessError(f"{path}: missing or not an RGBA cut-out; run `scant process {project}` first")
@@ -99,9 +100,8 @@ def create_wing_plane(project: Path, view: str, wing_mask: np.ndarray | None = N
     tile = rgba[y0:y1, x0:x1].copy()
     region = tile[:, :, 3] > 0 if wing_mask is None else wing_mask[y0:y1, x0:x1] & (tile[:, :, 3] > 0)
     tile[:, :, 3] = np.where(region, tile[:, :, 3], 0)
-    out_dir = project / "wings"
-    out_dir.mkdir(exist_ok=True)
-    image_path = out_dir / f"{view}_{name}.png"
+    image_path = ProjectPaths(project).wing_texture(view, name)
+    image_path.parent.mkdir(exist_ok=True)
     tmp = image_path.with_name(f".{image_path.stem}.partial.png")
     if not cv2.imwrite(str(tmp), tile):
         raise PostprocessError(f"{tmp}: could not write the wing image (disk full or read-only?)")
