@@ -84,9 +84,11 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
 
 
 def tag_files(paths: ProjectPaths, view: str) -> list[Path]:
-    """What the metadata stage writes into: the image the view was masked from (``edof/<view>.tif``; on a
-    synthetic scan without stacking, its ground-truth EDOF, as masking always tagged it) and both cut-outs."""
-    return [mask_source(paths, view), paths.cutout_png(view), paths.cutout_jpg(view)]
+    """What the metadata stage writes into: the view's EDOF image (``edof/<view>.tif``) and both
+    cut-outs. A synthetic scan processed without stacking is masked from its ground-truth EDOF,
+    which stays as the synthetic scanner wrote it: the truth is never rewritten."""
+    edof = paths.edof_image(view)
+    return [*([edof] if mask_source(paths, view) == edof else []), paths.cutout_png(view), paths.cutout_jpg(view)]
 
 
 @dataclass

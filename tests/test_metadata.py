@@ -121,3 +121,23 @@ def test_masking_leaves_the_edof_alone_and_the_metadata_stage_tags_it(processed)
     for f in result.tagged:
         assert read_metadata(f)["IFD0:Model"] == cfg.camera.model
     assert json.loads(paths.mask_record(view).read_text())["tagged"] == [paths.relative(f) for f in result.tagged]
+
+
+def test_a_scan_masked_from_its_ground_truth_leaves_the_truth_untouched(processed, tmp_path):
+    """Without stacking, a synthetic view is masked from ground_truth/edof; the metadata stage
+    tags the cut-outs only and never rewrites the truth."""
+    import shutil
+
+    from scant_core.pipeline import mask_view, tag_view
+
+    src, cfg, _ = processed
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    paths, view = ProjectPaths(out), "x+000.0_y+030.0"
+    paths.edof_image(view).unlink()
+    truth = paths.gt_edof(view).read_bytes()
+    assert mask_view(out, cfg, view)["source"] == paths.relative(paths.gt_edof(view))
+    result = tag_view(out, cfg, view)
+    assert result.tagged == [paths.cutout_png(view), paths.cutout_jpg(view)]
+    assert paths.gt_edof(view).read_bytes() == truth
+    assert read_metadata(paths.cutout_jpg(view))["IFD0:Model"] == cfg.camera.model
