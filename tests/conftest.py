@@ -34,6 +34,21 @@ def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384),
 
 
 @pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory):
+    """`make demo DEMO_FLAGS=--quick`, the README's command, once for the session: the project folder
+    and the log. The demo tests read all of it; the texture tests bake its ground truth."""
+    import subprocess
+    from pathlib import Path
+
+    out = tmp_path_factory.mktemp("demo") / "project"
+    # -o: the environment is already set up.
+    run = subprocess.run(["make", "-o", ".venv/.scant-installed", "demo", f"DEMO_OUT={out}", "DEMO_FLAGS=--quick"],
+                         cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return out, run.stdout + run.stderr
+
+
+@pytest.fixture(scope="session")
 def small_scan(tmp_path_factory):
     """A processed 24-view synthetic scan (stacks, masks) with ground truth, shared by the tests."""
     from scant_core.synthetic.scan import simulate_scan

@@ -18,15 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo") / "project"
-    # The README's command, through the Makefile; -o: the environment is already set up.
-    run = subprocess.run(
-        ["make", "-o", ".venv/.scant-installed", "demo", f"DEMO_OUT={out}", "DEMO_FLAGS=--quick"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )
-    assert run.returncode == 0, run.stdout + run.stderr
-    return out, run.stdout + run.stderr
+def project(quick_demo):
+    return quick_demo
 
 
 def test_demo_writes_the_project_layout(project):

@@ -1,6 +1,6 @@
 """Texture baking against the synthetic scanner's ground truth.
 
-The quick demo (8 views at 640 x 480) is rendered once for the module; its
+The quick demo (8 views at 640 x 480, the session's `make demo --quick`) is rendered once; its
 ground-truth mesh, cameras, all-in-focus images and masks are baked into a
 1024 atlas. Reference numbers measured on that project (seed 0):
 
@@ -25,7 +25,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from scant_core.synthetic.demo import demo_config
 from scant_core.geometry import PinholeCamera, rot_z
 from scant_core.meshio import read_labelled_ply
 from scant_core.project import ProjectPaths, read_image
@@ -38,11 +37,8 @@ SIZE = 1024
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    from scant_core.synthetic.scan import simulate_scan
-
-    out = tmp_path_factory.mktemp("texture") / "project"
-    simulate_scan(demo_config(quick=True, seed=0, scene="arthropod"), out, overwrite=True)
+def scene(quick_demo):
+    out = quick_demo[0]  # its ground truth is what `simulate_scan` writes for the quick demo's plan
     paths = ProjectPaths(out)
     v, f, labels, names = read_labelled_ply(paths.gt_mesh)
     views = []
