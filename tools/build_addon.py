@@ -34,6 +34,18 @@ def extension_tool() -> Path:
     return Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
 
 
+def _locked_constraints() -> str:
+    """requirements.lock as plain ``name==version`` lines for Linux (pip refuses hashes in constraints)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_lock", ROOT / "tools" / "check_lock.py")
+    check_lock = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check_lock)
+    pins, _ = check_lock.read_lock(ROOT / "requirements.lock")
+    return "".join(f"{name}=={v}\n" for name, versions in sorted(pins.items()) for v, marker in versions
+                   if marker is None or check_lock.Marker(marker).evaluate(check_lock.TARGET_ENV))
+
+
 def _wheels(stage: Path, deps: bool) -> list[str]:
     wheels = stage / "wheels"
     wheels.mkdir(parents=True)
@@ -48,8 +60,12 @@ def _wheels(stage: Path, deps: bool) -> list[str]:
         tags = ["manylinux1_x86_64", "manylinux2010_x86_64", "manylinux2014_x86_64"] + [
             f"manylinux_2_{minor}_x86_64" for minor in (17, 24, 27, 28, 31, 34, 35)]
         platform = [arg for t in tags for arg in ("--platform", t)]
+        # The versions the suite passed with: every download constrained to requirements.lock.
+        constraints = stage / "constraints.txt"
+        constraints.write_text(_locked_constraints())
         subprocess.run([*pip, "download", "--quiet", "--only-binary=:all:", *platform, "--python-version", "3.11",
-                        "--implementation", "cp", "--dest", str(wheels), *reqs], check=True)
+                        "--implementation", "cp", "--dest", str(wheels), "-c", str(constraints), *reqs], check=True)
+        constraints.unlink()
     out = []
     for w in sorted(wheels.glob("*.whl")):
         name = re.split(r"-\d", w.name, maxsplit=1)[0].lower().replace("_", "-")
