@@ -5,6 +5,7 @@ Embree library), and cv2/PIL must come before pycolmap (platform-notes).
 """
 
 import os
+import sys
 
 import bpy  # noqa: F401  (import order matters, see above)
 import cv2  # noqa: F401
@@ -41,8 +42,10 @@ def quick_demo(tmp_path_factory):
     from pathlib import Path
 
     out = tmp_path_factory.mktemp("demo") / "project"
-    # -o: the environment is already set up.
-    run = subprocess.run(["make", "-o", ".venv/.scant-installed", "demo", f"DEMO_OUT={out}", "DEMO_FLAGS=--quick"],
+    # In the venv running the tests (.venv, or .venv-latest for `make test-latest`); -o: it is set up.
+    venv = Path(sys.executable).parent.parent
+    run = subprocess.run(["make", "-o", f"{venv}/.scant-installed", "demo", f"VENV={venv}", f"DEMO_OUT={out}",
+                          "DEMO_FLAGS=--quick"],
                          cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     return out, run.stdout + run.stderr

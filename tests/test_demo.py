@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -15,6 +16,8 @@ from scant_core.meshio import read_labelled_ply
 from scant_core.project import Manifest, ProjectPaths, parse_slice_name, parse_view_name, read_image, view_name
 
 ROOT = Path(__file__).resolve().parents[1]
+# The venv running the tests (`make test-latest` runs them from .venv-latest).
+SCANT = str(Path(sys.executable).with_name("scant"))
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +99,7 @@ def test_mesh_vertices_project_inside_the_mask(project):
 
 def test_demo_refuses_to_overwrite_a_scan(project):
     out, _ = project
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "demo", "--quick", "--out", str(out)],
+    run = subprocess.run([SCANT, "demo", "--quick", "--out", str(out)],
                          capture_output=True, text=True)
     assert run.returncode == 2
     assert f"{out}: already holds a scan" in " ".join(run.stderr.split())
@@ -137,7 +140,7 @@ def test_demo_ends_with_edof_images_better_than_their_reference_slice(project):
 
 def test_process_skips_done_views_and_redoes_on_force(project):
     out, _ = project
-    scant = str(ROOT / ".venv/bin/scant")
+    scant = SCANT
     run = subprocess.run([scant, "process", str(out)], capture_output=True, text=True)
     assert run.returncode == 0 and "0 views stacked (edof/), 0 masked and tagged (masks/, cutouts/), 8 already done" in " ".join(run.stderr.split())
     first = out / "edof" / "x+020.0_y+000.0.tif"

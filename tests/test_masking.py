@@ -1,6 +1,7 @@
 """Masking on synthetic views the edge forest never saw (seeds outside its training range)."""
 
 import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -14,6 +15,8 @@ from scant_core.masking.train import TrainOptions, random_view, train
 from scant_core.project import read_image
 
 ROOT = Path(__file__).resolve().parents[1]
+# The venv running the tests (`make test-latest` runs them from .venv-latest).
+SCANT = str(Path(sys.executable).with_name("scant"))
 TEST_SEED = 7  # random_view seeds 107000.. : not the shipped forest's 100000..
 
 
@@ -123,14 +126,14 @@ def test_mask_cli_writes_mask_and_cutout(tmp_path, views):
 
     img, truth, *_ = views[2]
     src = write_image(tmp_path / "edof.tif", img)
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "mask", str(src), "--output", str(tmp_path / "m.png"),
+    run = subprocess.run([SCANT, "mask", str(src), "--output", str(tmp_path / "m.png"),
                           "--cutout", str(tmp_path / "c.png"), "--jpeg"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED).shape == truth.shape
     assert (tmp_path / "c.png").is_file() and (tmp_path / "c.jpg").is_file()
     bad = tmp_path / "broken.tif"
     bad.write_bytes(src.read_bytes()[:500])
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "mask", str(bad), "-o", str(tmp_path / "x.png")],
+    run = subprocess.run([SCANT, "mask", str(bad), "-o", str(tmp_path / "x.png")],
                          capture_output=True, text=True)
     assert run.returncode == 2 and "broken.tif" in run.stdout + run.stderr
 

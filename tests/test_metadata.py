@@ -3,6 +3,7 @@
 import json
 import math
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,8 @@ from scant_core.metadata import CameraMetadata, MetadataError, focal_length_35mm
 from scant_core.project import ProjectPaths, write_image
 
 ROOT = Path(__file__).resolve().parents[1]
+# The venv running the tests (`make test-latest` runs them from .venv-latest).
+SCANT = str(Path(sys.executable).with_name("scant"))
 
 
 @pytest.fixture()
@@ -67,7 +70,7 @@ def processed(tmp_path_factory):
     cfg.scan.x = {"min_deg": 0.0, "max_deg": 0.0, "step_deg": 10.0}
     cfg.scan.y = {"min_deg": 30.0, "max_deg": 210.0, "step_deg": 180.0}
     render_synthetic_scan(cfg, out, workers=2)
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "process", str(out)], capture_output=True, text=True)
+    run = subprocess.run([SCANT, "process", str(out)], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     return out, cfg, run.stdout + run.stderr
 
@@ -93,13 +96,13 @@ def test_process_skips_views_already_done_and_redoes_stale_masks(processed):
     view = "x+000.0_y+030.0"
     mask = ProjectPaths(out).mask(view)
     before = mask.stat().st_mtime_ns
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "process", str(out)], capture_output=True, text=True)
+    run = subprocess.run([SCANT, "process", str(out)], capture_output=True, text=True)
     assert run.returncode == 0 and "2 already done" in " ".join((run.stdout + run.stderr).split())
     assert mask.stat().st_mtime_ns == before
     # A re-stacked EDOF makes its mask stale.
     edof = ProjectPaths(out).edof_image(view)
     edof.touch()
-    run = subprocess.run([str(ROOT / ".venv/bin/scant"), "process", str(out)], capture_output=True, text=True)
+    run = subprocess.run([SCANT, "process", str(out)], capture_output=True, text=True)
     assert "1 masked and tagged" in " ".join((run.stdout + run.stderr).split()) and mask.stat().st_mtime_ns != before
 
 
