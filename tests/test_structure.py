@@ -32,3 +32,17 @@ def test_project_folder_names_are_spelled_only_by_project_paths():
             if pattern.search(line):
                 offenders.append(f"{p.relative_to(ROOT)}:{i}: {line.strip()}")
     assert not offenders, offenders
+
+
+def test_the_command_line_starts_without_the_heavy_libraries():
+    """`scant stack` and every other command start in well under a second: the command modules
+    import trimesh, Embree, Dask and the renderer only inside the commands that need them."""
+    import subprocess
+    import sys
+
+    code = ("import sys, scant_core.cli; heavy = ('trimesh', 'embreex', 'dask', 'distributed', 'pycolmap', "
+            "'pymeshlab', 'skimage', 'scant_core.synthetic', 'scant_core.reconstruct'); "
+            "print(sorted(m for m in heavy if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout

@@ -9,11 +9,11 @@ from rich.table import Table
 
 from ..config import load_config
 from ..project import ProjectPaths
-from ..synthetic.demo import demo_config, demo_model
 from .common import console
 
 
 def cmd_demo(args) -> int:
+    from ..synthetic.demo import demo_config, demo_model  # the renderer and trimesh: only for the demo
     from ..synthetic.scan import WRITTEN_WHERE, simulate_scan
 
     cfg = load_config(args.config) if args.config else demo_config(args.quick, args.seed, args.scene)
