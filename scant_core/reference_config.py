@@ -40,12 +40,22 @@ REFERENCE_CURRENT_MA = {"x": 174, "y": 174, "z": 343}
 REFERENCE_FOCAL_MM = 35.0
 
 SECTIONS = ("general", "camera_settings", "scanner_settings", "stacking", "masking", "exif_data")
+# Keys of the reference's sections that have no counterpart here, and why (reported, never an error).
+UNUSED = {
+    "stacking.display_focus_check": "a live preview in scAnt's GUI",
+    "stacking.stacking_method": "scant has one stacker (docs/stacking.md)",
+    "masking.mask_thresh_min": "scant masks by distance from a fitted dome, not a colour range",
+    "masking.mask_thresh_max": "scant masks by distance from a fitted dome, not a colour range",
+    "masking.masking_focus_threshold": "scant masks by distance from a fitted dome and outline edges",
+    "masking.masking_saturation_threshold": "scant masks by distance from a fitted dome and outline edges",
+}
 
 
 @dataclass
 class ReferenceImport:
     config: ScanConfig
-    assumptions: list[str] = field(default_factory=list)
+    assumptions: list[str] = field(default_factory=list)  # what the file does not say, filled in
+    not_imported: list[str] = field(default_factory=list)  # what the file says that scant does not use
 
 
 def reference_hardware() -> HardwareConfig:
@@ -64,6 +74,12 @@ def reference_hardware() -> HardwareConfig:
                           soft_min=-45000 * mm_per_step, soft_max=0.0, max_speed=5.0, acceleration=20.0,
                           current_ma=REFERENCE_CURRENT_MA["z"], **common),
     )
+
+
+def _given(section: dict, key: str):
+    """A value the file sets: scAnt writes '' (and YAML ~) for a setting the camera type has not."""
+    v = section.get(key)
+    return None if v is None or (isinstance(v, str) and not v.strip()) else v
 
 
 def _num(section: dict, key: str, source: str, where: str):
@@ -94,11 +110,13 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
     if not isinstance(raw, dict) or "scanner_settings" not in raw:
         raise ConfigError([f"{source}: not a reference scanner config (no scanner_settings section; "
                            f"expected sections {', '.join(SECTIONS)})"])
-    unknown = [k for k in raw if k not in SECTIONS]
-    if unknown:
-        raise ConfigError([f"{source}: {k}: unknown section (allowed: {', '.join(SECTIONS)})" for k in unknown])
-
     notes: list[str] = []
+    skipped: list[str] = []
+    # Newer scAnt versions add sections (the dev branch's `flash`): named, not refused.
+    for k in (k for k in raw if k not in SECTIONS):
+        value = raw[k]
+        keys = f" ({', '.join(map(str, value))})" if isinstance(value, dict) and value else ""
+        skipped.append(f"{k}{keys}: a section scant does not know (a newer scAnt?)")
     hw = reference_hardware()
     general = raw.get("general") or {}
     cam_in = raw.get("camera_settings") or {}
@@ -140,28 +158,31 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
         "lens_make": str(exif.get("LensManufacturer") or ""),
         "lens_model": str(exif.get("LensModel") or exif.get("Lens") or ""),
         "focal_length_mm": focal,
-        "exposure_auto": bool(cam_in.get("exposure_auto", False)),
-        "gain_auto": bool(cam_in.get("gain_auto", False)),
+        "exposure_auto": bool(_given(cam_in, "exposure_auto") or False),
+        "gain_auto": bool(_given(cam_in, "gain_auto") or False),
     }
-    if "exposure_time" in cam_in:
+    if backend is CameraBackend.gphoto2:
+        notes.append(f"a DSLR ({camera['model']}) with the FLIR sensor's size and pixels: set camera.width_px, "
+                     f"height_px, sensor_width_mm and sensor_height_mm to the camera's")
+    if _given(cam_in, "exposure_time") is not None:
         camera["exposure_us"] = float(_num(cam_in, "exposure_time", source, "camera_settings"))
-    elif parse_shutter_us(cam_in.get("shutterspeed")):
-        camera["exposure_us"] = parse_shutter_us(cam_in.get("shutterspeed"))
-    if "gain_level" in cam_in:
+    elif parse_shutter_us(_given(cam_in, "shutterspeed")):
+        camera["exposure_us"] = parse_shutter_us(_given(cam_in, "shutterspeed"))
+    if _given(cam_in, "gain_level") is not None:
         camera["gain_db"] = float(_num(cam_in, "gain_level", source, "camera_settings"))
-    if "gamma" in cam_in:
+    if _given(cam_in, "gamma") is not None:
         camera["gamma"] = float(_num(cam_in, "gamma", source, "camera_settings"))
     wb = {}
-    if "balance_ratio_red" in cam_in:
+    if _given(cam_in, "balance_ratio_red") is not None:
         wb["red"] = float(_num(cam_in, "balance_ratio_red", source, "camera_settings"))
-    if "balance_ratio_blue" in cam_in:
+    if _given(cam_in, "balance_ratio_blue") is not None:
         wb["blue"] = float(_num(cam_in, "balance_ratio_blue", source, "camera_settings"))
     if wb:
         camera["white_balance"] = wb
-    if _first_float(cam_in.get("aperture")):
-        camera["aperture_f"] = _first_float(cam_in.get("aperture"))
-    dslr = {k: str(cam_in[k]) for k in ("shutterspeed", "aperture", "iso", "whitebalance", "compression")
-            if cam_in.get(k) is not None}
+    if _first_float(_given(cam_in, "aperture")):
+        camera["aperture_f"] = _first_float(_given(cam_in, "aperture"))
+    dslr = {k: str(_given(cam_in, k)) for k in ("shutterspeed", "aperture", "iso", "whitebalance", "compression")
+            if _given(cam_in, k) is not None}
     if dslr:
         camera["dslr"] = dslr
 
@@ -180,6 +201,10 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
 
     stacking_in = raw.get("stacking") or {}
     masking_in = raw.get("masking") or {}
+    for section, values in (("stacking", stacking_in), ("masking", masking_in)):
+        for key in values:
+            if f"{section}.{key}" in UNUSED:
+                skipped.append(f"{section}.{key} = {values[key]!r}: {UNUSED[section + '.' + key]}")
     threshold = stacking_in.get("threshold", 10.0)
     stacking = {
         "enabled": bool(stacking_in.get("stack_images", True)),
@@ -215,4 +240,4 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
         "masking": masking,
         "metadata": {"write_exif": True, "extra": extra},
     }
-    return ReferenceImport(validate_config(doc, source), notes)
+    return ReferenceImport(validate_config(doc, source), notes, skipped)

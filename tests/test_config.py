@@ -186,6 +186,50 @@ def test_import_reference_dslr_shutter_speed(tmp_path):
     assert cfg.camera.dslr["iso"] == "100"
 
 
+SHIPPED_CONFIGS = sorted((Path(__file__).resolve().parents[1] / ".." / "shared" / "real-data" / "scant-configs")
+                         .glob("*.yaml"))
+
+
+@pytest.mark.skipif(not SHIPPED_CONFIGS, reason="../shared/real-data/scant-configs/ is not beside this checkout")
+@pytest.mark.parametrize("src", SHIPPED_CONFIGS, ids=lambda p: p.name)
+def test_every_config_the_reference_scanner_ships_imports(src, tmp_path):
+    """Both branches' FLIR and DSLR examples: the dev branch's `flash` section is named and left out,
+    the DSLR files' empty FLIR fields ('') mean not set, and the result is a loadable scan.yaml."""
+    import yaml
+
+    raw = yaml.safe_load(src.read_text())
+    result = import_reference_config(src)
+    cfg = result.config
+    assert (cfg.scan.x.min_deg, cfg.scan.x.max_deg) == pytest.approx((-42.75, -42.75 + raw["scanner_settings"]["x_max"] * 0.225))
+    assert len(cfg.slices()) == 25
+    for extra in set(raw) - {"general", "camera_settings", "scanner_settings", "stacking", "masking", "exif_data"}:
+        assert any(n.startswith(f"{extra} (") for n in result.not_imported), (extra, result.not_imported)
+    cam_in = raw["camera_settings"]
+    if raw["general"]["camera_type"] == "DSLR":
+        assert cfg.camera.backend.value == "gphoto2"
+        assert cfg.camera.exposure_us == pytest.approx(1e6 / 50)  # shutterspeed 1/50
+        assert cfg.camera.aperture_f == pytest.approx(3.5) and cfg.camera.dslr["iso"] == str(cam_in["iso"])
+        assert cfg.camera.gain_db == ScanConfig().camera.gain_db  # '' is not set: the default stays
+        assert any("DSLR" in n for n in result.assumptions)
+    else:
+        assert cfg.camera.backend.value == "spinnaker"
+        assert cfg.camera.exposure_us == pytest.approx(cam_in["exposure_time"])
+        assert cfg.camera.gain_db == pytest.approx(cam_in["gain_level"])
+    assert load_config(save_config(cfg, tmp_path / "scan.yaml")) == cfg
+
+
+def test_import_reference_empty_strings_are_not_set_but_junk_is_an_error(tmp_path):
+    doc = {k: dict(v) for k, v in REFERENCE_FLIR.items()}
+    doc["camera_settings"]["gamma"] = ""
+    doc["extra_section_from_a_fork"] = {"a": 1}
+    result = import_reference_config(write_yaml(tmp_path / "blank.yaml", doc))
+    assert result.config.camera.gamma == ScanConfig().camera.gamma
+    assert any(n.startswith("extra_section_from_a_fork (a)") for n in result.not_imported)
+    doc["camera_settings"]["gamma"] = "bright"
+    with pytest.raises(ConfigError, match=r"camera_settings\.gamma: must be a number \(got 'bright'\)"):
+        import_reference_config(write_yaml(tmp_path / "junk.yaml", doc))
+
+
 def test_import_reference_rejects_bad_values(tmp_path):
     doc = {k: dict(v) for k, v in REFERENCE_FLIR.items()}
     doc["scanner_settings"]["z_step"] = "five hundred"

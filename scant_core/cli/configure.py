@@ -54,6 +54,8 @@ def cmd_config_import_reference(args) -> int:
     save_config(result.config, path)
     for note in result.assumptions:
         console.print(f"[yellow]assumed:[/] {note}", highlight=False)
+    for note in result.not_imported:
+        console.print(f"[yellow]not imported:[/] {note}", highlight=False)
     cfg = result.config
     out.print(f"wrote {path}: X {cfg.scan.x.min_deg:g}..{cfg.scan.x.max_deg:g} deg step {cfg.scan.x.step_deg:g}, "
               f"Y {cfg.scan.y.min_deg:g}..{cfg.scan.y.max_deg:g} deg step {cfg.scan.y.step_deg:g}, "
