@@ -99,3 +99,80 @@ def test_missing_serial_number_is_a_clear_error():
         from scant_core.hardware.scanner import Scanner
 
         Scanner.open(ScanConfig().hardware)
+
+
+def _stored(fw, **values):
+    """Write stored (EEPROM) settings into a simulated Tic, as another program could have left them."""
+    import struct
+
+    from scant_core.hardware.tic import Setting
+
+    for name, value in values.items():
+        offset = Setting[name.upper()]
+        if name in ("step_mode", "current_limit"):
+            fw.eeprom[offset] = value
+        else:
+            struct.pack_into("<I", fw.eeprom, offset, value)
+    fw.settings = bytearray(fw.eeprom)
+    fw._load_motion_settings()
+
+
+def test_reinitialize_discards_temporary_settings_as_the_tic_does(rig):
+    """The simulator's side of the contract (Pololu: Reinitialize reloads every setting from EEPROM
+    and discards changes made with commands)."""
+    with rig.scanner() as sc:
+        tic, fw = sc.axes["x"].tic, rig.firmware("x")
+        tic.set_step_mode(8)
+        tic.set_max_speed(123_456)
+        assert (tic.status().step_mode, tic.status().max_speed) == (3, 123_456)
+        tic.reinitialize()
+        st = tic.status()
+        assert (st.step_mode, st.max_speed) == (fw.eeprom[0x41], int.from_bytes(fw.eeprom[0x47:0x4B], "little"))
+        assert st.position_uncertain and st.current_position == 0
+
+
+@pytest.mark.parametrize("stored_homing_speed", [1_000_000, None])  # differs from the config's / already equal
+def test_configure_leaves_every_axis_with_the_configured_settings_over_a_different_eeprom(stored_homing_speed):
+    """Full steps, a low current and other speeds stored: after start(), the variables block reads
+    the configured step mode, current and speeds on every axis, whether or not the homing speeds
+    had to be written (and Reinitialize called) first."""
+    from scant_core.hardware.tic import current_code
+
+    hw = ScanConfig().hardware
+    rig = SimulatedScannerRig(hw)
+    for axis in "xyz":
+        fw = rig.firmware(axis)
+        stored = {"step_mode": 0, "current_limit": 1, "max_speed": 77_000, "max_accel": 5_000, "max_decel": 900}
+        if stored_homing_speed is None:  # already what configure() writes: no Reinitialize
+            cal = getattr(rig.hardware, axis)
+            stored["homing_speed_towards"] = stored["homing_speed_away"] = int(
+                round(cal.max_speed / 4 * cal.microsteps_per_unit * 10000))
+        _stored(fw, **stored)
+    with rig.scanner() as sc:
+        for name, ax in sc.axes.items():
+            st, cal = ax.tic.status(), ax.cal
+            assert st.microsteps == cal.microsteps, name
+            assert st.current_limit_code == current_code("T500", cal.current_ma), name
+            assert st.max_speed == ax.speed_code(cal.max_speed) and st.max_accel == ax.accel_code(cal.acceleration)
+            assert st.max_decel == 0 and st.starting_speed == 0
+        sc.home()
+        pos = sc.move(x=0.0, z=-20.0)
+        assert rig.true_position()[0] == pytest.approx(pos.x, abs=0.01)
+        assert rig.true_position()[2] == pytest.approx(pos.z, abs=0.01)
+
+
+def test_a_setting_the_tic_does_not_take_is_a_clear_error(rig):
+    """A Tic that ignores a command (another model, a firmware that clamps) is caught by the read-back."""
+    fw = rig.firmware("z")
+    original = fw.control_out
+
+    def ignore_max_speed(request, value, index):
+        from scant_core.hardware.tic import Command
+
+        if request == Command.SET_MAX_SPEED:
+            return True
+        return original(request, value, index)
+
+    fw.control_out = ignore_max_speed
+    with pytest.raises(ScannerError, match=r"axis Z .*reads back max speed .*\(set \d+\).*hardware\.z"):
+        rig.scanner().start()

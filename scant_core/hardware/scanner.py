@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from ..config import AxisCalibration, HardwareConfig, HomeDirection
-from .tic import Setting, Tic, TicError, open_tic
+from .tic import Setting, Tic, TicError, current_code, open_tic
 
 AXES = ("x", "y", "z")
 
@@ -68,22 +68,44 @@ class Axis:
         return self.cal.max_speed / 4.0
 
     def configure(self) -> None:
+        """Stored settings first, then the running ones, then read them all back.
+
+        Reinitialize, which makes stored settings take effect, reloads every setting from EEPROM
+        and discards what Set Step Mode, Set Current Limit and the speed commands changed; so the
+        homing speeds are written and applied before those, never after (the other order moved
+        the first scan with whatever step mode the EEPROM held: 8x the travel at 1/8 configured
+        and full steps stored).
+        """
         t = self.tic
-        t.set_step_mode(self.cal.microsteps)
-        t.set_current_limit(self.cal.current_ma)
-        t.set_max_speed(self.speed_code(self.cal.max_speed))
-        t.set_starting_speed(0)
-        t.set_max_accel(self.accel_code(self.cal.acceleration))
-        t.set_max_decel(0)
         if self.cal.has_limit_switch:
-            code = self.speed_code(self.homing_speed())
-            want = struct.pack("<I", code)
+            want = struct.pack("<I", self.speed_code(self.homing_speed()))
             # Write settings only when they differ: they live in EEPROM.
             if (t.get_setting(Setting.HOMING_SPEED_TOWARDS, 4) != want
                     or t.get_setting(Setting.HOMING_SPEED_AWAY, 4) != want):
                 t.set_setting(Setting.HOMING_SPEED_TOWARDS, want)
                 t.set_setting(Setting.HOMING_SPEED_AWAY, want)
                 t.reinitialize()
+        expected = {
+            "step mode code": t.set_step_mode(self.cal.microsteps),
+            "current limit code": current_code(t.product, self.cal.current_ma),
+            "max speed": self.speed_code(self.cal.max_speed),
+            "starting speed": 0,
+            "max acceleration": self.accel_code(self.cal.acceleration),
+            "max deceleration": 0,
+        }
+        t.set_current_limit(self.cal.current_ma)
+        t.set_max_speed(expected["max speed"])
+        t.set_starting_speed(0)
+        t.set_max_accel(expected["max acceleration"])
+        t.set_max_decel(0)
+        st = t.status()
+        read = {"step mode code": st.step_mode, "current limit code": st.current_limit_code,
+                "max speed": st.max_speed, "starting speed": st.starting_speed,
+                "max acceleration": st.max_accel, "max deceleration": st.max_decel}
+        wrong = [f"{k} {read[k]} (set {v})" for k, v in expected.items() if read[k] != v]
+        if wrong:
+            raise ScannerError(f"{self.label}: the Tic reads back {', '.join(wrong)}; check that hardware."
+                               f"{self.name} suits this Tic model ({t.product}) and run 'scant devices'")
 
     def travel(self) -> float:
         if self.cal.soft_min is None or self.cal.soft_max is None:

@@ -47,6 +47,11 @@ def default_settings() -> bytearray:
     struct.pack_into("<H", s, Setting.COMMAND_TIMEOUT, 1000)
     struct.pack_into("<I", s, Setting.HOMING_SPEED_TOWARDS, 1_000_000)  # 100 microsteps/s
     struct.pack_into("<I", s, Setting.HOMING_SPEED_AWAY, 1_000_000)
+    # Stored motion settings (what a Tic fresh from another program might hold): full steps.
+    s[Setting.STEP_MODE] = 0
+    s[Setting.CURRENT_LIMIT] = 0
+    struct.pack_into("<I", s, Setting.MAX_SPEED, 2_000_000)
+    struct.pack_into("<I", s, Setting.MAX_ACCEL, 40_000)
     return s
 
 
@@ -96,13 +101,7 @@ class TicFirmware:
         self.planning = PlanningMode.OFF
         self.target_position = 0
         self.target_velocity = 0
-        self.starting_speed = 0
-        self.max_speed = 2_000_000
-        self.max_accel = 40_000
-        self.max_decel = 0
-        self.step_mode = 0
-        self.current_code = 0
-        self.decay_mode = 0
+        self._load_motion_settings()
         self.homing: str | None = None  # None, "towards", "pause", "away"
         self.homing_forward = False
         self.homing_pause_until = 0.0
@@ -110,6 +109,18 @@ class TicFirmware:
         self.last_keepalive = self.clock()
         self.now = self.clock()
         self.reset_cause = 0
+
+    def _load_motion_settings(self) -> None:
+        """The running motion parameters from the stored settings, as at power-up, Reset and
+        Reinitialize: whatever Set Step Mode, Set Max Speed ... changed before is discarded."""
+        s = self.settings
+        self.step_mode = s[Setting.STEP_MODE]
+        self.current_code = s[Setting.CURRENT_LIMIT]
+        self.decay_mode = s[Setting.DECAY_MODE]
+        (self.starting_speed,) = struct.unpack_from("<I", s, Setting.STARTING_SPEED)
+        (self.max_speed,) = struct.unpack_from("<I", s, Setting.MAX_SPEED)
+        (self.max_decel,) = struct.unpack_from("<I", s, Setting.MAX_DECEL)
+        (self.max_accel,) = struct.unpack_from("<I", s, Setting.MAX_ACCEL)
 
     @property
     def position(self) -> int:
@@ -322,14 +333,14 @@ class TicFirmware:
             self.safe_start = True
             if self.energized:
                 self._set_error(TicErrorBits.SAFE_START_VIOLATION)
-        elif cmd is Command.RESET:
+        elif cmd in (Command.RESET, Command.REINITIALIZE):
+            # Reinitialize is the USB form of Reset: settings reloaded, temporary changes gone,
+            # an abrupt halt, the position cleared and safe start entered again.
             physical = self.axis.physical
             self._power_on()
             self.axis.physical = physical
             self.offset = physical  # position counter back to 0
             self.reset_cause = 0
-        elif cmd is Command.REINITIALIZE:
-            self.settings = bytearray(self.eeprom)
         elif cmd is Command.CLEAR_DRIVER_ERROR:
             self.errors &= ~TicErrorBits.MOTOR_DRIVER_ERROR
         elif cmd is Command.SET_MAX_SPEED:

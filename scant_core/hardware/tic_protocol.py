@@ -86,6 +86,15 @@ class Setting(IntEnum):
     PIN_CONFIG_TX = 0x3D
     PIN_CONFIG_RX = 0x3E
     PIN_CONFIG_RC = 0x3F
+    # The stored motion settings that Reset / Reinitialize load (Pololu's tic_protocol.h offsets);
+    # Set Step Mode, Set Current Limit, Set Max Speed ... change only the running copy.
+    CURRENT_LIMIT = 0x40
+    STEP_MODE = 0x41
+    DECAY_MODE = 0x42
+    STARTING_SPEED = 0x43  # u32
+    MAX_SPEED = 0x47  # u32
+    MAX_DECEL = 0x4B  # u32
+    MAX_ACCEL = 0x4F  # u32
     LIMIT_SWITCH_FORWARD_MAP = 0x5F
     LIMIT_SWITCH_REVERSE_MAP = 0x60
     HOMING_SPEED_TOWARDS = 0x61  # u32
