@@ -146,8 +146,6 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
         notes.append(f"focal length not given: assumed {REFERENCE_FOCAL_MM:g} mm")
     w_mm = REFERENCE_SENSOR["width_mm"]
     h_mm = w_mm * REFERENCE_SENSOR["height_px"] / REFERENCE_SENSOR["width_px"]
-    notes.append(f"sensor assumed {w_mm} x {h_mm:.2f} mm, {REFERENCE_SENSOR['width_px']} x "
-                 f"{REFERENCE_SENSOR['height_px']} px (FLIR Blackfly S 20 MP)")
     camera = {
         "backend": backend.value,
         "make": str(exif.get("Make") or ("FLIR" if backend is CameraBackend.spinnaker else "unknown")),
@@ -161,9 +159,12 @@ def import_reference_config(path: str | Path) -> ReferenceImport:
         "exposure_auto": bool(_given(cam_in, "exposure_auto") or False),
         "gain_auto": bool(_given(cam_in, "gain_auto") or False),
     }
-    if backend is CameraBackend.gphoto2:
-        notes.append(f"a DSLR ({camera['model']}) with the FLIR sensor's size and pixels: set camera.width_px, "
-                     f"height_px, sensor_width_mm and sensor_height_mm to the camera's")
+    sensor = (f"sensor assumed {w_mm} x {h_mm:.2f} mm, {REFERENCE_SENSOR['width_px']} x "
+              f"{REFERENCE_SENSOR['height_px']} px (FLIR Blackfly S 20 MP)")
+    if backend is CameraBackend.gphoto2:  # the reference stores no sensor for a DSLR either
+        sensor += (f" for a DSLR ({camera['model']}): set camera.width_px, height_px, sensor_width_mm and "
+                   f"sensor_height_mm to the camera's")
+    notes.append(sensor)
     if _given(cam_in, "exposure_time") is not None:
         camera["exposure_us"] = float(_num(cam_in, "exposure_time", source, "camera_settings"))
     elif parse_shutter_us(_given(cam_in, "shutterspeed")):

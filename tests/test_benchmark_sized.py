@@ -29,7 +29,7 @@ def test_the_full_demo_ends_with_an_evaluated_watertight_model_and_a_report(tmp_
     from scant_core.project import ProjectPaths
 
     paths = ProjectPaths(out)
-    views = sorted(p.stem for p in paths.edof_image("x").parent.glob("*.tif"))
+    views = [p.stem for p in paths.edof_images()]
     assert len(views) == 24
     assert all(paths.mask(v).is_file() and paths.cutout_png(v).is_file() for v in views)
     ev = json.loads(paths.evaluation_json.read_text())

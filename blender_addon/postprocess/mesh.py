@@ -133,23 +133,26 @@ def _split_at_radius(bm, pin, cut) -> int:
     deleted by their centres end at the cut's radius rather than at whichever triangle edge lies
     beyond it: a long sliver reaching out of the cylinder would otherwise take body surface with
     it (12 µm of the synthetic thorax with manifold3d 4's triangulation). Returns faces split."""
-    R, a, p0 = cut.radius, pin.axis_direction, pin.axis_point
-    crossing = []
-    for e in bm.edges:
-        p, q = (np.array(x.co) for x in e.verts)
-        if min((pin.height(np.array([p, q])) - cut.height) * cut.direction) < -1e-6:
-            continue  # not wholly beyond the cut
-        # |radial(p + t (q - p))| = R: a quadratic in t on the components across the axis.
-        dp, dq = p - p0, q - p
-        u, w = dp - (dp @ a) * a, dq - (dq @ a) * a
-        A, B, C = w @ w, 2 * (u @ w), u @ u - R * R
-        disc = B * B - 4 * A * C
-        if A < 1e-18 or disc <= 0 or C * ((w + u) @ (w + u) - R * R) >= 0:
-            continue  # both ends on one side of the cylinder
-        roots = [(-B - np.sqrt(disc)) / (2 * A), (-B + np.sqrt(disc)) / (2 * A)]
-        t = next(r for r in roots if 1e-4 < r < 1 - 1e-4) if any(1e-4 < r < 1 - 1e-4 for r in roots) else None
-        if t is not None:
-            crossing.append((e, t))
+    R, a = cut.radius, pin.axis_direction
+    bm.verts.index_update()
+    edges = list(bm.edges)
+    if not edges:
+        return 0
+    co = np.array([v.co for v in bm.verts])
+    ends = np.array([(e.verts[0].index, e.verts[1].index) for e in edges])
+    beyond = ((pin.height(co) - cut.height) * cut.direction >= -1e-6)[ends].all(axis=1)
+    # |radial(p + t (q - p))| = R, a quadratic in t on the components across the axis; an edge with
+    # one end inside the cylinder and one outside has exactly one root in (0, 1).
+    p, q = co[ends[:, 0]] - pin.axis_point, co[ends[:, 1]] - pin.axis_point
+    u, d = p - np.outer(p @ a, a), q - p
+    w = d - np.outer(d @ a, a)
+    A, B, C = (w * w).sum(1), 2 * (u * w).sum(1), (u * u).sum(1) - R * R
+    straddles = beyond & (A > 1e-18) & (C * (((u + w) ** 2).sum(1) - R * R) < 0)
+    root = np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(C < 0, (-B + root) / (2 * A), (-B - root) / (2 * A))  # inside end first: the larger root
+    keep = straddles & (t > 1e-4) & (t < 1 - 1e-4)
+    crossing = [(edges[i], float(t[i])) for i in np.flatnonzero(keep)]
     touched: dict = {}
     for e, t in crossing:
         faces = list(e.link_faces)

@@ -85,19 +85,15 @@ class Axis:
                 t.set_setting(Setting.HOMING_SPEED_TOWARDS, want)
                 t.set_setting(Setting.HOMING_SPEED_AWAY, want)
                 t.reinitialize()
-        expected = {
-            "step mode code": t.set_step_mode(self.cal.microsteps),
-            "current limit code": current_code(t.product, self.cal.current_ma),
-            "max speed": self.speed_code(self.cal.max_speed),
-            "starting speed": 0,
-            "max acceleration": self.accel_code(self.cal.acceleration),
-            "max deceleration": 0,
-        }
+        step_code = t.set_step_mode(self.cal.microsteps)
         t.set_current_limit(self.cal.current_ma)
-        t.set_max_speed(expected["max speed"])
+        t.set_max_speed(self.speed_code(self.cal.max_speed))
         t.set_starting_speed(0)
-        t.set_max_accel(expected["max acceleration"])
+        t.set_max_accel(self.accel_code(self.cal.acceleration))
         t.set_max_decel(0)
+        expected = {"step mode code": step_code, "current limit code": current_code(t.product, self.cal.current_ma),
+                    "max speed": self.speed_code(self.cal.max_speed), "starting speed": 0,
+                    "max acceleration": self.accel_code(self.cal.acceleration), "max deceleration": 0}
         st = t.status()
         read = {"step mode code": st.step_mode, "current limit code": st.current_limit_code,
                 "max speed": st.max_speed, "starting speed": st.starting_speed,
