@@ -73,7 +73,9 @@ class Devices:
         if cfg.camera.backend.value == "simulated":
             from scant_core.hardware.simulated import SimulatedScannerRig
 
-            rig = SimulatedScannerRig(cfg.hardware)
+            # The simulated machine the CLI's --simulate commands share: homed axes and Y's angle
+            # carry over between Blender sessions and scans, as on real hardware.
+            rig = SimulatedScannerRig.persistent(cfg.hardware)
             dev = cls(cfg, rig.scanner(), rig.camera(cfg), rig)
         else:
             dev = cls(cfg, Scanner.open(cfg.hardware), open_camera(cfg))

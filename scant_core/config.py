@@ -247,7 +247,10 @@ class CameraConfig(_Model):
     gamma: Annotated[float, Field(gt=0, le=4)] = 1.0
     white_balance: WhiteBalance = WhiteBalance()
     bit_depth: Literal[8, 16] = 8
-    # DSLR settings kept as the camera spells them (gphoto2 choice strings).
+    pixel_format: str | None = Field(None, description="The camera's own name: a FLIR PixelFormat (RGB8, Mono8) "
+                                     "or a UVC FOURCC (MJPG, YUYV); None: RGB8 on FLIR, the driver's on UVC.")
+    # DSLR settings as the camera spells them (gphoto2 widget names and choice strings, e.g. shutterspeed,
+    # aperture or f-number, iso, whitebalance, imageformat); the nearest offered choice is taken.
     dslr: dict[str, str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -348,6 +351,8 @@ class ScanRanges(_Model):
     x: AngleRange = AngleRange(min_deg=-30.0, max_deg=30.0, step_deg=30.0)
     y: AngleRange = AngleRange(min_deg=0.0, max_deg=360.0, step_deg=45.0)
     z: LinearRange = LinearRange(min_mm=-64.0, max_mm=-36.0, step_mm=2.8)
+    settle_s: Annotated[float, Field(ge=0, le=60)] = Field(
+        0.5, description="Wait after each move before the capture, for the gimbal's vibration to die down.")
 
 
 # --------------------------------------------------------------------------- processing options

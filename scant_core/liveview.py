@@ -80,10 +80,17 @@ def auto_expose(camera, start_exposure_us: float, start_gain_db: float = 0.0, ga
     Raises exposure before gain (gain adds noise), never lets more than
     ``max_clipped`` of the specimen clip, and stops within ``tolerance`` or
     after ``max_iterations``. Assumes a linear sensor response after the
-    camera's output ``gamma`` (output = input^gamma) is undone.
+    camera's output ``gamma`` (output = input^gamma) is undone. A camera without gain
+    (a DSLR with no ISO setting) is metered on exposure alone, one without live
+    view on captures.
     """
+    caps = camera.capabilities() if hasattr(camera, "capabilities") else None
+    use_gain = caps is None or caps.gain
+    preview = preview and (caps is None or caps.preview)
     exposure = camera.set_exposure(start_exposure_us)
-    gain = camera.set_gain(start_gain_db)
+    gain = camera.set_gain(start_gain_db) if use_gain else start_gain_db
+    if not use_gain:
+        max_gain_db = gain  # exposure alone: what the camera's gain is stays as it is
     history = []
     level = 0.0
     for it in range(1, max_iterations + 1):
@@ -112,11 +119,11 @@ def auto_expose(camera, start_exposure_us: float, start_gain_db: float = 0.0, ga
         new_gain = gain
         if remaining > 1.0 + 1e-6:
             new_gain = min(gain + 20 * np.log10(remaining), max_gain_db)
-        elif gain > 0 and want_linear < 1.0:
+        elif use_gain and gain > 0 and want_linear < 1.0:
             # Too bright with gain on: take gain off first, then exposure.
             drop_db = min(gain, -20 * np.log10(want_linear))
             new_gain = gain - drop_db
             new_exposure = exposure * want_linear / 10 ** (-drop_db / 20)
         exposure = camera.set_exposure(new_exposure)
-        gain = camera.set_gain(new_gain)
+        gain = camera.set_gain(new_gain) if use_gain else gain
     return AutoExposureResult(exposure, gain, False, max_iterations, level, history)

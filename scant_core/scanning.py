@@ -73,7 +73,9 @@ def plan_scan(config: ScanConfig) -> list[PlannedCapture]:
 def plan_digest(config: ScanConfig) -> str:
     """What must not change between a scan and its resume: the plan and the camera format."""
     doc = config_to_dict(config)
-    key = {"scan": doc["scan"], "camera": {k: doc["camera"][k] for k in ("width_px", "height_px", "bit_depth")}}
+    # The settle time changes no capture's place or size: a resume may use another one.
+    scan = {k: v for k, v in doc["scan"].items() if k != "settle_s"}
+    key = {"scan": scan, "camera": {k: doc["camera"][k] for k in ("width_px", "height_px", "bit_depth")}}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -178,7 +180,7 @@ class ScanRunner:
     """Runs a scan plan on a scanner and a camera into a project folder."""
 
     def __init__(self, config: ScanConfig, root: Path, scanner, camera, events: EventSink | None = None,
-                 processor: ViewProcessor | None = None, retries: int = 2, settle_s: float = 0.0,
+                 processor: ViewProcessor | None = None, retries: int = 2, settle_s: float | None = None,
                  abort: threading.Event | None = None):
         self.config = config
         self.paths = ProjectPaths(Path(root))
@@ -187,7 +189,8 @@ class ScanRunner:
         self.events = events or (lambda e: None)
         self.processor = processor
         self.retries = retries
-        self.settle_s = settle_s
+        # The vibration wait after each move (scan.settle_s unless given): the capture is exposed after it.
+        self.settle_s = config.scan.settle_s if settle_s is None else settle_s
         self.abort = abort or threading.Event()
         self.plan = plan_scan(config)
 
@@ -222,7 +225,24 @@ class ScanRunner:
                 seen.add(key)
         if len(kept) != len(records):
             manifest.rewrite(kept)  # a listed file that is gone is retaken, and listed once
+        self._last_record = kept[-1] if kept else None
         return seen
+
+    def _check_yaw(self, already: int) -> None:
+        """Y has no switch: a scan goes on only where the Tic still vouches for the recorded angle
+        (resuming with Y re-zeroed would offset every later capture by where it had stopped)."""
+        y = self.scanner.axes["y"]
+        if y.homed and not (already and getattr(self.scanner, "y_zeroed_here", False)):
+            return
+        why = y.lost or "no record of its angle from the earlier run"
+        if already and self._last_record is not None:
+            last = self._last_record
+            raise ScanError(f"{y.label}: {why}, so the yaw of the {already} captures on disk cannot be continued; "
+                            f"turn Y by hand to the last capture's angle ({last['y_actual_deg']:g} deg, view "
+                            f"{last['view']}) and run 'scant home --y-is {last['y_actual_deg']:g}', or scan into a "
+                            "new folder")
+        raise ScanError(f"{y.label}: its angle is lost ({why}); turn the specimen to its zero and run "
+                        "'scant home --y-zero-here'")
 
     def _preflight(self, remaining: int) -> None:
         need = remaining * bytes_per_capture(self.config)
@@ -262,6 +282,7 @@ class ScanRunner:
             if todo:
                 self.scanner.start()
                 self.scanner.home()
+                self._check_yaw(already)
                 self.camera.open()
             for cap in todo:
                 if self.abort.is_set():
@@ -284,7 +305,13 @@ class ScanRunner:
                     "z_steps": self.config.hardware.z.to_microsteps(pos.z),
                     "file": cap.file, "camera": self.camera.info().backend, "time": frame.timestamp,
                     **{k: v for k, v in frame.metadata.items() if k in ("exposure_us", "gain_db", "white_balance")},
-                    **({"original": original} if original else {}),
+                    # What the camera reported for this capture (read back, never the requested values).
+                    **({"camera_settings": frame.metadata["camera_settings"]}
+                       if "camera_settings" in frame.metadata else {}),
+                    # The simulated camera knows where the mechanics really were: ground truth for tests.
+                    **({"simulated_true_pose": frame.metadata["camera_pose"]} if "camera_pose" in frame.metadata
+                       else {}),
+                    **original,
                 }
                 manifest.append(rec)
                 captured += 1
@@ -315,15 +342,22 @@ class ScanRunner:
         self.events(ScanEvent("done", total, total, time.monotonic() - t0))
         return self._result(t0, captured, already, "complete")
 
-    def _keep_original(self, tif: Path, frame) -> str | None:
-        """A camera's own file (a DSLR's JPEG or RAW) is kept byte for byte next to the TIFF."""
-        if not frame.encoded:
-            return None
-        dest = tif.with_suffix(frame.encoded_suffix or ".bin")
-        tmp = dest.with_name(f".{dest.stem}.partial{dest.suffix}")
-        tmp.write_bytes(frame.encoded)
-        os.replace(tmp, dest)
-        return str(dest.relative_to(self.paths.root))
+    def _keep_original(self, tif: Path, frame) -> dict:
+        """A camera's own files (a DSLR's JPEG, its RAW, or both) are kept byte for byte next to the TIFF;
+        the manifest lists them as ``original`` (the JPEG the TIFF was made from) and ``original_raw``."""
+        out = {}
+        for key, data, suffix in (("original", frame.encoded, frame.encoded_suffix),
+                                  ("original_raw", getattr(frame, "encoded_raw", None),
+                                   getattr(frame, "encoded_raw_suffix", None))):
+            if not data:
+                continue
+            suffix = (suffix or ".bin").lower()
+            dest = tif.with_suffix(".tiff" if suffix == ".tif" else suffix)  # never over the TIFF itself
+            tmp = dest.with_name(f".{dest.stem}.partial{dest.suffix}")
+            tmp.write_bytes(data)
+            os.replace(tmp, dest)
+            out[key] = str(dest.relative_to(self.paths.root))
+        return out
 
     def _view_done(self, view: str, n: int, total: int, t0: float) -> None:
         self.events(ScanEvent("view_done", n, total, time.monotonic() - t0, view=view))

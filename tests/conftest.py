@@ -21,6 +21,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(autouse=True)
+def _private_state_dirs(tmp_path, monkeypatch):
+    """Every test (and every scant process it starts) keeps scanner state and the persistent simulated
+    rig in its own folders, never in the user's state directory or another test's."""
+    monkeypatch.setenv("SCANT_STATE_DIR", str(tmp_path / "_state"))
+    monkeypatch.setenv("SCANT_SIM_STATE", str(tmp_path / "_sim_rig"))
+
+
 def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384), slices=5):
     """A small synthetic scan with enough views for a visual hull (3 x 8 views by default)."""
     from scant_core.synthetic.demo import demo_config

@@ -176,3 +176,87 @@ def test_a_setting_the_tic_does_not_take_is_a_clear_error(rig):
     fw.control_out = ignore_max_speed
     with pytest.raises(ScannerError, match=r"axis Z .*reads back max speed .*\(set \d+\).*hardware\.z"):
         rig.scanner().start()
+
+
+# ------------------------------------------------------------------ state across program runs
+
+
+def _scant(*args, check=True):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    scant = Path(sys.executable).with_name("scant")
+    done = subprocess.run([str(scant), *args], capture_output=True, text=True, timeout=300)
+    if check:
+        assert done.returncode == 0, done.stderr
+    return done
+
+
+def test_commands_in_separate_processes_act_on_one_machine():
+    import json
+
+    _scant("home", "--simulate")
+    _scant("move", "--y", "90", "--simulate")
+    _scant("move", "--y", "90", "--simulate")  # the same angle again: no turn, not 180 deg
+    status = json.loads(_scant("status", "--simulate", "--json").stdout)
+    axes = status["axes"]
+    assert axes["y"]["position"] == pytest.approx(90.0) and axes["y"]["homed"]
+    assert axes["x"]["homed"] and axes["z"]["homed"]
+    assert all(not axes[a]["energized"] for a in "xyz")  # every command de-energizes on exit
+    for a in "xyz":
+        assert axes[a]["step_mode_read"] == axes[a]["step_mode_config"]
+        assert axes[a]["current_ma_read"] == axes[a]["current_ma_config"]
+    # And the simulated mechanics agree with what the Tics count.
+    from scant_core.hardware.simulated import SimulatedScannerRig
+
+    true = SimulatedScannerRig.persistent(ScanConfig().hardware).true_position()
+    assert true == pytest.approx((-42.75, 90.0, 0.0), abs=0.01)
+    _scant("move", "--x", "10", "--z", "-20", "--simulate")  # homed X and Z move without homing again
+    assert SimulatedScannerRig.persistent(ScanConfig().hardware).true_position() == pytest.approx(
+        (10.0, 90.0, -20.0), abs=0.25)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_a_tic_power_cycled_between_commands_is_refused_by_name(axis):
+    from scant_core.hardware.simulated import SimulatedScannerRig
+
+    _scant("home", "--simulate")
+    _scant("move", "--y", "45", "--simulate")
+    SimulatedScannerRig.persistent(ScanConfig().hardware).power_cycle(axis)
+    done = _scant("move", f"--{axis}", "10", "--simulate", check=False)
+    assert done.returncode == 3
+    assert f"axis {axis.upper()} (Tic T500" in done.stderr and "power-cycled" in done.stderr
+    assert ("run 'scant home'" if axis == "x" else "scant home --y-zero-here") in done.stderr
+    # The other axes are still trusted.
+    other = "y" if axis == "x" else "x"
+    assert _scant("move", f"--{other}", "20", "--simulate", check=False).returncode == 0
+    if axis == "y":
+        _scant("home", "--simulate", "--y-is", "45")  # the user says where Y stands
+        assert _scant("move", "--y", "10", "--simulate").returncode == 0
+
+
+def test_a_tic_reset_by_another_program_is_noticed(rig):
+    with rig.scanner() as sc:
+        sc.home()
+        sc.move(z=-30.0)
+    rig.firmware("z").control_out(0xB0, 0, 0)  # Reset: the counter is cleared, the uptime goes on
+    with rig.scanner() as sc:
+        assert sc.axes["x"].homed and not sc.axes["z"].homed
+        with pytest.raises(NotHomedError, match=r"axis Z .*position counter reads 0, -12000 was recorded"):
+            sc.move(z=-40.0)
+
+
+def test_a_move_cut_off_midway_is_still_trusted(rig):
+    """A process killed mid-move: the counter is between the recorded start and target."""
+    with rig.scanner() as sc:
+        sc.home()
+        steps = sc.check_target("y", 180.0)
+        sc.record(moving="y", target=steps)
+        sc.axes["y"].tic.set_target_position(steps)
+        rig.clock.sleep(2.0)  # the motor is half-way when the program dies
+        sc.axes["y"].tic.deenergize()
+    with rig.scanner() as sc:
+        assert sc.axes["y"].homed
+        assert sc.move(y=180.0).y == pytest.approx(180.0)
+    assert rig.true_position()[1] == pytest.approx(180.0, abs=0.01)

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from scant_core.config import ScanConfig, load_config, save_config
@@ -101,7 +102,10 @@ def test_abort_stops_cleanly_and_resume_finishes(tmp_path):
     res, rig = run(cfg, tmp_path, events=events, abort=stop)
     assert res.state == "aborted" and res.captured_now == 5
     assert all(not rig.firmware(a).energized for a in "xyz")
-    res2, _ = run(cfg, tmp_path)
+    # Another machine's Tics (no record of this one's yaw): refused, nothing captured.
+    with pytest.raises(ScanError, match=r"axis Y .*no record of its angle.*'scant home --y-is 180'"):
+        run(cfg, tmp_path)
+    res2, _ = run(cfg, tmp_path, rig=rig)
     assert (res2.captured_now, res2.already_done) == (7, 5)
     assert_complete(tmp_path, cfg)
 
@@ -131,7 +135,7 @@ def test_camera_failures_are_retried_then_reported(tmp_path):
     with pytest.raises(ScanError, match=r"capture .* failed after 2 attempts.*3 of 12 captures are safe.*--resume"):
         runner.run()
     assert all(not rig.firmware(a).energized for a in "xyz")
-    run(cfg, other)
+    run(cfg, other, rig=rig)
     assert_complete(other, cfg)
 
 
@@ -141,8 +145,22 @@ def test_unplugged_tic_mid_scan_then_resume(tmp_path):
     rig.devices["y"].unplug_after_transfers = 400
     with pytest.raises(ScanError, match=r"Tic T500 #00100002: device unplugged"):
         run(cfg, tmp_path, rig=rig)
-    assert 0 < len(Manifest(tmp_path / "manifest.jsonl").read()) < 12
-    run(cfg, tmp_path)  # plugged back in: a fresh rig
+    records = Manifest(tmp_path / "manifest.jsonl").read()
+    assert 0 < len(records) < 12
+    # Plugged back in: the Tic lost power with the cable, so its counter (Y's angle) is gone and the
+    # resume refuses, naming the axis and the angle to set by hand.
+    dev = rig.devices["y"]
+    dev.plugged = True
+    dev.firmware.power_cycle()
+    last = records[-1]["y_actual_deg"]
+    with pytest.raises(ScanError, match=rf"axis Y .*reset or power-cycled.*'scant home --y-is {last:g}'"):
+        run(cfg, tmp_path, rig=rig)
+    # The user turns Y back to that angle and says so; the scan then finishes where it was.
+    y = rig.hardware.y
+    dev.firmware.axis.physical = (last - y.home_position) * y.microsteps_per_unit
+    with rig.scanner() as sc:
+        sc.set_y(last)
+    run(cfg, tmp_path, rig=rig)
     assert_complete(tmp_path, cfg)
 
 
@@ -169,11 +187,11 @@ def test_disk_preflight_and_full_disk_mid_scan(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cv2, "imwrite", filling_disk)
     with pytest.raises(ScanError, match=r"could not write image.*6 of 12 captures are safe"):
-        run(cfg, tmp_path)
+        _, rig = run(cfg, tmp_path, rig=(rig := SimulatedScannerRig(cfg.hardware)))
     state = (tmp_path / "scan_state.json").read_text()
     assert '"failed"' in state
     monkeypatch.setattr(cv2, "imwrite", real_imwrite)
-    res, _ = run(cfg, tmp_path)
+    res, _ = run(cfg, tmp_path, rig=rig)
     assert res.already_done == 6
     assert_complete(tmp_path, cfg)
 
@@ -243,3 +261,54 @@ def test_a_limit_switch_hit_mid_scan_stops_it_with_a_clear_error(tmp_path):
         run(cfg, tmp_path, rig=rig)  # the second X level (+20 deg) runs into it
     assert all(not rig.firmware(a).energized for a in "xyz")
     assert len(Manifest(tmp_path / "manifest.jsonl").read()) == 6
+
+
+def test_a_scan_killed_after_y_turned_resumes_in_a_new_process_at_the_true_yaw(tmp_path):
+    """The simulated rig persists between processes (SCANT_SIM_STATE), as a real scanner does; the
+    resumed captures are where the journal says, and the images equal an uninterrupted scan's."""
+    cfg = small_config(y={"min_deg": 0.0, "max_deg": 360.0, "step_deg": 90.0})
+    cfg_path = save_config(cfg, tmp_path / "plan.yaml")
+    root = tmp_path / "scan"
+    scant = [sys.executable, "-m", "scant_core.cli"]
+    proc = subprocess.Popen(scant + ["scan", str(cfg_path), "--simulate", "--out", str(root)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    manifest = root / "manifest.jsonl"
+    per_view = len(cfg.slices())
+    deadline = time.time() + 120
+    while time.time() < deadline:  # killed once the second view (Y at 90 deg) has begun
+        if manifest.exists() and len(manifest.read_text().splitlines()) >= per_view + 1:
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = Manifest(manifest).read()
+    assert per_view < len(before) < len(cfg.views()) * per_view
+    assert any(r["y_deg"] != 0.0 for r in before)
+    done = subprocess.run(scant + ["scan", "--resume", str(root), "--simulate"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr
+    records = Manifest(manifest).read()
+    assert_complete(root, cfg)
+    hw = cfg.hardware
+    for r in records:  # recorded and true agree to within a microstep (where the home switch tripped)
+        true = r["simulated_true_pose"]
+        for axis, rec, key in (("y", "y_actual_deg", "y_deg"), ("x", "x_actual_deg", "x_deg"),
+                               ("z", "z_actual_mm", "z_mm")):
+            assert abs(r[rec] - true[key]) <= 1.0 / getattr(hw, axis).microsteps_per_unit, (axis, r)
+    # The same plan, uninterrupted, on a throw-away rig: every image agrees.
+    ref_root = tmp_path / "ref"
+    run(cfg, ref_root)
+    from scant_core.project import read_image
+
+    def smooth(path):  # 8 x 8 blocks: the sensor noise differs (it is drawn from the true pose, and where
+        img = read_image(path).astype(np.float32)  # the home switch tripped varies within a microstep)
+        return cv2.resize(img, (img.shape[1] // 8, img.shape[0] // 8), interpolation=cv2.INTER_AREA)
+
+    diffs = {r["file"]: float(np.abs(smooth(root / r["file"]) - smooth(ref_root / r["file"])).max())
+             for r in records}
+    # What a yaw off by a degree looks like, for scale (a resume that re-zeroed Y is off by 90).
+    off = small_config(y={"min_deg": 1.0, "max_deg": 360.0, "step_deg": 90.0})
+    run(off, tmp_path / "off")
+    first = plan_scan(cfg)[0].file
+    one_step = float(np.abs(smooth(tmp_path / "off" / plan_scan(off)[0].file) - smooth(ref_root / first)).max())
+    assert max(diffs.values()) < one_step / 3, (max(diffs.values()), one_step)

@@ -129,14 +129,54 @@ def test_variables_block_decodes_at_documented_offsets():
         TicStatus.decode(bytes(10))
 
 
+# The documented ranges (Pololu's user's guide; ../shared/reference/tic-usb-protocol.md), not the driver's.
+DOCUMENTED_TOP_MICROSTEPS = {"T500": 8, "T834": 32, "T825": 32, "N825": 32, "T249": 32, "36v4": 256}
+DOCUMENTED_MA_PER_CODE = {"T834": 32, "T825": 32, "N825": 32, "T249": 40, "36v4": 9095 / 127}
+
+
+@pytest.mark.parametrize("model", sorted(DOCUMENTED_TOP_MICROSTEPS))
+def test_each_models_step_modes_and_current_table(model):
+    top = DOCUMENTED_TOP_MICROSTEPS[model]
+    for n in (1, 2, 4, 8, 16, 32, 64, 128, 256):
+        if n <= top:
+            assert T.MICROSTEPS_BY_CODE[T.step_mode_code(model, n)] == n
+        else:
+            with pytest.raises(ValueError, match=f"{model} supports full to 1/{top} stepping only"):
+                T.step_mode_code(model, n)
+    # The simulated Tic ignores a code its model lacks (a raw request past the driver) and clamps the
+    # current to the model's top; the read-back tells.
+    b = FakeUsbBackend()
+    b.add(TicFirmware(model), "1")
+    tr = open_tic(backend=b)
+    tic = Tic(tr)
+    tic.set_step_mode(4)
+    for n in (64, 128, 256):
+        tr.control_out(Command.SET_STEP_MODE, T.STEP_MODE_CODES[n], 0)
+    assert tic.status().microsteps == (256 if top == 256 else 4)  # the lacking codes changed nothing
+    tr.control_out(Command.SET_CURRENT_LIMIT, 127, 0)
+    assert T.current_ma(model, tic.status().current_limit_code) <= T.MAX_CURRENT_MA[model]
+    if model == "T500":
+        assert tic.set_current_limit(500) == 495 and tic.status().current_limit_code == 4
+    else:
+        unit = DOCUMENTED_MA_PER_CODE[model]
+        code = T.current_code(model, 1000)
+        assert code == int(1000 // unit)
+        tic.set_current_limit(1000)
+        assert tic.status().current_limit_code == code
+        assert abs(T.current_ma(model, code) - code * unit) < 0.5
+    with pytest.raises(ValueError, match=f"{model} takes at most"):
+        T.current_code(model, T.MAX_CURRENT_MA[model] + 1)
+
+
 def test_t500_rules():
     assert T.step_mode_code("T500", 8) == 3
     with pytest.raises(ValueError, match="T500 supports full to 1/8"):
         T.step_mode_code("T500", 16)
-    assert T.step_mode_code("T834", 64) == 7
-    assert [T.current_code("T500", ma) for ma in (0, 100, 174, 343, 500, 3093, 5000)] == [0, 1, 2, 3, 4, 32, 32]
+    assert T.step_mode_code("36v4", 64) == 7
+    assert [T.current_code("T500", ma) for ma in (0, 100, 174, 343, 500, 3093)] == [0, 1, 2, 3, 4, 32]
     assert T.current_ma("T500", 3) == 343
     assert T.current_code("T834", 343) == 10 and T.current_code("T249", 343) == 8
+    assert T.current_ma("36v4", 10) == 716  # about 71.6 mA a code, not 32
     # The simulated T500 holds to them even when a raw request breaks the rule.
     b = FakeUsbBackend()
     b.add(TicFirmware("T500"), "1")
@@ -318,3 +358,84 @@ def test_missing_libusb_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(usb.core, "find", no_backend)
     with pytest.raises(T.LibUsbMissingError, match="libusb is not installed"):
         list_tics()
+
+
+# ------------------------------------------------------------------ documented semantics (the simulator as an oracle)
+
+
+def test_position_uncertain_rules_and_the_counter_across_deenergize_errors_reset_and_power_cycle():
+    tic, fw, dev, clock, _ = make_tic()
+    assert tic.status().position_uncertain  # power-up
+    tic.start()
+    tic.halt_and_set_position(1234)
+    assert not tic.status().position_uncertain  # only Halt and Set Position (or homing) clears it
+    tic.deenergize()
+    st = tic.status()
+    assert st.position_uncertain and st.current_position == 1234  # de-energize: flag set, counter kept
+    tic.start()
+    tic.halt_and_set_position(1234)
+    clock.sleep(1.5)  # no keep-alive for longer than the 1 s command timeout
+    st = tic.status()
+    assert st.errors & TicErrorBits.COMMAND_TIMEOUT and st.position_uncertain and st.current_position == 1234
+    tic.start()
+    tic.halt_and_set_position(1234)
+    tic.halt_and_hold()
+    assert tic.status().position_uncertain
+    up = tic.status().uptime_ms
+    tic.reinitialize()  # the USB Reset: counter cleared, the microcontroller keeps running
+    st = tic.status()
+    assert st.current_position == 0 and st.position_uncertain and st.uptime_ms >= up
+    tic.start()
+    tic.halt_and_set_position(-777)
+    clock.sleep(5.0)
+    fw.power_cycle()
+    st = tic.status()
+    assert st.current_position == 0 and st.position_uncertain and st.uptime_ms < 100 and st.reset_cause == 0
+    assert st.operation_state is not OperationState.NORMAL  # safe start again after power-up
+
+
+def test_a_wrong_running_step_mode_moves_the_mechanics_by_its_own_step_size():
+    # The mechanics are counted in 1/8 steps; a Tic left at full steps travels 8x per counted step.
+    tic, fw, dev, clock, _ = make_tic(microsteps_ref=8)
+    tic.start()
+    tic.halt_and_set_position(0)
+    tic.set_max_speed(2_000_000)
+    tic.move_to(100, 30.0)
+    assert fw.axis.physical == pytest.approx(800)
+    tic.set_step_mode(8)
+    tic.move_to(200, 30.0)
+    assert fw.axis.physical == pytest.approx(900)
+
+
+def test_lost_steps_leave_the_counter_ahead_of_the_mechanics():
+    tic, fw, dev, clock, _ = make_tic(slip=0.02)
+    tic.start()
+    tic.halt_and_set_position(0)
+    tic.move_to(5000, 120.0)
+    assert tic.status().current_position == 5000  # the Tic cannot see a stall
+    assert fw.axis.physical == pytest.approx(4900)
+
+
+def test_a_bouncing_switch_still_homes_within_its_bounce_band():
+    positions = []
+    for seed in range(3):
+        tic, fw, dev, clock, _ = make_tic(reverse_switch=0.0, physical=2000.0, bounce=30.0, bounce_seed=seed)
+        tic.start()
+        tic.home(False, 120.0)
+        assert not tic.status().position_uncertain
+        positions.append(fw.axis.physical)
+    assert all(-1.0 <= p <= 31.0 for p in positions), positions  # the chatter starts 30 steps before the switch
+    assert max(positions) - min(positions) > 0.5  # it chatters: where it homes varies from run to run
+
+
+def test_state_survives_a_snapshot_into_another_process():
+    tic, fw, dev, clock, _ = make_tic(reverse_switch=0.0, physical=500.0)
+    tic.start()
+    tic.halt_and_set_position(42)
+    tic.set_step_mode(4)
+    tic.deenergize()
+    snap = fw.snapshot()
+    clock2 = SimClock(clock())
+    fw2 = TicFirmware.restore(snap, clock2)
+    assert fw2.snapshot() == snap
+    assert fw2.status().current_position == 42 and fw2.step_mode == 2 and fw2.axis.physical == 500.0

@@ -112,10 +112,14 @@ class SCANT_OT_apply_camera(_HardwareOperator, bpy.types.Operator):
 
     def run(self, context, s):
         cam = session.devices(s).camera
-        s.exposure_us = cam.set_exposure(s.exposure_us)
-        s.gain_db = cam.set_gain(s.gain_db)
-        s.wb_red, s.wb_blue = cam.set_white_balance(s.wb_red, s.wb_blue)
-        return f"camera: {s.exposure_us:.0f} µs, {s.gain_db:.1f} dB, WB {s.wb_red:.2f}/{s.wb_blue:.2f}"
+        # The same entry point as a scan: what the camera cannot set is named, the rest read back.
+        applied = cam.apply_settings(session.config_from_settings(s).camera)
+        got = applied.values
+        s.exposure_us = got.get("exposure_us", s.exposure_us)
+        s.gain_db = got.get("gain_db", s.gain_db)
+        s.wb_red, s.wb_blue = got.get("white_balance", (s.wb_red, s.wb_blue))
+        msg = f"camera: {s.exposure_us:.0f} µs, {s.gain_db:.1f} dB, WB {s.wb_red:.2f}/{s.wb_blue:.2f}"
+        return msg + (f"; {applied.warning('camera')}" if applied.ignored else "")
 
 
 class SCANT_OT_auto_exposure(_HardwareOperator, bpy.types.Operator):
@@ -212,10 +216,8 @@ class SCANT_OT_zero_y(_HardwareOperator, bpy.types.Operator):
 
     def run(self, context, s):
         dev = session.devices(s)
-        y = dev.scanner.axes["y"]
         # Y turns without end and has no switch: its zero is wherever it stands when told so.
-        y.tic.halt_and_set_position(y.cal.to_microsteps(y.cal.home_position))
-        y.homed = True
+        dev.scanner.set_y(dev.scanner.axes["y"].cal.home_position)
         _show_positions(s, dev)
         return "Y zeroed"
 

@@ -1,4 +1,9 @@
-"""The scanner's commands: ``scant devices``, ``home``, ``move`` and ``scan``."""
+"""The scanner's commands: ``scant devices``, ``status``, ``home``, ``move`` and ``scan``.
+
+With ``--simulate`` every command acts on one simulated machine that persists between commands
+(``SCANT_SIM_STATE``), so ``scant home``, ``scant move`` and ``scant scan`` behave as on real
+hardware: homed axes stay homed, Y keeps its angle, a power-cycled Tic is noticed.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ from rich.table import Table
 
 from ..config import ConfigError, ScanConfig, load_config
 from ..project import ProjectPaths
-from .common import _emit, _err, console, out
+from .common import EXIT_HARDWARE, _emit, _err, console, out
 
 
 def _rig_or_real(cfg: ScanConfig, simulate: bool):
@@ -17,7 +22,10 @@ def _rig_or_real(cfg: ScanConfig, simulate: bool):
     if simulate:
         from ..hardware.simulated import SimulatedScannerRig
 
-        rig = SimulatedScannerRig(cfg.hardware)
+        try:
+            rig = SimulatedScannerRig.persistent(cfg.hardware)
+        except ValueError as exc:
+            raise ConfigError([str(exc)]) from None
         return rig.scanner(), rig.camera(cfg), rig
     from ..hardware.cameras import open_camera
     from ..hardware.scanner import Scanner
@@ -32,9 +40,7 @@ def cmd_devices(args) -> int:
 
     backend = None
     if args.simulate:
-        from ..hardware.simulated import SimulatedScannerRig
-
-        backend = SimulatedScannerRig(ScanConfig().hardware).backend
+        backend = _rig_or_real(ScanConfig(), True)[2].backend
     t = Table(title="Tic stepper controllers" + (" (simulated)" if args.simulate else ""))
     for col in ("product", "serial", "bus/address", "state"):
         t.add_column(col)
@@ -53,13 +59,23 @@ def cmd_devices(args) -> int:
     return 0
 
 
+def _y_text(scanner) -> str:
+    y = scanner.axes["y"]
+    if not y.homed:
+        return f"Y not referenced ({y.lost or 'no record'}): 'scant home --y-zero-here' or '--y-is DEG'"
+    return f"Y {scanner.position().y:g} deg" + (" (zero where it stands: first use)" if scanner.y_zeroed_here else "")
+
+
 def cmd_home(args) -> int:
     cfg = load_config(args.config) if args.config else ScanConfig()
     scanner, camera, rig = _rig_or_real(cfg, args.simulate)
     with scanner:
         scanner.home()
+        if args.y_is is not None:
+            scanner.set_y(args.y_is)
         p = scanner.position()
-    out.print(f"homed: X {p.x:g} deg, Y {p.y:g} deg, Z {p.z:g} mm", highlight=False)
+        y = _y_text(scanner)
+    out.print(f"homed: X {p.x:g} deg, Z {p.z:g} mm; {y}", highlight=False)
     return 0
 
 
@@ -67,14 +83,52 @@ def cmd_move(args) -> int:
     cfg = load_config(args.config) if args.config else ScanConfig()
     scanner, camera, rig = _rig_or_real(cfg, args.simulate)
     with scanner:
-        if rig is not None or args.home:
-            scanner.home()  # a fresh simulated rig always starts unhomed
-        else:
-            for ax in scanner.axes.values():
-                ax.homed = ax.homed or not ax.tic.status().position_uncertain
+        if args.home:
+            scanner.home()
         p = scanner.move(x=args.x, y=args.y, z=args.z)
     out.print(f"at X {p.x:g} deg, Y {p.y:g} deg, Z {p.z:g} mm", highlight=False)
     return 0
+
+
+def cmd_status(args) -> int:
+    from ..hardware.status import scanner_status
+
+    cfg = load_config(args.config) if args.config else ScanConfig()
+    scanner, camera, rig = _rig_or_real(cfg, args.simulate)
+    report = scanner_status(scanner, camera if args.camera or rig is not None else None)
+    if args.json:
+        _emit(args, report)
+        return 0
+    t = Table(title="scanner" + (" (simulated)" if rig is not None else ""))
+    for col in ("axis", "position", "homed", "energized", "uncertain", "step mode read / config",
+                "current read / config", "max speed", "accel"):
+        t.add_column(col)
+    for name, a in report["axes"].items():
+        t.add_row(name.upper(), f"{a['position']:g} {a['unit']}", "yes" if a["homed"] else f"no ({a['why'] or '-'})",
+                  "yes" if a["energized"] else "no", "yes" if a["position_uncertain"] else "no",
+                  f"1/{a['step_mode_read']} / 1/{a['step_mode_config']}",
+                  f"{a['current_ma_read']} / {a['current_ma_config']} mA",
+                  f"{a['max_speed_read']:g} / {a['max_speed_config']:g} {a['unit']}/s",
+                  f"{a['accel_read']:g} / {a['accel_config']:g} {a['unit']}/s^2")
+    out.print(t)
+    cam = report.get("camera")
+    if cam:
+        out.print("camera: " + ", ".join(f"{k} {v}" for k, v in cam.items()), highlight=False)
+    return 0
+
+
+def cmd_selftest(args) -> int:
+    from ..hardware.selftest import run_selftest
+
+    cfg = load_config(args.config) if args.config else ScanConfig()
+    scanner, camera, rig = _rig_or_real(cfg, args.simulate)
+    report = run_selftest(scanner, None if args.no_camera else camera, cfg, Path(args.out))
+    for c in report.checks:
+        mark = "[yellow]skip[/]" if c.skipped else "[green]pass[/]" if c.passed else "[bold red]FAIL[/]"
+        console.print(f"{mark} {c.name}: {c.detail}", highlight=False, soft_wrap=True)
+    console.print(f"{'passed' if report.passed else 'FAILED'}; report: {report.path}", highlight=False)
+    _emit(args, report.to_dict() | {"report": str(report.path)})
+    return 0 if report.passed else EXIT_HARDWARE
 
 
 def cmd_scan(args) -> int:
@@ -124,9 +178,29 @@ def add_parsers(sub) -> None:
     dv = sub.add_parser("devices", help="list connected Tic controllers with serial numbers and state")
     dv.add_argument("--simulate", action="store_true", help="list the simulated scanner's Tics")
     dv.set_defaults(func=cmd_devices)
-    h = sub.add_parser("home", help="home the X and Z axes on their limit switches")
+    st = sub.add_parser("status", help="each axis's position, homed, energized, and the settings read back from "
+                        "its Tic beside the configured ones; the camera's reported settings")
+    st.add_argument("--config", help="scan.yaml with the hardware calibration")
+    st.add_argument("--simulate", action="store_true", help="the simulated scanner (persists between commands)")
+    st.add_argument("--camera", action="store_true", help="also open the camera and read its settings")
+    st.add_argument("--json", action="store_true", help="print the status as one JSON line")
+    st.set_defaults(func=cmd_status)
+    t = sub.add_parser("selftest", help="check a scanner before its first scan: Tics and their read-back settings, "
+                       "limit switches, homing repeatability and lost steps, Z backlash with the camera, camera "
+                       "settings, disk space; writes selftest.json")
+    t.add_argument("--config", help="scan.yaml with the hardware calibration and camera")
+    t.add_argument("--simulate", action="store_true", help="the simulated scanner (persists between commands)")
+    t.add_argument("--out", default=".", help="folder for selftest.json (default: here)")
+    t.add_argument("--no-camera", action="store_true", help="skip the camera checks (backlash, settings)")
+    t.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    t.set_defaults(func=cmd_selftest)
+    h = sub.add_parser("home", help="home the X and Z axes on their limit switches (Y keeps its recorded angle)")
     h.add_argument("--config", help="scan.yaml with the hardware calibration")
-    h.add_argument("--simulate", action="store_true")
+    h.add_argument("--simulate", action="store_true", help="the simulated scanner (persists between commands)")
+    yg = h.add_mutually_exclusive_group()
+    yg.add_argument("--y-is", type=float, metavar="DEG", help="Y has no switch: declare the angle it stands at now")
+    yg.add_argument("--y-zero-here", dest="y_is", action="store_const", const=0.0,
+                    help="Y has no switch: call where it stands now 0 deg")
     h.set_defaults(func=cmd_home)
     mv = sub.add_parser("move", help="move axes to positions in degrees / millimetres")
     mv.add_argument("--x", type=float)
@@ -134,7 +208,7 @@ def add_parsers(sub) -> None:
     mv.add_argument("--z", type=float)
     mv.add_argument("--config")
     mv.add_argument("--home", action="store_true", help="home first")
-    mv.add_argument("--simulate", action="store_true")
+    mv.add_argument("--simulate", action="store_true", help="the simulated scanner (persists between commands)")
     mv.set_defaults(func=cmd_move)
     sc = sub.add_parser("scan", help="run a scan (every view a focus stack) into a project folder")
     sc.add_argument("config", nargs="?", help="scan.yaml")

@@ -6,9 +6,12 @@
 * Axes move one at a time (the reference hardware shares one supply, and
   peak current matters).
 * X and Z home on their limit switches; Y has none, so its zero is where it
-  stands when the scanner starts.
+  stands when the scanner is first used (or where the user says, :meth:`Scanner.set_y`).
 * Every exit path (normal close, abort, a fault, an exception) de-energizes
   all motors.
+* Axis state survives program runs (``axis_state``): after every move the Tics' counters and
+  uptimes are recorded, and a new process trusts an axis (homed X and Z, Y at its angle) only when
+  its Tic was neither reset nor power-cycled since; otherwise the axis says how to re-reference it.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from ..config import AxisCalibration, HardwareConfig, HomeDirection
+from .axis_state import AxisRecord, AxisStateStore, judge
 from .tic import Setting, Tic, TicError, current_code, open_tic
 
 AXES = ("x", "y", "z")
@@ -52,6 +56,7 @@ class Axis:
         self.tic = tic
         self.cal = cal
         self.homed = False
+        self.lost = ""  # why a once-referenced axis no longer is (a reset Tic, another program)
 
     @property
     def label(self) -> str:
@@ -67,7 +72,7 @@ class Axis:
         """Units per second used for homing: a quarter of the top speed."""
         return self.cal.max_speed / 4.0
 
-    def configure(self) -> None:
+    def configure(self) -> bool:
         """Stored settings first, then the running ones, then read them all back.
 
         Reinitialize, which makes stored settings take effect, reloads every setting from EEPROM
@@ -77,6 +82,7 @@ class Axis:
         and full steps stored).
         """
         t = self.tic
+        reinitialized = False
         if self.cal.has_limit_switch:
             want = struct.pack("<I", self.speed_code(self.homing_speed()))
             # Write settings only when they differ: they live in EEPROM.
@@ -85,6 +91,7 @@ class Axis:
                 t.set_setting(Setting.HOMING_SPEED_TOWARDS, want)
                 t.set_setting(Setting.HOMING_SPEED_AWAY, want)
                 t.reinitialize()
+                reinitialized = True
         step_code = t.set_step_mode(self.cal.microsteps)
         t.set_current_limit(self.cal.current_ma)
         t.set_max_speed(self.speed_code(self.cal.max_speed))
@@ -102,6 +109,7 @@ class Axis:
         if wrong:
             raise ScannerError(f"{self.label}: the Tic reads back {', '.join(wrong)}; check that hardware."
                                f"{self.name} suits this Tic model ({t.product}) and run 'scant devices'")
+        return reinitialized
 
     def travel(self) -> float:
         if self.cal.soft_min is None or self.cal.soft_max is None:
@@ -123,41 +131,91 @@ class Scanner:
     """The gimbal (X pitch, Y yaw) and the focus slider (Z)."""
 
     def __init__(self, hardware: HardwareConfig, tics: dict[str, Tic], clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep):
+                 sleep: Callable[[float], None] = time.sleep, state: AxisStateStore | None = None):
         self.hardware = hardware
         self.clock, self.sleep = clock, sleep
         self.axes = {name: Axis(name, tics[name], getattr(hardware, name)) for name in AXES}
+        self.state = state or AxisStateStore.in_memory()
         self.started = False
+        self.y_zeroed_here = False  # Y had no record, so start() called where it stands 0
 
     @classmethod
-    def open(cls, hardware: HardwareConfig, backend=None, clock=time.monotonic, sleep=time.sleep) -> "Scanner":
-        """Find the three Tics by the serial numbers in the calibration."""
+    def open(cls, hardware: HardwareConfig, backend=None, clock=time.monotonic, sleep=time.sleep,
+             state: AxisStateStore | None = None) -> "Scanner":
+        """Find the three Tics by the serial numbers in the calibration; their recorded state comes
+        from ``state`` (default: the user's state directory, one file per scanner)."""
         serials = {a: getattr(hardware, a).serial_number for a in AXES}
         missing = [a for a, s in serials.items() if not s]
         if missing:
             raise ScannerError(f"hardware.{missing[0]}.serial_number is not set; 'scant devices' lists the "
                                "serial numbers of the connected Tics")
         tics = {a: Tic(open_tic(s, backend=backend), clock=clock, sleep=sleep) for a, s in serials.items()}
-        return cls(hardware, tics, clock, sleep)
+        return cls(hardware, tics, clock, sleep, state or AxisStateStore.for_serials(serials))
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        """Configure every axis from the calibration and energize it."""
+        """Configure every axis from the calibration, energize it, and take over what the last run
+        recorded where the Tic can still vouch for it."""
+        records = self.state.load()
         try:
+            # Counters and uptimes before anything else: configuring may reinitialize, which
+            # clears the counter (but moves nothing: the motor is de-energized).
+            before, trust = self.assess()
             for ax in self.axes.values():
                 ax.configure()
                 ax.tic.start()
+            for n, ax in self.axes.items():
+                if trust[n].trusted:
+                    ax.tic.halt_and_set_position(before[n].current_position)
+                ax.homed = trust[n].trusted and trust[n].homed
+                ax.lost = "" if ax.homed else (trust[n].reason if n in records else "")
         except TicError:
             self.deenergize()
             raise
-        # Y has no switch: its zero is where it stands now.
         y = self.axes["y"]
-        y.tic.halt_and_set_position(y.cal.to_microsteps(y.cal.home_position))
-        y.homed = True
+        self.y_zeroed_here = False
+        if not y.homed and "y" not in records:
+            # Y has no switch: first used, its zero is where it stands now.
+            y.tic.halt_and_set_position(y.cal.to_microsteps(y.cal.home_position))
+            y.homed = self.y_zeroed_here = True
         self.started = True
+        self.record()
+
+    def assess(self) -> tuple[dict, dict]:
+        """Each Tic's status now and whether its axis's record still holds (reads only: nothing is
+        configured, energized or moved)."""
+        records = self.state.load()
+        before = {n: ax.tic.status() for n, ax in self.axes.items()}
+        trust = {n: judge(records.get(n), ax.tic.transport.serial_number, before[n].current_position,
+                          before[n].uptime_ms) for n, ax in self.axes.items()}
+        return before, trust
+
+    def record(self, moving: str | None = None, target: int | None = None) -> None:
+        """Write every axis's counter, homed flag and its Tic's uptime to the state store."""
+        recs = self.state.load()
+        for n, ax in self.axes.items():
+            try:
+                st = ax.tic.status()
+            except TicError:
+                continue  # an unplugged Tic keeps its last record: the next run judges it against that
+            recs[n] = AxisRecord(ax.tic.transport.serial_number, ax.tic.product, st.current_position,
+                                 ax.homed, st.uptime_ms,
+                                 time.time(), target if n == moving else None)
+        self.state.save(recs)
+
+    def set_y(self, angle: float = 0.0) -> None:
+        """Declare where Y stands now (it has no switch to home on): 0 by default."""
+        y = self.axes["y"]
+        if not y.cal.allows(angle):
+            raise ScannerLimitError(f"{y.label}: {angle:g} deg is outside the soft limits {y.cal.range_text()}")
+        self._guard(y.tic.halt_and_set_position, y.cal.to_microsteps(angle))
+        y.homed, y.lost = True, ""
+        self.record()
 
     def deenergize(self) -> None:
+        if self.started:
+            self.record()  # the counters survive de-energizing; the next run takes them over
         for ax in self.axes.values():
             try:
                 ax.tic.deenergize()
@@ -217,8 +275,11 @@ class Scanner:
                 raise ScannerError(f"{ax.label}: has no limit switch to home on")
             bound = ax.travel() / ax.homing_speed() * 1.5 + 10.0
             forward = ax.cal.home_direction is HomeDirection.forward
+            ax.homed = False
+            self.record()  # a homing cut off leaves the axis unhomed
             self._guard(ax.tic.home, forward, bound, self._keep_others_alive(name))
-            ax.homed = True
+            ax.homed, ax.lost = True, ""
+            self.record()
 
     def check_target(self, name: str, value: float) -> int:
         ax = self.axes[name]
@@ -226,14 +287,21 @@ class Scanner:
             raise ScannerLimitError(f"{ax.label}: target {value:g} {ax.cal.unit} is outside the soft limits "
                                     f"{ax.cal.range_text()}; nothing moved")
         if not ax.homed:
-            raise NotHomedError(f"{ax.label}: not homed; run 'scant home' first")
+            if name == "y":
+                raise NotHomedError(f"{ax.label}: its angle is lost ({ax.lost or 'not referenced'}); turn the "
+                                    "specimen to its zero and run 'scant home --y-zero-here' (or 'scant home --y-is "
+                                    "DEG' for where it stands)")
+            why = f" ({ax.lost})" if ax.lost else ""
+            raise NotHomedError(f"{ax.label}: not homed{why}; run 'scant home' first")
         return ax.cal.to_microsteps(value)
 
     def move_axis(self, name: str, value: float) -> float:
         ax = self.axes[name]
         steps = self.check_target(name, value)
         distance = abs(value - ax.position())
+        self.record(moving=name, target=steps)  # a move cut off leaves the counter between here and there
         st = self._guard(ax.tic.move_to, steps, ax.move_time_bound(distance), self._keep_others_alive(name))
+        self.record()
         return ax.cal.from_microsteps(st.current_position)
 
     def move(self, x: float | None = None, y: float | None = None, z: float | None = None) -> Position:

@@ -1,40 +1,72 @@
-"""A simulated Tic's firmware: :class:`TicFirmware` models what the driver can observe (operation
-states, energize and safe start, the command timeout, trapezoidal motion with starting speed,
-acceleration and deceleration, limit switches at physical positions on an :class:`Axis`, homing,
-the T500's step-mode and non-linear current rules, the 85-byte variables block) on a
-:class:`SimClock`: the firmware advances its physics to the clock's time at every transfer and the
-driver's ``sleep`` advances the clock, so a 20 s homing run takes milliseconds of real time."""
+"""A simulated Tic's firmware, written from Pololu's documented behaviour (the user's guide and
+``../shared/reference/tic-usb-protocol.md``), never from this project's driver.
+
+:class:`TicFirmware` models what a driver can observe: operation states, energize and safe start,
+the command timeout, trapezoidal motion with starting speed, acceleration and deceleration, limit
+switches at physical positions on an :class:`Axis`, homing, each model's step-mode range and
+current table, stored (EEPROM) settings against the running ones (Reset and Reinitialize reload
+the stored ones and discard what the commands changed), the position-uncertain rules, the position
+counter (kept across de-energize and errors, cleared by a reset or a power cycle), uptime and the
+device reset cause, and the 85-byte variables block.
+
+Faults a real scanner has: lost steps under load (``Axis.slip``: the counter advances, the
+mechanics fall short), a bouncing limit switch (``Axis.bounce``), a power cycle
+(:meth:`TicFirmware.power_cycle`).
+
+Time is a :class:`SimClock`: the firmware advances its physics to the clock's time at every
+transfer and the driver's ``sleep`` advances the clock, so a 20 s homing run takes milliseconds of
+real time. :meth:`TicFirmware.snapshot` and :meth:`TicFirmware.restore` carry the whole state
+between processes (the simulated rig that persists between ``scant`` commands)."""
 
 from __future__ import annotations
 
 import math
+import random
 import struct
-from dataclasses import dataclass, field
+import time
+from dataclasses import asdict, dataclass, field
 
 from .tic_protocol import (
     MAX_SPEED,
+    MICROSTEPS_BY_CODE,
     PRODUCTS,
-    T500_STEP_CODES,
+    STEP_CODES_BY_MODEL,
     Command,
     MiscFlags,
     OperationState,
+    max_current_code,
     PlanningMode,
     Setting,
     TicErrorBits,
 )
 from .tic_status import TicStatus, encode_variables
 
+IntEnumType = (PlanningMode, TicErrorBits)
+
 PRODUCT_IDS = {name: pid for pid, name in PRODUCTS.items()}
 PHYSICS_DT = 0.002  # s; motion integration step
+# Device reset causes (variables 0x32): what made the microcontroller start.
+RESET_POWER_UP = 0
+RESET_SOFTWARE = 8
 
 
 class SimClock:
-    """Virtual time shared by the simulated Tics and the code driving them."""
+    """Virtual time shared by the simulated Tics and the code driving them.
 
-    def __init__(self, t: float = 0.0):
+    ``sleep`` jumps ahead. With ``realtime`` the clock also never falls behind the wall clock, as a
+    real Tic's does not: a simulated rig that persists between commands then ages as the Tics of a
+    real scanner do while a program renders, waits for a camera or is not running at all.
+    """
+
+    def __init__(self, t: float = 0.0, realtime: bool = False):
         self.t = t
+        self.realtime = realtime
+        self._anchor = (time.monotonic(), t)
 
     def __call__(self) -> float:
+        if self.realtime:
+            m0, t0 = self._anchor
+            self.t = max(self.t, t0 + time.monotonic() - m0)
         return self.t
 
     def sleep(self, seconds: float) -> None:
@@ -62,7 +94,21 @@ class Axis:
     forward_switch: float | None = None  # active at or beyond this physical position
     reverse_switch: float | None = None  # active at or below this physical position
     switch_broken: bool = False  # wired but never triggers
-    physical: float = 0.0  # where the carriage really is
+    physical: float = 0.0  # where the carriage really is, in microsteps of ``microsteps_ref``
+    # The step mode ``physical`` is counted in: a step sent at another mode moves ref/mode as far
+    # (full steps stored and 1/8 meant: every counted step travels 8 microsteps of the meant mode).
+    microsteps_ref: int = 1
+    # Lost steps: the fraction of commanded motion the mechanics miss (a stall under load); the
+    # Tic's counter still counts every step it sent.
+    slip: float = 0.0
+    slip_direction: int = 0  # 0: both ways; +1 / -1: only moving forward / in reverse (lifting a load)
+    # A bouncing switch: within this many microsteps of its trip point it reads at random.
+    bounce: float = 0.0
+    bounce_seed: int = 0
+    # Backlash: microsteps of play between the motor and the load; reversing, the motor turns this
+    # far before the load follows. ``lash`` is where in the play the motor now sits.
+    backlash: float = 0.0
+    lash: float = 0.0
 
 
 @dataclass
@@ -83,6 +129,7 @@ class TicFirmware:
             self.eeprom[Setting.PIN_CONFIG_TX] = 9  # limit reverse on TX
             self.eeprom[Setting.LIMIT_SWITCH_REVERSE_MAP] = 1 << 2
         self.boot_time = self.clock()
+        self._bounce_rng = random.Random(self.axis.bounce_seed)
         self.transfers = 0
         self.motion: list[list] = []
         self._power_on()
@@ -96,7 +143,7 @@ class TicFirmware:
         self.errors = TicErrorBits.INTENTIONALLY_DEENERGIZED
         self.errors_occurred = 0
         self.position_uncertain = True
-        self.offset = self.axis.physical  # counter = physical - offset
+        self.counter = 0.0  # the position counter, microsteps; 0 at power-up
         self.velocity = 0.0  # microsteps/s
         self.planning = PlanningMode.OFF
         self.target_position = 0
@@ -108,7 +155,7 @@ class TicFirmware:
         self.last_step_time = self.clock()
         self.last_keepalive = self.clock()
         self.now = self.clock()
-        self.reset_cause = 0
+        self.reset_cause = RESET_POWER_UP
 
     def _load_motion_settings(self) -> None:
         """The running motion parameters from the stored settings, as at power-up, Reset and
@@ -124,23 +171,53 @@ class TicFirmware:
 
     @property
     def position(self) -> int:
-        return int(round(self.axis.physical - self.offset))
+        return int(round(self.counter))
+
+    def _switch(self, beyond: float) -> bool:
+        """``beyond`` >= 0: at or past the trip point. In the bounce band the contact chatters."""
+        if self.axis.bounce > 0 and -self.axis.bounce < beyond < 0:
+            # The closer to the trip point, the likelier the contact closes for a moment.
+            return self._bounce_rng.random() < 0.02 * (1.0 + beyond / self.axis.bounce)
+        return beyond >= 0
 
     def forward_limit(self) -> bool:
         a = self.axis
-        return a.forward_switch is not None and not a.switch_broken and a.physical >= a.forward_switch
+        return a.forward_switch is not None and not a.switch_broken and self._switch(a.physical - a.forward_switch)
 
     def reverse_limit(self) -> bool:
         a = self.axis
-        return a.reverse_switch is not None and not a.switch_broken and a.physical <= a.reverse_switch
+        return a.reverse_switch is not None and not a.switch_broken and self._switch(a.reverse_switch - a.physical)
+
+    def _advance_by(self, steps: float) -> None:
+        """The Tic sent ``steps`` microsteps at its running step mode: the counter counts them all;
+        the mechanics move by the step mode's size and may slip."""
+        self.counter += steps
+        scale = self.axis.microsteps_ref / MICROSTEPS_BY_CODE.get(self.step_mode, 1)
+        a = self.axis
+        slips = a.slip and (a.slip_direction == 0 or a.slip_direction * steps > 0)
+        d = steps * scale * (1.0 - a.slip if slips else 1.0)
+        if a.backlash:
+            half = a.backlash / 2
+            lash = min(max(a.lash + d, -half), half)
+            d, a.lash = d - (lash - a.lash), lash  # the play is taken up before the load moves
+        a.physical += d
+
+    def power_cycle(self) -> None:
+        """Power lost and back (USB and motor supply): the microcontroller starts afresh, uptime from
+        0, the position counter 0 and uncertain; the mechanics stay where they are."""
+        self.boot_time = self.clock()
+        self._power_on()
+        self.reset_cause = RESET_POWER_UP
 
     def _set_error(self, bit: TicErrorBits) -> None:
         self.errors |= bit
         self.errors_occurred |= int(bit)
         if bit is not TicErrorBits.INTENTIONALLY_DEENERGIZED:
-            # An error abandons the current target; the driver must command again.
+            # An error abandons the current target and the Tic no longer vouches for its position
+            # (the counter itself is kept); the driver must command again.
             self.planning = PlanningMode.OFF
             self.homing = None
+            self.position_uncertain = True
 
     def operation_state(self) -> OperationState:
         if not self.energized:
@@ -157,14 +234,27 @@ class TicFirmware:
 
     # ------------------------------------------------------------------ physics
 
+    def _idle(self) -> bool:
+        return self.velocity == 0 and (not self.energized or self.homing is None
+                                       and (self.planning is PlanningMode.OFF or not self._can_move()))
+
     def advance(self) -> None:
-        """Run the motion model up to the clock's time."""
+        """Run the motion model up to the clock's time (an idle motor jumps there at once)."""
         end = self.clock()
         while self.now < end:
+            t = self.timeout_s()
+            expired = t > 0 and not (self.errors & TicErrorBits.COMMAND_TIMEOUT)
+            if self._idle():
+                due = self.last_keepalive + t
+                if expired and due < end:
+                    self.now = max(self.now, due)
+                    self._set_error(TicErrorBits.COMMAND_TIMEOUT)
+                    continue
+                self.now = end
+                break
             dt = min(PHYSICS_DT, end - self.now)
             self.now += dt
-            t = self.timeout_s()
-            if t > 0 and self.now - self.last_keepalive > t and not (self.errors & TicErrorBits.COMMAND_TIMEOUT):
+            if expired and self.now - self.last_keepalive > t:
                 self._set_error(TicErrorBits.COMMAND_TIMEOUT)
             self._step(dt)
 
@@ -176,8 +266,7 @@ class TicFirmware:
 
     def _step(self, dt: float) -> None:
         if not self.energized:
-            self._log_motion(0.0)
-            self.velocity = 0.0
+            self._stop()
         elif not self._can_move() or self.planning is PlanningMode.OFF and self.homing is None:
             self._velocity_towards(0.0, dt)  # soft errors decelerate to a hold
         elif self.homing is not None:
@@ -204,16 +293,25 @@ class TicFirmware:
 
     def _move(self, v: float, dt: float) -> None:
         if v > 0 and self.forward_limit() or v < 0 and self.reverse_limit():
-            v = 0.0  # a limit switch blocks motion towards it, abruptly
+            self._log_motion(0.0)
+            self.velocity = 0.0  # a limit switch blocks motion towards it, abruptly, where it trips
+            return
+        if not v and self.velocity:
+            self._stop()  # came to rest at the end of a ramp: on a whole microstep
+            return
         self._log_motion(v)
         self.velocity = v
         if v:
-            self.axis.physical += v * dt
+            self._advance_by(v * dt)
             self.last_step_time = self.now
 
     def _stop(self) -> None:
+        """An abrupt stop: a stepper rests on a whole microstep, so counter and mechanics do too."""
         self._log_motion(0.0)
         self.velocity = 0.0
+        rest = round(self.counter) - self.counter
+        if rest:
+            self._advance_by(rest)
 
     def _log_motion(self, v: float) -> None:
         """Intervals of motion, for checks such as 'one axis at a time'."""
@@ -224,12 +322,12 @@ class TicFirmware:
 
     def _position_step(self, dt: float) -> None:
         """Trapezoidal profile: the fastest speed from which the target can still be reached."""
-        d = self.target_position - (self.axis.physical - self.offset)
+        d = self.target_position - self.counter
         v = self.velocity
         slow = max(math.sqrt(2 * self._decel()) + self._decel() * dt, self.starting_speed / 10000.0)
         if v * d >= 0 and abs(d) <= abs(v) * dt + 0.5 and abs(v) <= slow:
             if not (d > 0 and self.forward_limit() or d < 0 and self.reverse_limit()):
-                self.axis.physical = self.offset + self.target_position
+                self._advance_by(d)  # the last fraction of a step: exactly on target
             self._log_motion(0.0)
             self.velocity = 0.0
             return
@@ -251,7 +349,7 @@ class TicFirmware:
             else:
                 self._log_motion(toward_sign * speed_towards)
                 self.velocity = toward_sign * speed_towards
-                self.axis.physical += self.velocity * dt
+                self._advance_by(self.velocity * dt)
         elif self.homing == "pause":
             if self.now >= self.homing_pause_until:
                 self.homing = "away"
@@ -259,12 +357,12 @@ class TicFirmware:
             if on_switch:
                 self._log_motion(-toward_sign * speed_away)
                 self.velocity = -toward_sign * speed_away
-                self.axis.physical += self.velocity * dt
+                self._advance_by(self.velocity * dt)
             else:
                 self._log_motion(0.0)
                 self.velocity = 0.0
                 self.homing = None
-                self.offset = self.axis.physical  # position 0 here
+                self.counter = 0.0  # position 0 here
                 self.position_uncertain = False
                 self.planning = PlanningMode.OFF
                 self.target_position = 0
@@ -300,7 +398,7 @@ class TicFirmware:
         elif cmd is Command.HALT_AND_SET_POSITION:
             self.homing = None
             self._stop()
-            self.offset = self.axis.physical - s32
+            self.counter = float(s32)
             self.planning, self.target_position = PlanningMode.OFF, s32
             self.position_uncertain = False
         elif cmd is Command.HALT_AND_HOLD:
@@ -335,12 +433,10 @@ class TicFirmware:
                 self._set_error(TicErrorBits.SAFE_START_VIOLATION)
         elif cmd in (Command.RESET, Command.REINITIALIZE):
             # Reinitialize is the USB form of Reset: settings reloaded, temporary changes gone,
-            # an abrupt halt, the position cleared and safe start entered again.
-            physical = self.axis.physical
+            # an abrupt halt, the position cleared and safe start entered again. The
+            # microcontroller keeps running: uptime goes on.
+            self._stop()
             self._power_on()
-            self.axis.physical = physical
-            self.offset = physical  # position counter back to 0
-            self.reset_cause = 0
         elif cmd is Command.CLEAR_DRIVER_ERROR:
             self.errors &= ~TicErrorBits.MOTOR_DRIVER_ERROR
         elif cmd is Command.SET_MAX_SPEED:
@@ -354,12 +450,10 @@ class TicFirmware:
         elif cmd is Command.SET_MAX_DECEL:
             self.max_decel = v32 if v32 == 0 else max(v32, 100)
         elif cmd is Command.SET_STEP_MODE:
-            allowed = T500_STEP_CODES if self.product == "T500" else (0, 1, 2, 3, 4, 5, 7, 8, 9)
-            if value in allowed:  # the T500 ignores modes it does not have
+            if value in STEP_CODES_BY_MODEL[self.product]:  # a mode the model lacks is ignored
                 self.step_mode = value
         elif cmd is Command.SET_CURRENT_LIMIT:
-            top = 32 if self.product == "T500" else 127
-            self.current_code = min(value, top)
+            self.current_code = min(value, max_current_code(self.product))  # clamped to the model's top
         elif cmd is Command.SET_DECAY_MODE:
             self.decay_mode = value
         elif cmd is Command.SET_SETTING:
@@ -408,3 +502,32 @@ class TicFirmware:
             digital_readings=0, step_mode=self.step_mode, current_limit_code=self.current_code,
             decay_mode=self.decay_mode, input_state=0,
         )
+
+    # ------------------------------------------------------------------ persistence
+
+    STATE = ("eeprom", "settings", "energized", "safe_start", "errors", "errors_occurred", "position_uncertain",
+             "counter", "velocity", "planning", "target_position", "target_velocity", "step_mode", "current_code",
+             "decay_mode", "starting_speed", "max_speed", "max_decel", "max_accel", "homing", "homing_forward",
+             "homing_pause_until", "last_step_time", "last_keepalive", "now", "reset_cause", "boot_time", "vin_mv")
+
+    def snapshot(self) -> dict:
+        """Everything the firmware and its mechanics hold, as JSON-able values."""
+        out = {"product": self.product, "axis": asdict(self)["axis"]}
+        for k in self.STATE:
+            v = getattr(self, k)
+            out[k] = v.hex() if isinstance(v, (bytes, bytearray)) else int(v) if isinstance(v, IntEnumType) else v
+        return out
+
+    @classmethod
+    def restore(cls, state: dict, clock: SimClock) -> "TicFirmware":
+        fw = cls(state["product"], clock, Axis(**state["axis"]))
+        for k in cls.STATE:
+            v = state[k]
+            if k in ("eeprom", "settings"):
+                v = bytearray.fromhex(v)
+            elif k == "planning":
+                v = PlanningMode(v)
+            elif k == "errors":
+                v = TicErrorBits(v)
+            setattr(fw, k, v)
+        return fw

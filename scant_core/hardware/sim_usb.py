@@ -30,6 +30,7 @@ class FakeTicDevice:
     unplug_after_transfers: int | None = None
     timeout_next: int = 0  # this many next transfers time out
     stall_next: int = 0  # this many next transfers stall
+    bcd_device: int = 0x0109  # the firmware version, as the USB device release
 
     @property
     def product_id(self) -> int:
@@ -45,7 +46,7 @@ class _DeviceDescriptor:
         self.bLength, self.bDescriptorType, self.bcdUSB = 18, 1, 0x0200
         self.bDeviceClass, self.bDeviceSubClass, self.bDeviceProtocol = 0xEF, 2, 1
         self.bMaxPacketSize0 = 64
-        self.idVendor, self.idProduct, self.bcdDevice = 0x1FFB, dev.product_id, 0x0100
+        self.idVendor, self.idProduct, self.bcdDevice = 0x1FFB, dev.product_id, dev.bcd_device
         self.iManufacturer, self.iProduct, self.iSerialNumber = 1, 2, 3
         self.bNumConfigurations = 1
         self.bus, self.address = dev.bus, dev.address
@@ -70,6 +71,7 @@ class FakeUsbBackend(usb.backend.IBackend):
     def __init__(self, devices: list[FakeTicDevice] | None = None):
         self.devices: list[FakeTicDevice] = list(devices or [])
         self.set_configuration_calls = 0
+        self.on_command = None  # called after every OUT request
 
     def add(self, firmware: TicFirmware, serial_number: str) -> FakeTicDevice:
         dev = FakeTicDevice(firmware, serial_number, address=len(self.devices) + 2)
@@ -142,6 +144,8 @@ class FakeUsbBackend(usb.backend.IBackend):
         if bmRequestType == 0x40:
             if not dev.firmware.control_out(bRequest, wValue, wIndex):
                 raise _usb_error("Pipe error", -9, errno.EPIPE)
+            if self.on_command is not None:
+                self.on_command(bRequest)
             return 0
         if bmRequestType == 0xC0:
             block = dev.firmware.control_in(bRequest, wValue, wIndex, len(data))

@@ -47,6 +47,9 @@ from .tic_protocol import (
     STEP_MODE_CODES,
     T500_CURRENT_MA,
     T500_STEP_CODES,
+    STEP_CODES_BY_MODEL,
+    MAX_CURRENT_MA,
+    max_current_code,
     VARIABLES_SIZE,
     VENDOR_ID,
     Command,
@@ -67,7 +70,7 @@ __all__ = [
     # tic_protocol
     "VENDOR_ID", "PRODUCTS", "REQ_OUT", "REQ_IN", "VARIABLES_SIZE", "Command", "OperationState", "MiscFlags",
     "TicErrorBits", "PlanningMode", "Setting", "STEP_MODE_CODES", "MICROSTEPS_BY_CODE", "T500_STEP_CODES",
-    "T500_CURRENT_MA", "MAX_SPEED", "MIN_ACCEL", "current_code", "current_ma", "step_mode_code",
+    "T500_CURRENT_MA", "STEP_CODES_BY_MODEL", "MAX_CURRENT_MA", "max_current_code", "MAX_SPEED", "MIN_ACCEL", "current_code", "current_ma", "step_mode_code",
     # tic_errors
     "TicError", "TicPermissionError", "TicUnpluggedError", "TicTimeoutError", "TicStallError",
     "LibUsbMissingError", "TicNotFoundError", "TicFaultError", "TicLimitError", "TicMotionTimeoutError",

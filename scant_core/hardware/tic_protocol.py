@@ -101,33 +101,58 @@ class Setting(IntEnum):
     HOMING_SPEED_AWAY = 0x65  # u32
 
 
-# Step-mode codes by microsteps per full step.
+# Step-mode codes by microsteps per full step (code 6 is the T249's "2 (100 %)" half step).
 STEP_MODE_CODES = {1: 0, 2: 1, 4: 2, 8: 3, 16: 4, 32: 5, 64: 7, 128: 8, 256: 9}
 MICROSTEPS_BY_CODE = {v: k for k, v in STEP_MODE_CODES.items()}
+MICROSTEPS_BY_CODE[6] = 2
 T500_STEP_CODES = (0, 1, 2, 3)
+# The codes each model accepts (Pololu's user's guide, section 5.6); others are ignored, so a
+# driver reads 0x49 back.
+STEP_CODES_BY_MODEL = {
+    "T500": T500_STEP_CODES, "T834": (0, 1, 2, 3, 4, 5), "T825": (0, 1, 2, 3, 4, 5), "N825": (0, 1, 2, 3, 4, 5),
+    "T249": (0, 1, 2, 3, 4, 5, 6), "36v4": (0, 1, 2, 3, 4, 5, 7, 8, 9),
+}
 # The T500's current limit is non-linear: code -> mA.
 T500_CURRENT_MA = (0, 1, 174, 343, 495, 634, 762, 880, 990, 1092, 1189, 1281, 1368, 1452, 1532, 1611, 1687,
                    1762, 1835, 1909, 1982, 2056, 2131, 2207, 2285, 2366, 2451, 2540, 2634, 2734, 2843, 2962, 3093)
+# The largest current limit each model takes, in mA (Pololu's tic.h maxima); the Tic clamps
+# larger codes to these.
+MAX_CURRENT_MA = {"T500": 3093, "T834": 3456, "T825": 3968, "N825": 3968, "T249": 4480, "36v4": 9095}
+# The 36v4's codes are about 71.6 mA apart (9095 mA at code 127).
+_CURRENT_UNIT_MA = {"T249": 40.0, "36v4": 9095 / 127}
 
 MAX_SPEED = 500_000_000  # microsteps per 10,000 s
 MIN_ACCEL = 100  # microsteps per 100 s^2
+
+
+def _unit_ma(product: str) -> float:
+    return _CURRENT_UNIT_MA.get(product, 32.0)
+
+
+def max_current_code(product: str) -> int:
+    if product == "T500":
+        return len(T500_CURRENT_MA) - 1
+    return min(int(MAX_CURRENT_MA[product] / _unit_ma(product) + 1e-9), 127)
 
 
 def current_code(product: str, milliamps: float) -> int:
     """The largest current-limit code whose current does not exceed ``milliamps``."""
     if milliamps < 0:
         raise ValueError(f"current limit must be >= 0 mA (got {milliamps})")
+    if product not in MAX_CURRENT_MA:
+        raise ValueError(f"unknown Tic model {product!r}")
+    if milliamps > MAX_CURRENT_MA[product]:
+        raise ValueError(f"the Tic {product} takes at most {MAX_CURRENT_MA[product]} mA (asked for {milliamps:g})")
     if product == "T500":
-        code = max(i for i, ma in enumerate(T500_CURRENT_MA) if ma <= milliamps)
-        return code
-    unit = 40 if product == "T249" else 32
-    return min(int(milliamps // unit), 127)
+        return max(i for i, ma in enumerate(T500_CURRENT_MA) if ma <= milliamps)
+    return min(int(milliamps / _unit_ma(product) + 1e-9), max_current_code(product))
 
 
 def current_ma(product: str, code: int) -> int:
+    """The current a code gives on a model, in mA (as the Tic reports it back in 0x4A)."""
     if product == "T500":
         return T500_CURRENT_MA[min(code, len(T500_CURRENT_MA) - 1)]
-    return code * (40 if product == "T249" else 32)
+    return int(round(min(code, max_current_code(product)) * _unit_ma(product)))
 
 
 def step_mode_code(product: str, microsteps: int) -> int:
@@ -135,6 +160,8 @@ def step_mode_code(product: str, microsteps: int) -> int:
     if microsteps not in STEP_MODE_CODES:
         raise ValueError(f"1/{microsteps} stepping does not exist (allowed: {sorted(STEP_MODE_CODES)})")
     code = STEP_MODE_CODES[microsteps]
-    if product == "T500" and code not in T500_STEP_CODES:
-        raise ValueError(f"the Tic T500 supports full to 1/8 stepping only (asked for 1/{microsteps})")
+    allowed = STEP_CODES_BY_MODEL.get(product, ())
+    if code not in allowed:
+        top = max(MICROSTEPS_BY_CODE[c] for c in allowed) if allowed else 1
+        raise ValueError(f"the Tic {product} supports full to 1/{top} stepping only (asked for 1/{microsteps})")
     return code

@@ -71,6 +71,12 @@ class PyUsbTransport:
     def name(self) -> str:
         return f"Tic {self.product} #{self.serial_number}"
 
+    @property
+    def firmware_version(self) -> str:
+        """The firmware version, which a Tic reports as its USB device release (bcdDevice)."""
+        bcd = int(getattr(self.device, "bcdDevice", 0) or 0)
+        return f"{bcd >> 8:x}.{bcd & 0xFF:02x}"
+
     def control_out(self, request: int, value: int = 0, index: int = 0) -> None:
         import usb.core
 

@@ -2,10 +2,14 @@
 
 Setters return the value the camera actually applied (cameras round,
 clamp or ignore); callers record that value, never the one they asked for.
+``open()`` applies the configuration's camera settings (:meth:`Camera.apply_settings`)
+when the camera was made from one, and logs ONE warning naming what it had to ignore;
+every capture carries ``metadata["camera_settings"]``, what the camera reported then.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -51,6 +55,43 @@ class Frame:
     # Some cameras hand over an encoded file (a DSLR's JPEG); kept byte for byte.
     encoded: bytes | None = None
     encoded_suffix: str | None = None
+    # A RAW file of the same exposure (RAW+JPEG, or RAW only), also kept byte for byte.
+    encoded_raw: bytes | None = None
+    encoded_raw_suffix: str | None = None
+
+
+log = logging.getLogger("scant.camera")
+
+
+@dataclass
+class AppliedSettings:
+    """What the camera reported after each setting was applied (``values``, keyed as the manifest's
+    ``camera_settings``), and the configuration keys it could not apply, each with why (``ignored``)."""
+
+    values: dict = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)
+
+    def attempt(self, key: str, setting: str, call) -> None:
+        """``values[key] = call()``; a :class:`CameraUnsupported` puts ``setting`` on the ignored list."""
+        try:
+            self.values[key] = call()
+        except CameraUnsupported as exc:
+            reason = str(exc).partition(": ")[2] or str(exc)
+            self.ignore(setting, reason)
+
+    def ignore(self, setting: str, reason: str) -> None:
+        self.ignored.append(f"{setting} ({reason})")
+
+    def warning(self, camera: str) -> str | None:
+        if not self.ignored:
+            return None
+        return f"{camera}: ignored {len(self.ignored)} setting(s): " + "; ".join(self.ignored)
+
+    def warn(self, camera: str) -> "AppliedSettings":
+        """Log the one warning line (printed as it is by the CLI's default logging)."""
+        if self.ignored:
+            log.warning(self.warning(camera))
+        return self
 
 
 class Camera(Protocol):
@@ -71,3 +112,11 @@ class Camera(Protocol):
     def set_gain(self, db: float) -> float: ...
 
     def set_white_balance(self, red: float, blue: float) -> tuple[float, float]: ...
+
+    def apply_settings(self, camera_config) -> AppliedSettings:
+        """Apply every setting of a :class:`~scant_core.config.CameraConfig` the camera has; read each back."""
+        ...
+
+    def settings(self) -> dict:
+        """What the camera reports now (the manifest's ``camera_settings``)."""
+        ...
