@@ -264,6 +264,51 @@ def reconstruction_figures() -> list[Path]:
     return [main, cams_fig]
 
 
+def selftest_backlash_figure() -> Path:
+    """The self-test's focus sweeps from both sides, on a rail without play and with 1.2 mm of it."""
+    import tempfile
+
+    from scant_core.hardware.selftest import SelftestOptions, run_selftest
+    from scant_core.hardware.simulated import SimulatedScannerRig
+
+    cfg = demo_config()
+    cfg.camera.width_px, cfg.camera.height_px = 512, 384
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    panels = []
+    for play in (0.0, 1.2):
+        rig = SimulatedScannerRig(cfg.hardware)
+        rig.firmware("z").axis.backlash = play * cfg.hardware.z.microsteps_per_unit
+        with tempfile.TemporaryDirectory() as tmp:
+            rep = run_selftest(rig.scanner(), rig.camera(cfg), cfg, Path(tmp), SelftestOptions(backlash_points=13))
+        check = next(c for c in rep.checks if c.name.startswith("z: backlash"))
+        zs, scores = check.values["sweep_mm"], check.values["scores"]
+        w, h, m = 520, 300, 40
+        img = np.full((h, w, 3), 255, np.uint8)
+        lo = min(min(v) for v in scores.values())
+        hi = max(max(v) for v in scores.values())
+
+        def px(z, v):
+            return (int(m + (z - zs[0]) / (zs[-1] - zs[0]) * (w - 2 * m)),
+                    int(h - m - (v - lo) / (hi - lo + 1e-9) * (h - 2 * m - 30)))
+
+        for side, colour in (("from below", (0, 90, 200)), ("from above", (200, 60, 0))):
+            pts = np.array([px(z, v) for z, v in zip(zs, scores[side])], np.int32)
+            cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+            c = check.values["peaks_mm"][side]
+            cv2.line(img, (px(c, lo)[0], h - m), (px(c, lo)[0], 40), colour, 1, cv2.LINE_AA)
+            cv2.putText(img, f"{side}: centre {c:.2f} mm", (m, 52 if side == "from below" else 70),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        cv2.line(img, (m, h - m), (w - m, h - m), (0, 0, 0), 1)
+        cv2.putText(img, f"Z {zs[0]:.1f} .. {zs[-1]:.1f} mm; focus score (variance of the Laplacian)", (m, h - 14),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        verdict = "pass" if check.passed else "FAIL"
+        panels.append(label(img, f"rail play {play:.1f} mm: measured {abs(check.values['backlash_mm']):.2f} mm, "
+                                 f"{verdict}"))
+    path = OUT / "selftest-backlash.jpg"
+    cv2.imwrite(str(path), np.hstack(panels)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return path
+
+
 def carving_figure(project: Path | None = None) -> Path:
     """Cross-sections through the truth, the model without free-space carving, and with it.
 
@@ -311,7 +356,7 @@ if __name__ == "__main__":
     which = {a for a in sys.argv[1:] if not a.startswith("/")}
     paths = [Path(a) for a in sys.argv[1:] if a.startswith("/")]
     figures = {"synthetic": synthetic_stack_figure, "dof": depth_of_field_figure, "stacking": stacking_figure,
-               "masking": masking_figure, "reconstruction": reconstruction_figures,
+               "masking": masking_figure, "reconstruction": reconstruction_figures, "selftest": selftest_backlash_figure,
                "carving": lambda: carving_figure(paths[0] if paths else None)}
     for name, make in figures.items():
         if (not which and name != "carving") or name in which:

@@ -27,8 +27,11 @@ def by_name(report):
 
 
 def test_selftest_cli_passes_on_the_simulated_scanner_and_writes_its_report(tmp_path):
-    done = subprocess.run([str(SCANT), "selftest", "--simulate", "--out", str(tmp_path), "--json"],
-                          capture_output=True, text=True, timeout=600)
+    from scant_core.config import save_config
+
+    cfg = save_config(small_config(), tmp_path / "scan.yaml")
+    done = subprocess.run([str(SCANT), "selftest", "--simulate", "--config", str(cfg), "--out", str(tmp_path),
+                           "--json"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     doc = json.loads(done.stdout)
     saved = json.loads((tmp_path / "selftest.json").read_text())
@@ -92,10 +95,11 @@ def test_backlash_is_measured_with_the_camera(tmp_path):
 
 def test_z_backlash_is_found_by_the_focus_sweeps(tmp_path):
     cfg = small_config()
+    cfg.camera.width_px, cfg.camera.height_px = 512, 384  # at 256 x 192 the focus curve is too flat to place
     rig = SimulatedScannerRig(cfg.hardware)
     z = cfg.hardware.z
     rig.firmware("z").axis.backlash = 1.2 * z.microsteps_per_unit  # 1.2 mm of play in the focus rail
-    report = run_selftest(rig.scanner(), rig.camera(cfg), cfg, tmp_path, SelftestOptions(backlash_points=9))
+    report = run_selftest(rig.scanner(), rig.camera(cfg), cfg, tmp_path)
     check = by_name(report)["z: backlash (focus from both sides)"]
     assert not check.passed
     assert abs(abs(check.values["backlash_mm"]) - 1.2) < 0.3, check.values

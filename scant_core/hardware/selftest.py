@@ -45,8 +45,8 @@ class SelftestOptions:
     repeats: int = 3
     repeat_tolerance_steps: int = 4  # spread of the switch's trip point over the short approaches
     lost_steps_tolerance: int = 8  # shift of the trip point after a long, fast excursion
-    backlash_span_mm: float | None = None  # the fine focus sweep: +- this (default the scan's Z step)
-    backlash_points: int = 9
+    backlash_span_mm: float | None = None  # the fine focus sweep: +- this (default twice the scan's Z step)
+    backlash_points: int = 13
 
 
 @dataclass
@@ -141,10 +141,10 @@ def _peak(zs: list[float], scores: list[float]) -> float:
     return zs[i]
 
 
-def _centroid(zs: list[float], scores: list[float]) -> float:
-    """The focus curve's centre of mass above its floor: a whole specimen's curve is broad and
+def _centroid(zs: list[float], scores: list[float], floor: float) -> float:
+    """The focus curve's centre of mass above the floor: a whole specimen's curve is broad and
     bumpy, so its arg-max jumps between bumps, but the whole curve shifts by the backlash."""
-    w = np.asarray(scores) - min(scores)
+    w = np.clip(np.asarray(scores) - floor, 0, None)
     return float(np.sum(np.asarray(zs) * w) / np.sum(w)) if w.sum() > 0 else float(np.mean(zs))
 
 
@@ -170,19 +170,22 @@ def _backlash_check(scanner: Scanner, camera, config: ScanConfig, opts: Selftest
     # Coarse over the scan's Z range to find the sharpest plane, then fine through it from each side.
     coarse = sorted(plan)
     centre = _peak(coarse, _sweep(scanner, camera, coarse, settle))
-    span = opts.backlash_span_mm or step
+    span = opts.backlash_span_mm or 2 * step  # wide enough for both curves to fall off inside it
     lo, hi = config.hardware.z.soft_min, config.hardware.z.soft_max
     fine = [float(v) for v in np.linspace(centre - span, centre + span, opts.backlash_points)
             if (lo is None or v >= lo) and (hi is None or v <= hi)]
-    peaks = {"from below": _centroid(fine, _sweep(scanner, camera, fine, settle)),
-             "from above": _centroid(fine, _sweep(scanner, camera, fine[::-1], settle)[::-1])}
+    scores = {"from below": _sweep(scanner, camera, fine, settle),
+              "from above": _sweep(scanner, camera, fine[::-1], settle)[::-1]}
+    floor = min(min(sc) for sc in scores.values())  # one floor for both: a shifted curve keeps its shape
+    peaks = {side: _centroid(fine, sc, floor) for side, sc in scores.items()}
     backlash = peaks["from below"] - peaks["from above"]
     allowed = step / 4
     return Check("z: backlash (focus from both sides)", abs(backlash) <= allowed,
                  f"the focus peaks {abs(backlash):.3f} mm apart approached from below and from above (allowed "
                  f"{allowed:.3f} mm, a quarter of the scan's Z step)",
                  {"backlash_mm": round(backlash, 4), "peaks_mm": {k: round(v, 4) for k, v in peaks.items()},
-                  "sweep_mm": [round(v, 4) for v in fine]})
+                  "sweep_mm": [round(v, 4) for v in fine],
+                  "scores": {k: [round(v, 3) for v in sc] for k, sc in scores.items()}})
 
 
 def _camera_check(camera, config: ScanConfig) -> Check:
