@@ -159,7 +159,8 @@ class ScannerGeometry(_Model):
 
     pupil_distance: PupilDistance = PupilDistance()
     calibrated: bool = Field(
-        True, description="False when the geometry is a default guess (e.g. after import-reference)."
+        False, description="True only after a calibration measured it (scant calibrate); stacking trusts the "
+        "slices' magnifications only then. The synthetic ideal scanner's geometry is exact, so its demo sets it."
     )
 
 
@@ -438,6 +439,8 @@ class SimulationOptions(_Model):
 
     scene: Literal["arthropod", "gauge_blocks"] = "arthropod"
     seed: int = 0
+    scanner: Literal["ideal", "realistic"] = "ideal"  # realistic: synthetic/imperfections.py, drawn per seed
+    scanner_seed: int | None = None  # the imperfections' seed (default: seed)
     length_mm: Annotated[float, Field(gt=1, le=80)] = 20.0
     wings: bool = True
     full_well_e: Annotated[float, Field(gt=10, le=1e6)] = 12000.0

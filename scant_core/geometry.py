@@ -17,7 +17,7 @@ point of a W x H image is (W/2, H/2).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,43 +39,74 @@ def rot_z(deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+NO_DISTORTION = np.zeros(5)
+
+
+def distort(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Normalised image coordinates through OpenCV's radial-tangential model (k1, k2, p1, p2, k3)."""
+    k1, k2, p1, p2, k3 = dist
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def undistort(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """The inverse of :func:`distort`, by fixed-point iteration (as OpenCV's undistortPoints)."""
+    xy = np.array(xy_d, float)
+    for _ in range(iterations):
+        xy = xy - (distort(xy, dist) - xy_d)
+    return xy
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
-    """A pinhole camera at the entrance pupil, world = specimen frame (mm)."""
+    """A pinhole camera at the entrance pupil, world = specimen frame (mm), with OpenCV's
+    radial-tangential lens distortion (``dist`` = k1, k2, p1, p2, k3; zeros: none)."""
 
     K: np.ndarray  # 3x3 intrinsics in pixels
     R: np.ndarray  # 3x3 world -> camera
     t: np.ndarray  # 3, world -> camera translation (mm)
     width: int
     height: int
+    dist: np.ndarray = field(default_factory=lambda: NO_DISTORTION.copy())
 
     @property
     def center(self) -> np.ndarray:
         """Camera centre in world coordinates."""
         return -self.R.T @ self.t
 
+    @property
+    def distorted(self) -> bool:
+        return bool(np.any(np.asarray(self.dist) != 0))
+
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (N, 2) and camera depth (N,) of world points (N, 3)."""
         pc = points @ self.R.T + self.t
         z = pc[:, 2]
-        uv = pc[:, :2] / z[:, None] * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
+        xy = pc[:, :2] / z[:, None]
+        if self.distorted:
+            xy = distort(xy, np.asarray(self.dist, float))
+        uv = xy * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
         return uv, z
+
+    def rays_camera(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Unit camera-frame ray directions through pixel centres (undistorted)."""
+        xy = np.stack([(cols + 0.5 - self.K[0, 2]) / self.K[0, 0], (rows + 0.5 - self.K[1, 2]) / self.K[1, 1]],
+                      axis=-1)
+        if self.distorted:
+            xy = undistort(xy, np.asarray(self.dist, float))
+        d = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
     def pixel_rays(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Unit world-frame ray directions through pixel centres."""
-        d = np.stack(
-            [
-                (cols + 0.5 - self.K[0, 2]) / self.K[0, 0],
-                (rows + 0.5 - self.K[1, 2]) / self.K[1, 1],
-                np.ones(np.shape(rows)),
-            ],
-            axis=-1,
-        )
-        d /= np.linalg.norm(d, axis=-1, keepdims=True)
-        return d @ self.R  # camera -> world is R^T; row vectors: d @ R
+        return self.rays_camera(np.asarray(rows, float), np.asarray(cols, float)) @ self.R  # camera -> world: R^T
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "width": self.width,
             "height": self.height,
             "K": self.K.tolist(),
@@ -83,6 +114,9 @@ class PinholeCamera:
             "t": self.t.tolist(),
             "center": self.center.tolist(),
         }
+        if self.distorted:
+            out["dist"] = [float(v) for v in self.dist]  # OpenCV order: k1, k2, p1, p2, k3
+        return out
 
 
 def intrinsics(camera: CameraConfig) -> np.ndarray:

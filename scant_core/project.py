@@ -255,6 +255,11 @@ class ProjectPaths:
     def gt_cameras(self) -> Path:
         return self.ground_truth / "cameras.json"
 
+    @property
+    def gt_scanner(self) -> Path:
+        """The synthetic scanner's true imperfections (all zero for the ideal gimbal)."""
+        return self.ground_truth / "scanner.json"
+
 
 def _tmp_for(path: Path) -> Path:
     return path.with_name(f".{path.stem}.partial{path.suffix}")

@@ -16,12 +16,13 @@ def cmd_demo(args) -> int:
     from ..synthetic.demo import demo_config, demo_model  # the renderer and trimesh: only for the demo
     from ..synthetic.scan import WRITTEN_WHERE, simulate_scan
 
-    cfg = load_config(args.config) if args.config else demo_config(args.quick, args.seed, args.scene)
+    cfg = load_config(args.config) if args.config else demo_config(args.quick, args.seed, args.scene, args.scanner)
     if args.config and args.seed is not None:
         cfg.simulation.seed = args.seed
     out_dir = Path(args.out)
     n = len(cfg.views()) * len(cfg.slices())
-    console.print(f"scanning a simulated {cfg.simulation.scene.replace('_', ' ')} on the simulated scanner "
+    console.print(f"scanning a simulated {cfg.simulation.scene.replace('_', ' ')} on the {cfg.simulation.scanner} "
+                  "simulated scanner "
                   f"({len(cfg.views())} views x {len(cfg.slices())} slices, {cfg.camera.width_px} x "
                   f"{cfg.camera.height_px}) into {out_dir}", highlight=False)
     with Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -63,6 +64,9 @@ def add_parsers(sub) -> None:
     d.add_argument("--quick", action="store_true", help="a small scan that finishes in well under a minute")
     d.add_argument("--seed", type=int, default=None)
     d.add_argument("--scene", choices=["arthropod", "gauge_blocks"], default="arthropod")
+    d.add_argument("--scanner", choices=["ideal", "realistic"], default="ideal",
+                   help="the ideal gimbal, or one with a real scanner's imperfections drawn per seed (principal "
+                   "point, distortion, axis offsets and tilts, backlash, flicker; ground_truth/scanner.json)")
     d.add_argument("--config", help="render this scan.yaml instead of the demo plan")
     d.add_argument("--workers", type=int, default=1, help="processes rendering the ground truth while scanning")
     d.add_argument("--overwrite", action="store_true", help="replace a scan already in --out")

@@ -30,6 +30,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from ..config import ScanConfig
 from ..geometry import PinholeCamera, circle_of_confusion_px, gimbal_camera
+from .imperfections import ScannerImperfections
 from .specimen import Specimen, make_scene
 
 VIGNETTING = 0.22  # fall-off at the image corner
@@ -70,11 +71,15 @@ class SyntheticCamera:
         self._background = self._dome_background()
         self._vignette = self._vignetting()
         self._rays_cam: dict = {}
+        self.imperfections = ScannerImperfections.for_config(config)
 
     # ------------------------------------------------------------------ geometry
 
     def camera(self, x_deg: float, y_deg: float, z_mm: float) -> PinholeCamera:
-        return gimbal_camera(self.config, x_deg, y_deg, z_mm)
+        """The true camera: the ideal gimbal's, or the realistic scanner's (``simulation.scanner``)."""
+        if self.imperfections.ideal:
+            return gimbal_camera(self.config, x_deg, y_deg, z_mm)
+        return self.imperfections.camera(self.config, x_deg, y_deg, z_mm)
 
     def _footprint(self, cam: PinholeCamera) -> tuple[int, int, int, int] | None:
         """Pixel box (r0, r1, c0, c1) that holds the projected specimen, or None."""
@@ -91,12 +96,10 @@ class SyntheticCamera:
 
     def _pixel_rays_cam(self, cam: PinholeCamera) -> np.ndarray:
         """Unit camera-frame rays through every pixel centre (same K for every capture)."""
-        key = (cam.width, cam.height, tuple(cam.K.ravel()))
+        key = (cam.width, cam.height, tuple(cam.K.ravel()), tuple(np.asarray(cam.dist, float)))
         if key not in self._rays_cam:
             rows, cols = np.mgrid[0:cam.height, 0:cam.width]
-            d = np.stack([(cols + 0.5 - cam.K[0, 2]) / cam.K[0, 0], (rows + 0.5 - cam.K[1, 2]) / cam.K[1, 1],
-                          np.ones(rows.shape)], axis=-1)
-            self._rays_cam = {key: (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)}
+            self._rays_cam = {key: cam.rays_camera(rows.astype(float), cols.astype(float)).astype(np.float32)}
         return self._rays_cam[key]
 
     def _cast(self, cam: PinholeCamera, rows: np.ndarray, cols: np.ndarray, box=None):
@@ -365,7 +368,10 @@ class SyntheticCamera:
     def capture(self, x_deg: float, y_deg: float, z_mm: float, rng: np.random.Generator | None = None) -> Capture:
         """A raw capture: defocused, noisy (when ``rng`` is given), quantised RGB."""
         tr = self.trace(self.camera(x_deg, y_deg, z_mm))
-        return Capture(self.expose(self.defocus(tr), rng), tr, z_mm)
+        light = self.defocus(tr)
+        if rng is not None and self.imperfections.flicker:
+            light = light * self.imperfections.exposure_factor(rng)  # the light source's flicker
+        return Capture(self.expose(light, rng), tr, z_mm)
 
     def all_in_focus(self, x_deg: float, y_deg: float, z_mm: float) -> Capture:
         """Ground truth: the same view with everything in focus and no noise."""

@@ -8,11 +8,16 @@ from typing import Callable
 from ..config import ScanConfig
 
 
-def demo_config(quick: bool, seed: int, scene: str) -> ScanConfig:
-    """The demo scan: 24 views x 11 slices at 1024 x 768, or a small quick one."""
+def demo_config(quick: bool, seed: int, scene: str, scanner: str = "ideal") -> ScanConfig:
+    """The demo scan: 24 views x 11 slices at 1024 x 768, or a small quick one, on the ideal or the
+    realistic synthetic scanner."""
     cfg = ScanConfig(project_name="demo_specimen")
     cfg.simulation.seed = seed
     cfg.simulation.scene = scene
+    cfg.simulation.scanner = scanner
+    # The ideal scanner's geometry is exact: its own calibration. The realistic one is uncalibrated
+    # until `scant calibrate` or self-calibration measures it.
+    cfg.hardware.geometry.calibrated = scanner == "ideal"
     cfg.camera.gamma = 0.6
     cfg.camera.exposure_us = 30000.0
     if quick:

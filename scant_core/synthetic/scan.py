@@ -32,6 +32,7 @@ from ..geometry import focus_plane_offset, reference_slice
 from ..meshio import write_labelled_ply
 from ..project import Manifest, ProjectPaths, parse_view_name, slice_name, view_name, write_image, write_json
 from .camera import SyntheticCamera
+from .imperfections import ScannerImperfections
 
 Progress = Callable[[int, int, str], None]
 
@@ -105,6 +106,8 @@ def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPa
     sp = sc.specimen
     write_labelled_ply(paths.gt_mesh, sp.vertices, sp.faces, sp.labels, sp.label_names)
     write_json(paths.gt_specimen, {"labels": sp.label_names, **sp.info})
+    # The true scanner: what calibration and self-calibration are scored against.
+    write_json(paths.gt_scanner, {"scanner": config.simulation.scanner, **sc.imperfections.to_dict()})
     write_json(paths.gt_cameras, {
         "units": "mm",
         "frame": "specimen: pin along +Z through the rotation centre (origin)",
@@ -167,6 +170,13 @@ def _pool(config: ScanConfig, workers: int) -> cf.ProcessPoolExecutor:
 # --------------------------------------------------------------------------- through the scanner
 
 
+def _true_pose(record: dict) -> tuple[float, float, float]:
+    t = record.get("simulated_true_pose")
+    if t is not None:
+        return t["x_deg"], t["y_deg"], t["z_mm"]
+    return record["x_actual_deg"], record["y_actual_deg"], record["z_actual_mm"]
+
+
 def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = None, overwrite: bool = False,
                   gt_workers: int = 1) -> SyntheticScanResult:
     """Scan the synthetic specimen through the simulated Tics and camera, then add the ground truth."""
@@ -181,8 +191,8 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
 
         def ground_truth(view: str, files: list[Path]) -> None:
             x, y = parse_view_name(view)
-            actual = {r["z_mm"]: (r["x_actual_deg"], r["y_actual_deg"], r["z_actual_mm"])
-                      for r in Manifest(paths.manifest).read() if r["view"] == view}
+            # Where the mechanics really were (backlash: not always where the Tics count).
+            actual = {r["z_mm"]: _true_pose(r) for r in Manifest(paths.manifest).read() if r["view"] == view}
             entries[view] = pool.submit(_gt_in_worker, str(paths.root), x, y, actual).result()
 
         def events(e) -> None:
@@ -192,6 +202,9 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
         from ..pipeline import view_stages
 
         rig = SimulatedScannerRig(config.hardware)
+        play = ScannerImperfections.for_config(config).backlash
+        for axis in ("x", "y", "z"):  # the realistic scanner's backlash lives in the mechanics
+            rig.firmware(axis).axis.backlash = play[axis] * getattr(config.hardware, axis).microsteps_per_unit
         processing = config.stacking.enabled or config.masking.enabled
         stages = [ground_truth] + ([view_stages(paths.root, config)] if processing else [])
         processor = ViewProcessor(stages, workers=gt_workers, max_pending=4)

@@ -1,0 +1,100 @@
+"""The realistic synthetic scanner: imperfections like a real scanner's, the true cameras in the ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from scant_core.config import ScanConfig
+from scant_core.geometry import gimbal_camera, undistort, distort
+from scant_core.synthetic.imperfections import ScannerImperfections
+
+
+def test_without_imperfections_it_is_the_ideal_gimbal():
+    cfg = ScanConfig()
+    ideal = ScannerImperfections()
+    for x, y, z in [(0, 0, -50), (30, 45, -40), (-30, 200, -60)]:
+        a, b = ideal.camera(cfg, x, y, z), gimbal_camera(cfg, x, y, z)
+        assert np.allclose(a.R, b.R, atol=1e-12) and np.allclose(a.t, b.t, atol=1e-9) and np.allclose(a.K, b.K)
+        assert not a.distorted
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_drawn_imperfections_stay_within_a_real_scanners_magnitudes(seed):
+    cfg = ScanConfig()
+    imp = ScannerImperfections.draw(seed)
+    assert abs(imp.focal_scale - 1) <= 0.03
+    assert max(abs(v) for v in imp.principal_offset) <= 0.04
+    assert np.hypot(*imp.pin_offset_mm) <= 1.0 + 1e-9 and np.hypot(*imp.x_axis_tilt_deg) <= 1.5 + 1e-9
+    assert np.hypot(*imp.rail_tilt_deg) <= 0.5 + 1e-9
+    assert all(v > 0 for v in imp.backlash.values()) and 0 < imp.flicker < 0.05
+    # The optical axis misses the rotation centre by at most 2 deg (plus what the axis offsets add).
+    cam = imp.camera(cfg, 0.0, 0.0, -50.0)
+    to_centre = -cam.center / np.linalg.norm(cam.center)
+    axis = cam.R.T @ np.array([0.0, 0.0, 1.0])
+    miss = np.degrees(np.arccos(np.clip(axis @ to_centre, -1, 1)))
+    assert miss <= 2.0 + np.degrees(1.0 / np.linalg.norm(cam.center)) + 0.1
+    # And far enough from ideal to matter: centres off by more than 0.5 % somewhere on the sphere.
+    errs = [np.linalg.norm(imp.camera(cfg, x, y, -50).center - gimbal_camera(cfg, x, y, -50).center)
+            for x in (-30, 0, 30) for y in range(0, 360, 45)]
+    assert max(errs) / np.linalg.norm(cam.center) > 0.005
+
+
+def test_distortion_round_trips():
+    dist = np.array(ScannerImperfections.draw(3).dist)
+    xy = np.random.default_rng(0).uniform(-0.2, 0.2, (100, 2))
+    assert np.abs(undistort(distort(xy, dist), dist) - xy).max() < 1e-9
+
+
+def test_the_renderer_draws_through_the_true_distorted_camera():
+    """A specimen vertex projected through the true camera lands on the rendered silhouette."""
+    from scant_core.synthetic.camera import SyntheticCamera
+
+    cfg = ScanConfig()
+    cfg.camera.width_px, cfg.camera.height_px = 320, 240
+    cfg.simulation.scanner = "realistic"
+    cfg.simulation.seed = 5
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    sc = SyntheticCamera(cfg)
+    cam = sc.camera(20.0, 60.0, -50.0)
+    assert cam.distorted and abs(cam.K[0, 2] - 160) > 0.1
+    mask, depth, _ = sc.coverage(cam, samples=2)
+    uv, z = cam.project(sc.specimen.vertices)
+    inside = (uv[:, 0] >= 1) & (uv[:, 0] < 319) & (uv[:, 1] >= 1) & (uv[:, 1] < 239)
+    cols, rows = uv[inside].astype(int).T
+    assert mask[rows, cols].mean() > 0.98
+    # The ideal camera's projection of the same vertices misses the silhouette noticeably more.
+    ideal = gimbal_camera(cfg, 20.0, 60.0, -50.0)
+    uv2, _ = ideal.project(sc.specimen.vertices)
+    ok = (uv2[:, 0] >= 1) & (uv2[:, 0] < 319) & (uv2[:, 1] >= 1) & (uv2[:, 1] < 239)
+    c2, r2 = uv2[ok].astype(int).T
+    assert mask[r2, c2].mean() < mask[rows, cols].mean() - 0.02
+
+
+def test_a_realistic_scan_records_the_true_scanner_and_ideal_poses_miss_it(tmp_path):
+    from scant_core.evaluate import camera_errors
+    from scant_core.poses import estimate_poses, export_poses, load_cameras_json
+    from scant_core.project import Manifest, ProjectPaths
+    from scant_core.synthetic.demo import demo_config
+    from scant_core.synthetic.scan import simulate_scan
+
+    cfg = demo_config(True, 0, "arthropod", scanner="realistic")
+    cfg.camera.width_px, cfg.camera.height_px = 320, 240
+    cfg.scan.x = {"min_deg": 0.0, "max_deg": 0.0, "step_deg": 30.0}
+    cfg.scan.z = {"min_mm": -58.0, "max_mm": -42.0, "step_mm": 8.0}
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    assert cfg.hardware.geometry.calibrated is False  # nobody measured this scanner
+    simulate_scan(cfg, tmp_path)
+    paths = ProjectPaths(tmp_path)
+    truth = json.loads(paths.gt_scanner.read_text())
+    assert truth["scanner"] == "realistic" and ScannerImperfections.from_dict(truth) == ScannerImperfections.draw(0)
+    gt = json.loads(paths.gt_cameras.read_text())
+    assert all("dist" in v["camera"] for v in gt["views"])
+    # Backlash: the mechanics are not where the Tics count, and the ground truth is where they are.
+    records = Manifest(paths.manifest).read()
+    z_play = truth["backlash"]["z"]
+    lag = [abs(r["simulated_true_pose"]["z_mm"] - r["z_actual_mm"]) for r in records]
+    assert max(lag) > 0.25 * z_play and max(lag) <= z_play + 1.0 / cfg.hardware.z.microsteps_per_unit
+    export_poses(tmp_path, estimate_poses(tmp_path))
+    err = camera_errors(load_cameras_json(paths.cameras_json), load_cameras_json(paths.gt_cameras))
+    assert err["centre_error_pct_max"] > 1.0  # the ideal gimbal is not this scanner
