@@ -15,11 +15,12 @@ UV_VERSION  := 0.13.15
 LATEST_VENV := .venv-latest
 
 # Libraries bpy links (X11/GL), Mesa EGL for EEVEE, exiftool for camera metadata, Chromium (the
-# report's rendering test);
+# report's rendering test), COLMAP's own CLI (the test that runs its known-pose workflow on the
+# export, tests/test_colmap_export.py);
 # see docs/dependencies.md.
 SYSTEM_PACKAGES := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libice6 \
                    libgl1 libxext6 libxcb1 libegl1 libegl-mesa0 libgl1-mesa-dri libimage-exiftool-perl \
-                   chromium
+                   chromium colmap
 
 .PHONY: demo demo-quick test test-all test-latest lock check-lock benchmarks addon system-packages clean
 

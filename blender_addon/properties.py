@@ -81,7 +81,12 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
         ("view", "Face the view", "Perpendicular to the source view: needs no reconstructed wing")], default="fit")
     bone: bpy.props.StringProperty(name="Bone", default="abdomen")
     gauge_nominal: bpy.props.StringProperty(name="Nominal steps (mm)", default="",
-                                            description="Comma-separated; empty: from the synthetic scene")
+                                            description="Comma-separated; empty: from the synthetic scene's "
+                                            "ground truth (with 'Synthetic ground truth')")
+    use_ground_truth: bpy.props.BoolProperty(
+        name="Synthetic ground truth", default=False,
+        description="Rig Specimen and Gauge Steps take joints and tread tops from a synthetic project's "
+        "ground_truth/ when none are marked. For benchmarks and tests only: a real scan has no truth")
     area_mm2: bpy.props.FloatProperty(name="Area (mm²)")
     volume_mm3: bpy.props.FloatProperty(name="Volume (mm³)")
     distance_mm: bpy.props.FloatProperty(name="Distance (mm)")

@@ -83,8 +83,9 @@ def wing_and_rig_figure(project: Path) -> Path:
     cam = cams[best.stem]
     lighting.build_scanner_lighting(cam)
     winged = render(cam, "wing")
-    # Rig from the synthetic joints, bend the front legs' knees and lay the abdomen straight.
-    arm, _ = rig.rig_specimen(obj, project=project)
+    # Rig from the synthetic joints (the ground truth, asked for by name), bend the front legs' knees and
+    # lay the abdomen straight.
+    arm, _ = rig.rig_specimen(obj, project=project, use_ground_truth=True)
     for side in ("left", "right"):
         pb = arm.pose.bones[f"leg_front_{side}_tibia"]
         pb.rotation_mode = "XYZ"
@@ -117,7 +118,7 @@ def inspection_figure(project: Path) -> Path:
 
 def gauge_table(project: Path) -> str:
     obj, _ = fresh(project)
-    _, table = measure.gauge_table(obj, project)
+    _, table = measure.gauge_table(obj, project, use_ground_truth=True)  # the true treads, asked for by name
     return table
 
 

@@ -176,8 +176,95 @@ def camera_errors(estimated: dict, truth: dict) -> dict:
             "rotation_error_deg_max": float(rot.max())}
 
 
+def texture_error(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, texture: np.ndarray, views: list,
+                  samples: int = 12000, seed: int = 1, min_cos: float = 0.5, inset_px: float = 3.0) -> dict:
+    """Colour error of a textured mesh against all-in-focus images, in 8-bit levels (0-255).
+
+    ``views``: (camera, RGB image, mask) per view. On ``samples`` points spread over the surface by
+    area, a view scores a point it sees head-on (cos > ``min_cos``), ``inset_px`` inside its mask and
+    not hidden by the mesh itself: the texture's colour there (through the UVs) against the image's
+    pixel (bilinear). Shading in the images depends on the view, so even a perfect texture is not 0.
+    """
+    import trimesh
+
+    from .reconstruct.texture_sampling import sample_texture
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    rng = np.random.default_rng(seed)
+    fi = rng.choice(len(f), samples, p=mesh.area_faces / mesh.area)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], samples)
+    P = np.einsum("nk,nkj->nj", bary, v[f[fi]])
+    N = mesh.face_normals[fi]
+    if trimesh.Trimesh(v, f).volume < 0:  # inward winding (merged, so the seams do not matter)
+        N = -N
+    col = sample_texture(texture, np.einsum("nk,nkj->nj", bary, np.asarray(uv, np.float64)[f[fi]]))
+    errs = []
+    for cam, image, mask in views:
+        d = cam.center - P
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        px, z = cam.project(P)
+        ok = (np.einsum("ij,ij->i", N, d) > min_cos) & (z > 0)
+        ok &= (px[:, 0] > 2) & (px[:, 1] > 2) & (px[:, 0] < cam.width - 2) & (px[:, 1] < cam.height - 2)
+        inner = cv2.distanceTransform((np.asarray(mask) > 0).astype(np.uint8), cv2.DIST_L2, 3)
+        ii = np.flatnonzero(ok)
+        ii = ii[inner[px[ii, 1].astype(int), px[ii, 0].astype(int)] >= inset_px]
+        ii = ii[~mesh.ray.intersects_any(P[ii] + 1e-3 * N[ii], d[ii])]
+        img = image.astype(np.float32) / (257.0 if image.dtype == np.uint16 else 1.0)
+        ref = cv2.remap(img[..., :3], (px[ii, 0] - 0.5).astype(np.float32)[:, None],
+                        (px[ii, 1] - 0.5).astype(np.float32)[:, None], cv2.INTER_LINEAR)[:, 0]
+        errs.append(np.abs(col[ii] - ref).mean(axis=1))
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    return {"colour_error_mean": float(e.mean()) if len(e) else None,
+            "colour_error_median": float(np.median(e)) if len(e) else None, "samples": int(len(e)),
+            "views": len(views)}
+
+
+def _texture_against_truth(paths) -> dict | None:
+    """The model's texture (baked by `scant reconstruct` from the project's own EDOFs and masks, with the
+    estimated cameras) against the true all-in-focus images, seen through those same cameras."""
+    import trimesh
+
+    from .poses import load_cameras_json
+    from .project import read_image
+
+    obj, png = paths.model_file("obj"), paths.model_file("png")
+    if not (obj.exists() and png.exists() and paths.cameras_json.exists()):
+        return None
+    m = trimesh.load(obj, process=False, force="mesh")
+    uv = getattr(m.visual, "uv", None)
+    if uv is None:
+        return None
+    cameras = {n: c for n, c in load_cameras_json(paths.cameras_json).items()
+               if paths.gt_edof(n).exists() and paths.gt_mask(n).exists()}
+    if not cameras:
+        return None
+    views = [(cam, read_image(paths.gt_edof(n)), cv2.imread(str(paths.gt_mask(n)), cv2.IMREAD_GRAYSCALE) > 127)
+             for n, cam in cameras.items()]
+    out = texture_error(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(uv), read_image(png)[..., :3], views)
+    out["against"] = paths.relative(paths.gt_edof(next(iter(cameras))).parent)  # ground_truth/edof
+    return out
+
+
+def _masks_against_truth(paths) -> dict | None:
+    """IoU and boundary F of the masking stage's masks against the true ones."""
+    scores = []
+    for p in paths.masks():
+        truth = cv2.imread(str(paths.gt_mask(p.stem)), cv2.IMREAD_GRAYSCALE)
+        pred = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if pred is not None and truth is not None and pred.shape == truth.shape:
+            scores.append((iou(pred > 127, truth > 127), boundary_f_score(pred > 127, truth > 127)))
+    if not scores:
+        return None
+    a = np.array(scores)
+    return {"views": len(a), "iou_mean": float(a[:, 0].mean()), "iou_worst": float(a[:, 0].min()),
+            "boundary_f_mean": float(a[:, 1].mean())}
+
+
 def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
-    """Model and cameras of a synthetic project against ground_truth/; writes model/evaluation.json."""
+    """Masks, cameras, model and texture of a synthetic project against ground_truth/; writes
+    model/evaluation.json. The only reader of the ground truth besides benchmarks and tests: every
+    stage scored here read the project's own inputs."""
     import json
     from pathlib import Path
 
@@ -191,6 +278,8 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
     if not paths.gt_mesh.exists():
         raise ProjectError(f"{paths.ground_truth}: no ground truth (only synthetic scans have one)")
     out: dict = {}
+    if (masks := _masks_against_truth(paths)) is not None:
+        out["masks"] = masks
     cams = paths.cameras_json
     if cams.exists():
         out["cameras"] = camera_errors(load_cameras_json(cams), load_cameras_json(paths.gt_cameras))
@@ -207,8 +296,11 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
         out["mesh"]["watertight"] = bool(pred.is_watertight)
         if info.get("kind") == "gauge_blocks":
             out["gauge_steps"] = gauge_steps(pred, truth, labels, names, info["steps_mm"])
+        if (tex := _texture_against_truth(paths)) is not None:
+            out["texture"] = tex
     if not out:
-        raise ProjectError(f"{paths.root}: nothing to evaluate yet; run `scant poses` and `scant reconstruct`")
+        raise ProjectError(f"{paths.root}: nothing to evaluate yet; run `scant process`, `scant poses` and "
+                           "`scant reconstruct`")
     write_json(paths.evaluation_json, out)
     return out
 

@@ -59,11 +59,9 @@ def stack_view(root: Path, config: ScanConfig, view: str, records: list[dict] | 
 
 
 def mask_source(paths: ProjectPaths, view: str) -> Path:
-    """The EDOF image of a view; on a synthetic scan without stacking, its ground-truth EDOF."""
-    edof = paths.edof_image(view)
-    if edof.is_file() or not paths.gt_edof(view).is_file():
-        return edof
-    return paths.gt_edof(view)
+    """The EDOF image a view is masked from: ``edof/<view>.tif``, the stacking stage's (or one put
+    there with stacking off). Never the synthetic scanner's ground truth: a missing stack is named."""
+    return paths.edof_image(view)
 
 
 def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
@@ -73,6 +71,10 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
 
     paths = ProjectPaths(Path(root))
     src = mask_source(paths, view)
+    if not src.is_file():
+        off = "" if config.stacking.enabled else " (stacking is off in scan.yaml: turn it on, or put the EDOF there)"
+        raise ProjectError(f"{paths.root}: no EDOF for view {view} ({paths.relative(src)}); run `scant process "
+                           f"{paths.root}` first{off}")
     image = read_image(src)
     result = mask_image(image, MaskOptions.from_config(config.masking))
     write_image(paths.mask(view), result.mask)
@@ -85,10 +87,8 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
 
 def tag_files(paths: ProjectPaths, view: str) -> list[Path]:
     """What the metadata stage writes into: the view's EDOF image (``edof/<view>.tif``) and both
-    cut-outs. A synthetic scan processed without stacking is masked from its ground-truth EDOF,
-    which stays as the synthetic scanner wrote it: the truth is never rewritten."""
-    edof = paths.edof_image(view)
-    return [*([edof] if mask_source(paths, view) == edof else []), paths.cutout_png(view), paths.cutout_jpg(view)]
+    cut-outs. Nothing under ``ground_truth/`` is ever among them: the truth is never rewritten."""
+    return [mask_source(paths, view), paths.cutout_png(view), paths.cutout_jpg(view)]
 
 
 @dataclass

@@ -166,6 +166,11 @@ class ProjectPaths:
         """What ``scant poses --refine`` estimated."""
         return self.cameras_dir / "refinement.json"
 
+    @property
+    def selfcal_json(self) -> Path:
+        """The full scanner model ``scant poses --self-calibrate`` estimated, with uncertainties."""
+        return self.cameras_dir / "selfcal.json"
+
     # -- reconstruction: model/
 
     @property

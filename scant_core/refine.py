@@ -91,14 +91,14 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
 
 
 def _run_worker(root: Path, result: PoseResult, pairs, options: RefineOptions, work: Path,
-                triangulate_only: bool = False) -> tuple[dict, dict]:
+                triangulate_only: bool = False, tracks: str = "triangulated") -> tuple[dict, dict]:
     names = [f"{v.view}.png" for v in result.views]
     for v in result.views:
         if v.mask is None:
             raise PoseError(f"view {v.view} has no mask: run `scant process` before refining poses")
     job = {"workdir": str(work), "output": str(work / "tracks.npz"), "max_features": options.max_features,
            "camera": result.views[0].camera.to_dict(), "pairs": [[names[a], names[b]] for a, b in pairs],
-           "triangulate_only": triangulate_only,
+           "triangulate_only": triangulate_only, "tracks": tracks,
            "images": [{"name": n, "image": str(root / v.image), "mask": str(root / v.mask), "R": v.camera.R.tolist(),
                        "t": v.camera.t.tolist()} for n, v in zip(names, result.views)]}
     (work / "job.json").write_text(json.dumps(job))

@@ -42,8 +42,9 @@ def run(job: dict) -> dict:
     image_dir, mask_dir, db = work / "images", work / "masks", work / "database.db"
     image_dir.mkdir(parents=True, exist_ok=True)
     mask_dir.mkdir(parents=True, exist_ok=True)
+    finish = _match_tracks if job.get("tracks") == "matches" else _triangulate
     if job.get("triangulate_only") and db.exists():
-        return _triangulate(job, work, image_dir, db)
+        return finish(job, work, image_dir, db) if finish is _triangulate else finish(job, db)
     if db.exists():
         db.unlink()
     names = []
@@ -78,7 +79,49 @@ def run(job: dict) -> dict:
     pycolmap.match_image_pairs(db, matching_options=matching,
                                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs),
                                device=pycolmap.Device.cpu)
-    return _triangulate(job, work, image_dir, db)
+    return _triangulate(job, work, image_dir, db) if finish is _triangulate else finish(job, db)
+
+
+def _match_tracks(job: dict, db: Path) -> dict:
+    """Tracks from the verified two-view matches alone (no poses): every pair's inlier matches joined
+    by union-find, tracks seen twice in one image dropped. What self-calibration needs when the
+    prior poses are too far off for triangulation to keep the tracks."""
+    index = {im["name"]: k for k, im in enumerate(job["images"])}
+    with pycolmap.Database.open(db) as d:
+        images = {im.image_id: im.name for im in d.read_all_images()}
+        keypoints = {i: np.asarray(d.read_keypoints(i))[:, :2] for i in images}
+        pair_ids, geoms = d.read_two_view_geometries()
+    parent: dict = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for pid, g in zip(pair_ids, geoms):
+        i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+        for a, b in np.asarray(g.inlier_matches).reshape(-1, 2):
+            ra, rb = find((i1, int(a))), find((i2, int(b)))
+            if ra != rb:
+                parent[ra] = rb
+    tracks: dict = {}
+    for node in list(parent):
+        tracks.setdefault(find(node), []).append(node)
+    obs_point, obs_image, obs_xy = [], [], []
+    n = 0
+    for members in tracks.values():
+        imgs = [m[0] for m in members]
+        if len(members) < 2 or len(set(imgs)) != len(imgs):
+            continue
+        for image_id, kp in members:
+            obs_point.append(n)
+            obs_image.append(index[images[image_id]])
+            obs_xy.append(keypoints[image_id][kp])
+        n += 1
+    np.savez(job["output"], points=np.zeros((n, 3)), obs_point=np.array(obs_point, np.int64),
+             obs_image=np.array(obs_image, np.int64), obs_xy=np.array(obs_xy, np.float64).reshape(-1, 2))
+    return {"points": n, "observations": len(obs_point), "pairs": len(job["pairs"])}
 
 
 def _triangulate(job: dict, work: Path, image_dir: Path, db: Path) -> dict:

@@ -7,7 +7,8 @@ wrote (the project folder is the contract): the stacks' records for the focus
 curves and timings, the masks' records, the cameras as ``cameras/cameras.json``
 holds them (never estimated again here; the refinement's "before" is the same
 recorded positions under the prior correction), the model's records and, on
-synthetic scans, the scores against the ground truth.
+synthetic scans, the scores against the ground truth as ``scant evaluate`` wrote
+them (``model/evaluation.json``): the report itself reads no ground truth.
 """
 
 from __future__ import annotations
@@ -300,19 +301,12 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
         body.append("<h2>Cameras</h2>" + f'<p class="note">no {html.escape(paths.relative(paths.cameras_json))} '
                     "(or not readable): run <code>scant poses</code> to write the cameras.</p>")
     ev = _read_json(paths.evaluation_json)
-    if masks and paths.gt_masks_dir.is_dir():
-        from .evaluate import iou
-
-        scores = []
-        for v in mviews:
-            pred = cv2.imread(str(paths.mask(v)), cv2.IMREAD_GRAYSCALE)
-            truth = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_GRAYSCALE)
-            if pred is not None and truth is not None and pred.shape == truth.shape:
-                scores.append(iou(pred > 127, truth > 127))
-        if scores:
-            sections.append("masking metrics")
-            body.append("<h2>Masks against the ground truth</h2>" + _table(
-                [("views", len(scores)), ("IoU mean", float(np.mean(scores))), ("IoU worst", float(np.min(scores)))]))
+    # Scores against the ground truth are `scant evaluate`'s (model/evaluation.json); the report reads no truth.
+    if ev and ev.get("masks"):
+        sections.append("masking metrics")
+        m = ev["masks"]
+        body.append("<h2>Masks against the ground truth</h2>" + _table(
+            [("views", m.get("views")), ("IoU mean", m.get("iou_mean")), ("IoU worst", m.get("iou_worst"))]))
     if ev and ev.get("mesh"):
         sections.append("reconstruction metrics")
         m = ev["mesh"]
@@ -321,6 +315,10 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
         thin = m.get("thin_completeness") or {}
         if thin:
             rows.append(("thin parts complete (worst)", min(thin.values())))
+        tex = ev.get("texture") or {}
+        if tex.get("colour_error_mean") is not None:
+            rows.append(("texture colour error against the true all-in-focus images (mean / median, of 255)",
+                         f"{tex['colour_error_mean']:.1f} / {tex['colour_error_median']:.1f}"))
         body.append("<h2>Model against the ground truth</h2>" + _table(rows))
         if ev.get("cameras"):
             body.append(_table(sorted(ev["cameras"].items()), ("camera error", "value")))

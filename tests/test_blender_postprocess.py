@@ -216,8 +216,15 @@ def test_gauge_table_reports_the_three_steps(addon, tmp_path):
     use_millimetres(bpy.context.scene)  # as importing a scan does; the fresh scene's unit is the metre
     s = bpy.context.scene.scant
     s.project_dir = str(project)
+    # Without marked treads and without asking for the ground truth: refused (a real scan has no truth).
+    with pytest.raises(RuntimeError, match="mark the tread tops"):
+        bpy.ops.scant.gauge_table()
+    with pytest.raises(measure.PostprocessError, match="gauge_0"):
+        measure.gauge_table(obj, project)
+    # The true treads, explicitly: this test uses the ground truth on purpose.
+    s.use_ground_truth = True
     assert bpy.ops.scant.gauge_table() == {"FINISHED"}
-    rows, table = measure.gauge_table(obj, project)
+    rows, table = measure.gauge_table(obj, project, use_ground_truth=True)
     assert [r.nominal_mm for r in rows] == [0.5, 0.1, 0.05]
     for r in rows:
         assert abs(r.error_um) < 1.0 and 0.001 < r.std_mm < 0.004
@@ -245,6 +252,10 @@ def test_rig_moves_each_segment_rigidly(addon, specimen, tmp_path):
     (project / "ground_truth" / "specimen.json").write_text(json.dumps({"labels": sp.label_names, **sp.info}))
     obj = mesh_object("body", body.vertices, body.faces)
     bpy.context.scene.scant.project_dir = str(project)
+    # No armature selected and the ground truth not asked for: refused.
+    with pytest.raises(RuntimeError, match="place an armature"):
+        bpy.ops.scant.rig_specimen()
+    bpy.context.scene.scant.use_ground_truth = True  # the synthetic joints on purpose (a test of the rig)
     assert bpy.ops.scant.rig_specimen() == {"FINISHED"}
     arm = obj.parent
     assert arm is not None and arm.type == "ARMATURE" and len(arm.data.bones) == 3 + 18 + 4

@@ -182,7 +182,16 @@ def test_demo_ends_with_cameras_a_textured_model_and_its_evaluation(project):
     ev = json.loads((root / "model" / "evaluation.json").read_text())
     # Eight views of the quick demo make a coarse model; it must still be the specimen, in mm.
     assert ev["mesh"]["f_score"] > 0.3 and ev["mesh"]["watertight"]
-    assert ev["cameras"]["centre_error_mm_max"] < 1e-6
+    # The demo ran its own stages: cameras from its stacks and masks, not from ground_truth/ ...
+    cams = json.loads((root / "cameras" / "cameras.json").read_text())
+    assert cams["images"] == "edof" and all(v["mask"].startswith("masks/") for v in cams["views"])
+    # ... and its texture, baked from them, is scored against the true all-in-focus images.
+    assert ev["texture"]["against"] == "ground_truth/edof" and ev["texture"]["samples"] > 1000
+    assert ev["texture"]["colour_error_mean"] < 12  # measured 6.7 (median 2.6); the baking alone: 3.0
+    assert ev["masks"]["views"] == 8 and ev["masks"]["iou_mean"] > 0.9
+    # The ideal scanner: estimated from the recorded positions, the truth from where the mechanics were
+    # (the home switch trips between microsteps): apart by a fraction of a microstep, 0.225 deg on X.
+    assert ev["cameras"]["centre_error_mm_max"] < 0.01 and ev["cameras"]["rotation_error_deg_max"] < 0.01
     glb = trimesh.load(root / "model" / "specimen.glb", force="mesh")
     truth = trimesh.Trimesh(*read_labelled_ply(root / "ground_truth" / "specimen.ply")[:2], process=False)
     assert abs(glb.extents[0] / truth.extents[0] - 1) < 0.15

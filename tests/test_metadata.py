@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -126,12 +127,14 @@ def test_masking_leaves_the_edof_alone_and_the_metadata_stage_tags_it(processed)
     assert json.loads(paths.mask_record(view).read_text())["tagged"] == [paths.relative(f) for f in result.tagged]
 
 
-def test_a_scan_masked_from_its_ground_truth_leaves_the_truth_untouched(processed, tmp_path):
-    """Without stacking, a synthetic view is masked from ground_truth/edof; the metadata stage
-    tags the cut-outs only and never rewrites the truth."""
+def test_a_view_without_its_edof_is_not_masked_from_the_ground_truth(processed, tmp_path):
+    """Masking reads the stacking stage's EDOF only: with it missing, a synthetic view is refused with
+    the stage named (it used to be masked from ground_truth/edof, hiding the skipped stack), and
+    neither the metadata stage nor `scant process` touches the truth."""
     import shutil
 
-    from scant_core.pipeline import mask_view, tag_view
+    from scant_core.pipeline import mask_view, tag_files
+    from scant_core.project import ProjectError
 
     src, cfg, _ = processed
     out = tmp_path / "copy"
@@ -139,8 +142,12 @@ def test_a_scan_masked_from_its_ground_truth_leaves_the_truth_untouched(processe
     paths, view = ProjectPaths(out), "x+000.0_y+030.0"
     paths.edof_image(view).unlink()
     truth = paths.gt_edof(view).read_bytes()
-    assert mask_view(out, cfg, view)["source"] == paths.relative(paths.gt_edof(view))
-    result = tag_view(out, cfg, view)
-    assert result.tagged == [paths.cutout_png(view), paths.cutout_jpg(view)]
+    with pytest.raises(ProjectError, match=rf"no EDOF for view {re.escape(view)} \(edof/{re.escape(view)}\.tif\); "
+                       rf"run `scant process {re.escape(str(out))}` first"):
+        mask_view(out, cfg, view)
+    assert not any(paths.ground_truth in f.parents for f in tag_files(paths, view))
+    # The command the message names runs the skipped stage: the view is stacked again, then masked from it.
+    run = subprocess.run([SCANT, "process", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert json.loads(paths.mask_record(view).read_text())["source"] == paths.relative(paths.edof_image(view))
     assert paths.gt_edof(view).read_bytes() == truth
-    assert read_metadata(paths.cutout_jpg(view))["IFD0:Model"] == cfg.camera.model

@@ -73,7 +73,9 @@ def test_sfm_follows_the_alicevision_schema_and_reproduces_the_poses(small_scan,
     assert [int(x) for x in sfm["version"]] >= [1, 2, 1]  # principal point as an offset from the centre
     assert len(sfm["views"]) == len(sfm["poses"]) == 24 and len(sfm["intrinsics"]) == 1
     intr = sfm["intrinsics"][0]
-    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    # The export must reproduce the poses it was given (how near those are to the truth is
+    # test_the_true_mesh_...'s question: the truth is where the mechanics were, a fraction of a microstep off).
+    truth = estimate_poses(small_scan).cameras()
     poses = {p["poseId"]: p["pose"] for p in sfm["poses"]}
     for view in sfm["views"]:
         assert Path(view["path"]).is_file() and view["intrinsicId"] == intr["intrinsicId"]
@@ -110,7 +112,7 @@ def test_colmap_model_loads_in_pycolmap_with_the_same_poses(small_scan, exported
                          text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     loaded = json.loads(run.stdout)
-    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    truth = estimate_poses(small_scan).cameras()  # what was exported
     assert len(loaded) == 24
     for name, c in loaded.items():
         cam = truth[Path(name).stem]
@@ -122,7 +124,7 @@ def test_colmap_model_loads_in_pycolmap_with_the_same_poses(small_scan, exported
 
 def test_the_json_camera_file_round_trips(small_scan, exported):
     ours = load_cameras_json(exported / "cameras.json")
-    truth = load_cameras_json(ProjectPaths(small_scan).gt_cameras)
+    truth = estimate_poses(small_scan).cameras()  # what was exported
     assert ours.keys() == truth.keys()
     for k in ours:
         assert np.allclose(ours[k].K, truth[k].K) and np.allclose(ours[k].R, truth[k].R)
@@ -153,9 +155,57 @@ def copy_of(small_scan, tmp_path):
 def test_a_missing_image_is_refused_with_its_view_named(copy_of):
     victim = sorted((copy_of / "edof").glob("*.tif"))[3]
     victim.unlink()
-    with pytest.raises(PoseError, match=f"1 of 24 recorded views have no EDOF image.*{re.escape(victim.stem)}"):
+    with pytest.raises(PoseError, match=rf"no EDOF for view {re.escape(victim.stem)} \(edof/{re.escape(victim.name)}\); "
+                       rf"run `scant process {re.escape(str(copy_of))}` first"):
         estimate_poses(copy_of)
     assert scant(["poses", str(copy_of)]) == 2
+
+
+@pytest.fixture()
+def copy_with_truth(small_scan, tmp_path):
+    """A copy of the processed scan whose ground_truth/ is complete (no raw/, cameras/ or model/)."""
+    dst = tmp_path / "synthetic"
+    shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("raw", "cutouts", "cameras", "model", "report"))
+    return dst
+
+
+def test_skipped_stages_are_named_not_filled_in_from_the_ground_truth(small_scan, copy_with_truth, capsys):
+    """With edof/ gone but ground_truth/edof complete, `scant poses` refuses naming the stage and the
+    command (exit 2: bad input); with masks/ gone it writes the cameras and says which stage the next
+    ones need. The truth is used only when asked for by name: estimate_poses(inputs="ground_truth")."""
+    root, paths = copy_with_truth, ProjectPaths(copy_with_truth)
+    views = sorted(p.stem for p in paths.edof_images())
+    assert len(views) == 24 and all(paths.gt_edof(v).is_file() and paths.gt_mask(v).is_file() for v in views)
+    shutil.rmtree(paths.edof_dir)
+    with pytest.raises(PoseError, match=rf"^{re.escape(str(root))}: no EDOF for 24 of 24 views "
+                       rf"\(edof/x\S+\.tif, .*, \.\.\.\); run `scant process {re.escape(str(root))}` first$"):
+        estimate_poses(root)
+    capsys.readouterr()
+    assert scant(["poses", str(root)]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "no EDOF for 24 of 24 views" in err and f"run `scant process {root}` first" in err, err
+    assert not paths.cameras_json.exists()
+    # For benchmarks and tests only: the truth, asked for by name, gives the same cameras.
+    truth = estimate_poses(root, inputs="ground_truth")
+    assert truth.source == "ground_truth/edof" and truth.inputs == "ground_truth" and not truth.warnings
+    assert all(v.image.parts[0] == v.mask.parts[0] == "ground_truth" for v in truth.views)
+    own = {v.view: v.camera for v in estimate_poses(small_scan).views}
+    assert all(np.allclose(np.hstack([v.camera.K @ v.camera.R, v.camera.K @ v.camera.t[:, None]]),
+                           np.hstack([own[v.view].K @ own[v.view].R, own[v.view].K @ own[v.view].t[:, None]]),
+                           atol=1e-9) for v in truth.views)
+    with pytest.raises(ValueError, match="inputs="):
+        estimate_poses(root, inputs="whatever is there")
+    # Masks missing: the poses need none, but the stages after them do, and the message says so.
+    shutil.copytree(small_scan / "edof", paths.edof_dir)
+    shutil.rmtree(paths.masks_dir)
+    result = estimate_poses(root)
+    assert result.source == "edof" and all(v.mask is None for v in result.views)
+    first = ", ".join(f"masks/{v.view}.png" for v in result.views[:3])
+    assert result.warnings == [f"no mask for 24 of 24 views ({first}, ...): `scant reconstruct` and `--refine` "
+                               f"need them; run `scant process {root}`"]
+    capsys.readouterr()
+    assert scant(["poses", str(root)]) == 0
+    assert "no mask for 24 of 24 views" in " ".join(capsys.readouterr().err.split())
 
 
 def test_an_image_with_no_recorded_view_is_refused(copy_of):

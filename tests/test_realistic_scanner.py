@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scant_core.config import ScanConfig
-from scant_core.geometry import gimbal_camera, undistort, distort
+from scant_core.geometry import distort, gimbal_camera, undistort
 from scant_core.synthetic.imperfections import ScannerImperfections
 
 
@@ -71,21 +71,31 @@ def test_the_renderer_draws_through_the_true_distorted_camera():
     assert mask[r2, c2].mean() < mask[rows, cols].mean() - 0.02
 
 
-def test_a_realistic_scan_records_the_true_scanner_and_ideal_poses_miss_it(tmp_path):
-    from scant_core.evaluate import camera_errors
-    from scant_core.poses import estimate_poses, export_poses, load_cameras_json
-    from scant_core.project import Manifest, ProjectPaths
+@pytest.fixture(scope="module")
+def realistic_scan(tmp_path_factory):
+    """A small scan through the realistic scanner (seed 0): 3 X rings x 8 yaws x 3 slices at 512 x 384."""
     from scant_core.synthetic.demo import demo_config
     from scant_core.synthetic.scan import simulate_scan
 
     cfg = demo_config(True, 0, "arthropod", scanner="realistic")
-    cfg.camera.width_px, cfg.camera.height_px = 320, 240
-    cfg.scan.x = {"min_deg": 0.0, "max_deg": 0.0, "step_deg": 30.0}
+    cfg.camera.width_px, cfg.camera.height_px = 512, 384
+    cfg.scan.x = {"min_deg": -30.0, "max_deg": 30.0, "step_deg": 30.0}
+    cfg.scan.y = {"min_deg": 0.0, "max_deg": 360.0, "step_deg": 45.0}
     cfg.scan.z = {"min_mm": -58.0, "max_mm": -42.0, "step_mm": 8.0}
     cfg = ScanConfig.model_validate(cfg.model_dump())
+    root = tmp_path_factory.mktemp("realistic")
+    simulate_scan(cfg, root)
+    return root, cfg
+
+
+def test_a_realistic_scan_records_the_true_scanner_and_ideal_poses_miss_it(realistic_scan):
+    from scant_core.evaluate import camera_errors
+    from scant_core.poses import estimate_poses, load_cameras_json
+    from scant_core.project import Manifest, ProjectPaths
+
+    root, cfg = realistic_scan
     assert cfg.hardware.geometry.calibrated is False  # nobody measured this scanner
-    simulate_scan(cfg, tmp_path)
-    paths = ProjectPaths(tmp_path)
+    paths = ProjectPaths(root)
     truth = json.loads(paths.gt_scanner.read_text())
     assert truth["scanner"] == "realistic" and ScannerImperfections.from_dict(truth) == ScannerImperfections.draw(0)
     gt = json.loads(paths.gt_cameras.read_text())
@@ -95,6 +105,38 @@ def test_a_realistic_scan_records_the_true_scanner_and_ideal_poses_miss_it(tmp_p
     z_play = truth["backlash"]["z"]
     lag = [abs(r["simulated_true_pose"]["z_mm"] - r["z_actual_mm"]) for r in records]
     assert max(lag) > 0.25 * z_play and max(lag) <= z_play + 1.0 / cfg.hardware.z.microsteps_per_unit
-    export_poses(tmp_path, estimate_poses(tmp_path))
-    err = camera_errors(load_cameras_json(paths.cameras_json), load_cameras_json(paths.gt_cameras))
+    err = camera_errors(estimate_poses(root).cameras(), load_cameras_json(paths.gt_cameras))
     assert err["centre_error_pct_max"] > 1.0  # the ideal gimbal is not this scanner
+
+
+def test_self_calibration_from_the_specimens_images_closes_most_of_the_gap(realistic_scan):
+    """`scant poses --self-calibrate` on the realistic scan: the full model from SIFT tracks between
+    gimbal neighbours. Measured on this scan: centres 3.0 % off with the ideal gimbal, about 0.56 %
+    after; the issue's 0.2 % target (72 views at 2 MP) is not met yet at this size."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from scant_core.evaluate import camera_errors
+    from scant_core.poses import estimate_poses, load_cameras_json
+    from scant_core.project import ProjectPaths
+
+    root, cfg = realistic_scan
+    paths = ProjectPaths(root)
+    truth = load_cameras_json(paths.gt_cameras)
+    ideal = camera_errors(estimate_poses(root).cameras(), truth)
+    scant = Path(sys.executable).with_name("scant")
+    done = subprocess.run([str(scant), "poses", str(root), "--self-calibrate", "--json"], capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    sc = json.loads(paths.selfcal_json.read_text())
+    assert sc["accepted"] and sc["reprojection_after_px"] < 0.8 and sc["observations"] > 1000
+    assert all(np.isfinite(v) for v in sc["sigma"].values())
+    err = camera_errors(load_cameras_json(paths.cameras_json), truth)
+    assert err["centre_error_pct_max"] < 0.4 * ideal["centre_error_pct_max"], (err, ideal)
+    assert err["centre_error_pct_max"] < 1.0
+    # The parameters it can see well come out near the truth.
+    t = ScannerImperfections.from_dict(json.loads(paths.gt_scanner.read_text()))
+    m = sc["model"]
+    assert abs(m["pin_y_mm"] - t.pin_offset_mm[0]) < 0.2
+    assert abs(m["x_axis_a_deg"] - t.x_axis_tilt_deg[0]) < 0.3

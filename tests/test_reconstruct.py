@@ -72,6 +72,7 @@ def test_what_a_view_does_not_frame_is_not_carved_by_it(small_scan, truth):
     from scant_core.evaluate import surface_distances
 
     poses = estimate_poses(small_scan)
+    # The true masks on purpose, as above: this tests the carving, not the masking.
     masks = [cv2.imread(str(ProjectPaths(small_scan).gt_mask(v.view)), cv2.IMREAD_GRAYSCALE) for v in poses.views]
     cams = [v.camera for v in poses.views]
     c0, w = cams[0], cams[0].width
@@ -202,7 +203,13 @@ def test_evaluation_scores_the_model_and_finds_every_leg_and_antenna(small_scan,
     for prefix in ("leg_front_left", "leg_front_right", "leg_middle_left", "leg_middle_right", "leg_hind_left",
                    "leg_hind_right", "antenna_left", "antenna_right"):
         assert max(v for k, v in parts.items() if k.startswith(prefix)) > 0.5, prefix
-    assert ev["cameras"]["centre_error_mm_max"] < 1e-6
+    # The masking stage's masks and the model's texture (baked from the project's own EDOFs and masks)
+    # against the truth; measured: IoU 0.969 (worst 0.921), colour error 8.9 / 255 (median 5.2).
+    assert ev["masks"]["views"] == 24 and ev["masks"]["iou_mean"] > 0.93 and ev["masks"]["iou_worst"] > 0.85
+    assert ev["texture"]["samples"] > 10000 and ev["texture"]["colour_error_mean"] < 14
+    # The ideal scanner: estimated from the recorded positions, the truth from where the mechanics were
+    # (the home switch trips between microsteps): apart by a fraction of a microstep, 0.225 deg on X.
+    assert ev["cameras"]["centre_error_mm_max"] < 0.01 and ev["cameras"]["rotation_error_deg_max"] < 0.01
 
 
 def test_the_score_tells_a_wrong_model_apart(small_scan, reconstructed, truth):
@@ -231,6 +238,63 @@ def test_bad_inputs_are_clear_errors(small_scan, tmp_path, inputs):
     victim = sorted((dst / "masks").glob("*.png"))[0]
     victim.write_bytes(b"not a png")
     assert scant(["reconstruct", str(dst), "--hull-only"]) == 2
+
+
+def _copy_with_truth(small_scan, dst):
+    """The processed scan with its ground_truth/ complete, but none of the later stages' output."""
+    shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("raw", "cutouts", "cameras", "model", "report"))
+    return dst, ProjectPaths(dst)
+
+
+def test_skipped_stages_are_named_not_replaced_by_the_ground_truth(small_scan, tmp_path, capsys):
+    """edof/ or masks/ missing, ground_truth/ complete: `scant reconstruct` refuses with the stage and the
+    command to run (exit 2), and reads the truth only when asked for by name (benchmarks and tests)."""
+    from scant_core.poses import export_poses
+    from scant_core.reconstruct.model import read_inputs
+
+    for folder, stage in (("edof", "EDOF"), ("masks", "mask")):
+        root, paths = _copy_with_truth(small_scan, tmp_path / folder)
+        shutil.rmtree(paths.root / folder)
+        capsys.readouterr()
+        assert scant(["reconstruct", str(root), "--hull-only"]) == 2, folder
+        err = " ".join(capsys.readouterr().err.split())
+        assert f"{root}: no {stage} for " in err and f"run `scant process {root}` first" in err, err
+        assert not paths.model_file("glb").exists()
+    # Cameras written from the truth (or by an old version that fell back to it) are refused too ...
+    export_poses(root, estimate_poses(root, inputs="ground_truth"))
+    capsys.readouterr()
+    assert scant(["reconstruct", str(root), "--hull-only"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "is ground_truth/edof/" in err and f"run `scant poses {root}`" in err, err
+    # ... unless the truth is what the caller asked for.
+    views, masks, images = read_inputs(paths, inputs="ground_truth")
+    assert len(views) == 24 and all(v.mask.parent == paths.gt_masks_dir for v in views)
+
+
+def test_the_texture_score_is_of_the_projects_own_inputs(small_scan, tmp_path):
+    """`scant evaluate` scores the texture `scant reconstruct` baked from the project's own EDOFs and masks
+    with the estimated cameras, against the true all-in-focus images: darkening the project's EDOFs
+    (an exposure gone wrong; the truth untouched) makes it worse. The same hull both times (the masks
+    are kept): only the texture changes."""
+    from scant_core.evaluate import evaluate_project
+    from scant_core.project import read_image, write_image
+
+    root, paths = _copy_with_truth(small_scan, tmp_path / "p")
+
+    def texture_score():
+        assert scant(["reconstruct", str(root), "--hull-only", "--resolution", "128", "--faces", "8000"]) == 0
+        assert json.loads(paths.cameras_json.read_text())["images"] == "edof"
+        return evaluate_project(root)["texture"]
+
+    good = texture_score()
+    truth = {p: p.read_bytes() for p in (paths.gt_edof(f.stem) for f in paths.edof_images())}
+    for f in paths.edof_images():
+        img = read_image(f)
+        write_image(f, (img * 0.6).astype(img.dtype))
+    dim = texture_score()
+    assert good["samples"] > 3000 and good["views"] == 24 and good["against"] == "ground_truth/edof"
+    assert dim["colour_error_mean"] > 1.5 * good["colour_error_mean"], (good, dim)
+    assert len(truth) == 24 and all(p.read_bytes() == b for p, b in truth.items())
 
 
 def test_gauge_steps_are_measured_by_plane_fits_on_the_tread_tops():

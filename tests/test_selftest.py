@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 from scant_core.config import ScanConfig
 from scant_core.hardware.selftest import SelftestOptions, run_selftest

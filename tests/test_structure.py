@@ -46,3 +46,30 @@ def test_the_command_line_starts_without_the_heavy_libraries():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
+
+
+def test_ground_truth_is_read_only_where_it_is_truth():
+    """The ground truth (``ProjectPaths.ground_truth``, ``gt_*``) is read by `scant evaluate`, benchmarks
+    and tests that say so. In the library and the add-on, only these modules name it, each for the
+    reason given; a stage whose output is missing is named, never filled in from ground_truth/."""
+    allowed = {
+        "scant_core/project.py": "the path contract",
+        "scant_core/evaluate.py": "scant evaluate: the scores against the truth",
+        "scant_core/synthetic/": "the synthetic scanner writes it",
+        "scant_core/poses.py": "estimate_poses(inputs='ground_truth'): benchmarks and tests only",
+        "scant_core/reconstruct/model.py": "ReconstructOptions(inputs='ground_truth'): benchmarks and tests only",
+        "scant_core/batch.py": "runs scant evaluate on a synthetic project",
+        "scant_core/cli/demo.py": "lists what the synthetic scan wrote",
+        "blender_addon/postprocess/rig.py": "use_ground_truth=True ('Synthetic ground truth')",
+        "blender_addon/postprocess/measure.py": "use_ground_truth=True ('Synthetic ground truth')",
+    }
+    pattern = re.compile(r'\.(ground_truth|gt_[a-z_]+)\b|/\s*"ground_truth"')
+    offenders = []
+    for p in SOURCES:
+        rel = str(p.relative_to(ROOT))
+        if any(rel == a or (a.endswith("/") and rel.startswith(a)) for a in allowed):
+            continue
+        for i, line in enumerate(p.read_text().splitlines(), 1):
+            if pattern.search(line):
+                offenders.append(f"{rel}:{i}: {line.strip()}")
+    assert not offenders, offenders

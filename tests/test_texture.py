@@ -2,7 +2,10 @@
 
 The quick demo (8 views at 640 x 480, the session's `make demo --quick`) is rendered once; its
 ground-truth mesh, cameras, all-in-focus images and masks are baked into a
-1024 atlas. Reference numbers measured on that project (seed 0):
+1024 atlas: ground-truth inputs on purpose, so that these tests score the baking alone. (The
+texture of the model a project's own stages make, from its own EDOFs and masks, is what
+`scant evaluate` scores: tests/test_reconstruct.py.) Reference numbers measured on that project
+(seed 0):
 
 * colour error of the texture against the views, on surface points a view
   sees head-on (cos > 0.5, >= 3 px inside the mask): mean 3.0 / 255, median
@@ -38,7 +41,9 @@ SIZE = 1024
 
 @pytest.fixture(scope="module")
 def scene(quick_demo):
-    out = quick_demo[0]  # its ground truth is what `simulate_scan` writes for the quick demo's plan
+    # Read from ground_truth/ explicitly (this test's inputs are the truth, see above); its ground truth
+    # is what `simulate_scan` writes for the quick demo's plan.
+    out = quick_demo[0]
     paths = ProjectPaths(out)
     v, f, labels, names = read_labelled_ply(paths.gt_mesh)
     views = []

@@ -92,7 +92,7 @@ class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
 
 
 class SCANT_OT_rig_specimen(ScantOperator, bpy.types.Operator):
-    """Rig the specimen: bind it to the selected armature, or build one from a synthetic scan's joints"""
+    """Rig the specimen: bind it to the selected armature ('Synthetic ground truth': a synthetic scan's true joints)"""
 
     bl_idname = "scant.rig_specimen"
     bl_label = "Rig Specimen"
@@ -103,7 +103,7 @@ class SCANT_OT_rig_specimen(ScantOperator, bpy.types.Operator):
         if arm is not None:
             counts = rig.bind_to_armature(obj, arm)
         else:
-            arm, counts = rig.rig_specimen(obj, project=_project(s))
+            arm, counts = rig.rig_specimen(obj, project=_project(s), use_ground_truth=s.use_ground_truth)
         return f"{arm.name}: {len(counts)} bones, every vertex bound to one"
 
 
@@ -149,7 +149,7 @@ class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
         obj = mesh.require_mesh(context.active_object)
         nominal = [float(x) for x in s.gauge_nominal.replace(";", ",").split(",") if x.strip()] or None
         project = _project(s) if s.project_dir else None
-        rows, table = measure.gauge_table(obj, project, nominal)
+        rows, table = measure.gauge_table(obj, project, nominal, use_ground_truth=s.use_ground_truth)
         print(table)
         text = bpy.data.texts.get("scant gauge steps") or bpy.data.texts.new("scant gauge steps")
         text.from_string(table + "\n")

@@ -35,6 +35,7 @@ class VIEW3D_PT_scant_model(_ScantPanel, bpy.types.Panel):
         box.operator("scant.wing_plane")
         box = layout.box()
         box.label(text="Rig")
+        box.prop(s, "use_ground_truth")
         box.operator("scant.rig_specimen")
         row = box.row(align=True)
         row.prop(s, "bone", text="")
@@ -54,6 +55,7 @@ class VIEW3D_PT_scant_measure(_ScantPanel, bpy.types.Panel):
         if s.distance_mm:
             col.label(text=f"distance {s.distance_mm:.4f} mm")
         layout.prop(s, "gauge_nominal")
+        layout.prop(s, "use_ground_truth")
         layout.operator("scant.gauge_table")
 
 

@@ -74,12 +74,14 @@ def export_measurements(obj, path: Path, specimen: str | None = None, scene=None
     return write_measurements_csv(Path(bpy.path.abspath(str(path))), name, measurement_rows(obj, scene))
 
 
-def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None):
+def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None,
+                use_ground_truth: bool = False):
     """Step heights of a gauge-block model; returns (rows, text table).
 
     The tread top faces come from vertex groups ``gauge_0`` (the lowest, the
-    reference), ``gauge_1``, ... when the mesh has them (marked by hand on a
-    real scan), otherwise from the synthetic project's ground truth.
+    reference), ``gauge_1``, ... (marked by hand on a real scan). Only with
+    ``use_ground_truth`` (benchmarks and tests) do they come from the synthetic
+    project's ``ground_truth/`` when the mesh has no such groups.
     """
     from scant_core.meshio import read_labelled_ply
     from scant_core.postprocess.measure import (
@@ -100,8 +102,9 @@ def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None
                     members[ge.group].append(vert.index)
         tops = [v[members[g.index]] for g in groups]
     else:
-        if project is None:
-            raise PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... or use a synthetic project")
+        if project is None or not use_ground_truth:
+            raise PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... (a synthetic project's "
+                                   "true treads: 'Synthetic ground truth', for benchmarks and tests only)")
         spec = ProjectPaths(project).gt_specimen
         info = json.loads(spec.read_text()) if spec.exists() else {}
         if info.get("kind") != "gauge_blocks":

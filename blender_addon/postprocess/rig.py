@@ -56,12 +56,13 @@ def bind_rigid(mesh_obj, armature_obj, bones, bone_index: np.ndarray) -> dict[st
     return counts
 
 
-def rig_specimen(mesh_obj, joints: dict | None = None, project: Path | None = None, labels: list[str] | None = None):
+def rig_specimen(mesh_obj, joints: dict | None = None, project: Path | None = None, labels: list[str] | None = None,
+                 use_ground_truth: bool = False):
     """Rig a specimen from joints (``specimen.json`` style) and bind every vertex to one bone.
 
-    With a synthetic project, joints and segment labels come from its ground
-    truth: each vertex takes the label of the nearest true surface. Without
-    labels, each vertex goes to the nearest bone.
+    Without ``joints``, and only with ``use_ground_truth`` (benchmarks, tests, the docs' figures),
+    joints and segment labels come from a synthetic project's ground truth: each vertex takes the
+    label of the nearest true surface. Without labels, each vertex goes to the nearest bone.
     """
     from scant_core.meshio import read_labelled_ply
     from scant_core.postprocess.rig import assign_bones, labels_from_truth, skeleton_from_joints
@@ -69,8 +70,10 @@ def rig_specimen(mesh_obj, joints: dict | None = None, project: Path | None = No
     require_mesh(mesh_obj)
     v, _ = mesh_arrays(mesh_obj)
     if joints is None:
-        if project is None:
-            raise PostprocessError("rigging needs joint positions: place an armature, or use a synthetic project")
+        if project is None or not use_ground_truth:
+            raise PostprocessError("rigging needs joint positions: place an armature on the joints and select it with "
+                                   "the mesh (a synthetic project's true joints: 'Synthetic ground truth', for "
+                                   "benchmarks and tests only)")
         spec = ProjectPaths(project).gt_specimen
         if not spec.exists():
             raise PostprocessError(f"{spec}: no joint positions (not a synthetic project); place an armature instead")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from rich.progress import Progress, TextColumn, TimeElapsedColumn
@@ -33,7 +34,21 @@ def cmd_poses(args) -> int:
 
     root = Path(args.project)
     try:
-        if args.refine:
+        if args.self_calibrate:
+            from ..selfcal import self_calibrate_project
+
+            with console.status("self-calibrating: SIFT in the masks, gimbal-neighbour matches, the full scanner "
+                                "model adjusted"):
+                result, sc = self_calibrate_project(root)
+            m = sc.model
+            console.print(f"self-calibrated from {sc.points} tracks ({sc.observations} observations): reprojection "
+                          f"{sc.reprojection_before_px:.2f} -> {sc.reprojection_after_px:.2f} px; focal length "
+                          f"x{math.exp(m.log_focal):.4f}, principal point {m.cx_px:+.1f}, {m.cy_px:+.1f} px, pin "
+                          f"offset {m.pin_y_mm:+.3f}, {m.pin_z_mm:+.3f} mm, X axis tilt {m.x_axis_a_deg:+.2f}, "
+                          f"{m.x_axis_b_deg:+.2f} deg ({ProjectPaths(root).relative(ProjectPaths(root).selfcal_json)})",
+                          highlight=False)
+            info = sc
+        elif args.refine:
             from ..refine import RefineOptions, refine_poses, write_refinement
 
             with console.status("refining poses: SIFT in the masks, gimbal-neighbour matches, adjustment"):
@@ -56,7 +71,8 @@ def cmd_poses(args) -> int:
                   + ", ".join(str(p.relative_to(root)) for k, p in written.items() if k in ("json", "sfm"))
                   + ", cameras/colmap/", highlight=False)
     _emit(args, {"cameras": len(result.views), "written": {k: str(p) for k, p in written.items()},
-                 "refinement": info.record() if args.refine else None, "warnings": result.warnings})
+                 "refinement": info.record() if args.refine or args.self_calibrate else None,
+                 "warnings": result.warnings})
     return 0
 
 
@@ -106,6 +122,13 @@ def cmd_evaluate(args) -> int:
         t.add_row("area error", f"{m['area_error']:+.1%}")
         if m.get("thin_completeness_min") is not None:
             t.add_row("thinnest part's completeness (legs, antennae)", f"{m['thin_completeness_min']:.3f}")
+    tx = out_.get("texture")
+    if tx and tx.get("colour_error_mean") is not None:
+        t.add_row("texture colour error vs the true all-in-focus images (mean / median, of 255)",
+                  f"{tx['colour_error_mean']:.1f} / {tx['colour_error_median']:.1f}")
+    mk = out_.get("masks")
+    if mk:
+        t.add_row(f"masks: IoU mean / worst ({mk['views']} views)", f"{mk['iou_mean']:.3f} / {mk['iou_worst']:.3f}")
     c = out_.get("cameras")
     if c:
         t.add_row("camera centre error, max (mm / % of distance)",
@@ -126,6 +149,9 @@ def add_parsers(sub) -> None:
     po = sub.add_parser("poses", help="camera poses from the scanner geometry: cameras/cameras.json, "
                         "cameras/cameras.sfm (Meshroom), cameras/colmap/ (COLMAP text model)")
     po.add_argument("project")
+    po.add_argument("--self-calibrate", action="store_true",
+                    help="estimate the full scanner model (principal point, distortion, the axes' offsets and "
+                    "tilts, the camera's pointing) from the specimen's images; writes cameras/selfcal.json")
     po.add_argument("--refine", action="store_true", help="estimate the X offset, camera distance and focal length "
                     "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json")
     po.add_argument("--refine-focal", action="store_true", help="with --refine, estimate the focal length too "
@@ -143,8 +169,8 @@ def add_parsers(sub) -> None:
     rc.add_argument("--json", action="store_true", help="print the result as one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
 
-    ev = sub.add_parser("evaluate", help="score model/ and cameras/ of a synthetic project against ground_truth/; "
-                        "writes model/evaluation.json")
+    ev = sub.add_parser("evaluate", help="score masks/, cameras/, model/ and its texture of a synthetic project "
+                        "against ground_truth/ (the only command that reads it); writes model/evaluation.json")
     ev.add_argument("project")
     ev.add_argument("--json", action="store_true", help="print the scores as JSON")
     ev.set_defaults(func=cmd_evaluate)

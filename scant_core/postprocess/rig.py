@@ -4,7 +4,8 @@ An arthropod's cuticle does not bend within a segment, so each vertex belongs
 to exactly one bone with full weight: posing then moves every segment as a
 rigid body, which is what straightening a curled abdomen or spreading a leg
 for measurement needs. Joints come from the user (an armature placed in
-Blender) or, for the synthetic specimen, from ``ground_truth/specimen.json``.
+Blender) or, for the synthetic specimen and only when asked for by name (the
+add-on's ``use_ground_truth``: benchmarks and tests), from ``ground_truth/specimen.json``.
 """
 
 from __future__ import annotations

@@ -38,6 +38,9 @@ class ReconstructOptions:
     photo: PhotoOptions | None = field(default_factory=PhotoOptions)  # None: the visual hull only
     final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
     texture_px: int = 2048
+    # "project": the pipeline's edof/ and masks/ (what cameras/cameras.json lists); "ground_truth": a
+    # synthetic scan's ground_truth/edof and masks, for benchmarks and tests only (never a fallback).
+    inputs: str = "project"
 
     @classmethod
     def from_config(cls, config: ScanConfig) -> "ReconstructOptions":
@@ -71,23 +74,45 @@ class _ViewInput:
     mask: Path
 
 
-def _views(paths: ProjectPaths) -> list[_ViewInput]:
+def _views(paths: ProjectPaths, inputs: str = "project") -> list[_ViewInput]:
+    """Cameras, images and masks of every view as cameras/cameras.json lists them (written first when
+    missing). Each must be the pipeline's own output unless ``inputs="ground_truth"`` asks for the truth."""
     from ..poses import PoseError, estimate_poses, export_poses, load_cameras_json
 
+    if inputs not in ("project", "ground_truth"):
+        raise ValueError(f"inputs={inputs!r}: 'project' (edof/, masks/) or 'ground_truth' (benchmarks, tests)")
     cams = paths.cameras_json
     try:
         if not cams.exists():
-            export_poses(paths.root, estimate_poses(paths.root))
+            export_poses(paths.root, estimate_poses(paths.root, inputs=inputs))
         cameras = load_cameras_json(cams)
         entries = {v["view"]: v for v in json.loads(cams.read_text())["views"]}
     except PoseError as exc:
         raise ReconstructionError(str(exc)) from None
+    truth = paths.relative(paths.ground_truth)
     out = []
     for name, cam in cameras.items():
         v = entries[name]
-        if not v.get("mask") or not v.get("image"):
-            raise ReconstructionError(f"{cams}: view {name} has no image or mask; run `scant process`, then "
-                                      "`scant poses`")
+        wanted = {"image": paths.gt_edof(name) if inputs == "ground_truth" else paths.edof_image(name),
+                  "mask": paths.gt_mask(name) if inputs == "ground_truth" else paths.mask(name)}
+        for key, path in wanted.items():
+            listed = v.get(key)
+            if listed and (Path(listed).parts[:1] == (truth,)) != (inputs == "ground_truth"):
+                raise ReconstructionError(
+                    f"{cams}: view {name}'s {key} is {listed}; `scant reconstruct` reads the project's own EDOFs "
+                    f"and masks: run `scant poses {paths.root}`" if inputs == "project" else
+                    f"{cams}: view {name}'s {key} is {listed}, not ground truth; write the cameras with "
+                    "estimate_poses(inputs='ground_truth') first")
+            if not listed or not (paths.root / listed).is_file():
+                stage, what = ("EDOF", "image") if key == "image" else ("mask", "mask")
+                if inputs == "ground_truth":
+                    raise ReconstructionError(f"{paths.root}: no ground-truth {stage} for view {name} "
+                                              f"({paths.relative(path)}); only a complete synthetic scan has them")
+                if path.is_file():  # made after the cameras were written
+                    raise ReconstructionError(f"{cams}: lists no {what} for view {name} ({paths.relative(path)} is "
+                                              f"there now); run `scant poses {paths.root}` again")
+                raise ReconstructionError(f"{paths.root}: no {stage} for view {name} ({paths.relative(path)}); "
+                                          f"run `scant process {paths.root}` first")
         out.append(_ViewInput(name, cam, paths.root / v["image"], paths.root / v["mask"]))
     if len(out) < 2:
         raise ReconstructionError(f"{cams}: {len(out)} view(s); a reconstruction needs at least two")
@@ -117,7 +142,7 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     if options is None:
         options = ReconstructOptions.from_config(load_config(paths.config))
     t0 = time.perf_counter()
-    views, masks, images = read_inputs(paths)
+    views, masks, images = read_inputs(paths, options.inputs)
     verts, faces, record, timings, watertight = build_geometry([v.camera for v in views], masks, images, options, say)
     say("UV atlas and texture")
     t = time.perf_counter()
@@ -134,9 +159,12 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     return ReconstructionResult(written, len(verts), len(faces), watertight, len(views), timings, record)
 
 
-def read_inputs(paths: ProjectPaths) -> tuple[list[_ViewInput], list[np.ndarray], list[np.ndarray]]:
-    """The views with cameras, their masks (bool) and EDOF images (8-bit RGB), checked against each other."""
-    views = _views(paths)
+def read_inputs(paths: ProjectPaths, inputs: str = "project"
+                ) -> tuple[list[_ViewInput], list[np.ndarray], list[np.ndarray]]:
+    """The views with cameras, their masks (bool) and EDOF images (8-bit RGB), checked against each other.
+
+    ``inputs="ground_truth"``: a synthetic scan's true EDOFs and masks (benchmarks and tests only)."""
+    views = _views(paths, inputs)
     masks = [_read_mask(v.mask, v.camera) for v in views]
     return views, masks, [_rgb8(read_image(v.image)) for v in views]
 
