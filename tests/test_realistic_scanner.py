@@ -140,3 +140,32 @@ def test_self_calibration_from_the_specimens_images_closes_most_of_the_gap(reali
     m = sc["model"]
     assert abs(m["pin_y_mm"] - t.pin_offset_mm[0]) < 0.2
     assert abs(m["x_axis_a_deg"] - t.x_axis_tilt_deg[0]) < 0.3
+
+
+def test_reconstruction_undistorts_images_and_masks_of_distorted_cameras():
+    """A point drawn where the distorted camera sees it lands, after undistortion, where the pinhole
+    camera the reconstruction then uses projects it (a strong k1 so that the check can fail)."""
+    import dataclasses
+
+    from scant_core.reconstruct.model import _ViewInput, undistort_views
+
+    cfg = ScanConfig()
+    cfg.camera.width_px, cfg.camera.height_px = 640, 480
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    imp = dataclasses.replace(ScannerImperfections.draw(1), dist=(15.0, 0.1, 0.003, -0.002, 0.0))
+    cam = imp.camera(cfg, 10, 30, -50)
+    pts = np.array([[x, 0.0, z] for x in np.linspace(-6, 6, 7) for z in np.linspace(-4, 4, 5)])
+    uv, _ = cam.project(pts)
+    img, mask = np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), bool)
+    for u, v in uv:
+        img[int(v), int(u)], mask[int(v), int(u)] = 255, True  # the pixel holding the point (centres at +0.5)
+    views, masks, images = undistort_views([_ViewInput("v", cam, None, None)], [mask], [img])
+    pin = views[0].camera
+    assert not pin.distorted and np.array_equal(pin.K, cam.K)
+    uv2, _ = pin.project(pts)
+    assert np.abs(uv - uv2).max() > 10  # the distortion moves them by this much
+    lit = np.argwhere(images[0][:, :, 0] > 20)
+    on = np.argwhere(masks[0])
+    for u, v in uv2:
+        assert np.hypot(lit[:, 1] + 0.5 - u, lit[:, 0] + 0.5 - v).min() < 1.0
+        assert np.hypot(on[:, 1] + 0.5 - u, on[:, 0] + 0.5 - v).min() < 1.0

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -166,7 +166,31 @@ def read_inputs(paths: ProjectPaths, inputs: str = "project"
     ``inputs="ground_truth"``: a synthetic scan's true EDOFs and masks (benchmarks and tests only)."""
     views = _views(paths, inputs)
     masks = [_read_mask(v.mask, v.camera) for v in views]
-    return views, masks, [_rgb8(read_image(v.image)) for v in views]
+    images = [_rgb8(read_image(v.image)) for v in views]
+    return undistort_views(views, masks, images)
+
+
+def undistort_views(views: list[_ViewInput], masks: list[np.ndarray], images: list[np.ndarray]):
+    """Views whose cameras have lens distortion (a self-calibrated or calibrated scanner) become
+    pinhole cameras on undistorted images and masks, so that the hull, carving, photo-consistency
+    and texture all project through one model: the same K, every pixel remapped once."""
+    out_v, out_m, out_i = [], [], []
+    for v, m, img in zip(views, masks, images):
+        cam = v.camera
+        if not cam.distorted:
+            out_v.append(v), out_m.append(m), out_i.append(img)
+            continue
+        # Pixel centres at +0.5 in this project, at integers in OpenCV: its K is ours less half a pixel.
+        k_cv = cam.K.copy()
+        k_cv[:2, 2] -= 0.5
+        maps = cv2.initUndistortRectifyMap(k_cv, np.asarray(cam.dist, float), None, k_cv, (cam.width, cam.height),
+                                           cv2.CV_32FC1)
+        out_i.append(cv2.remap(img, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+        # A mask pixel stays specimen where any of it was (the hull must not lose a thin leg).
+        soft = cv2.remap(m.astype(np.float32), *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out_m.append(soft > 0.25)
+        out_v.append(_ViewInput(v.name, replace(cam, dist=np.zeros(5)), v.image, v.mask))
+    return out_v, out_m, out_i
 
 
 class Geometry(NamedTuple):
