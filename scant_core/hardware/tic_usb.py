@@ -112,6 +112,14 @@ def _usb_find(backend=None):
             "libusb is not installed: install it (Debian: apt-get install libusb-1.0-0) and retry") from None
 
 
+def _tic_devices(backend=None):
+    """(device, product name) of every Tic on the bus; other Pololu products are skipped."""
+    for dev in _usb_find(backend):
+        product = PRODUCTS.get(dev.idProduct)
+        if product is not None:
+            yield dev, product
+
+
 @dataclass(frozen=True)
 class TicInfo:
     product: str
@@ -124,10 +132,7 @@ class TicInfo:
 def list_tics(backend=None) -> list[TicInfo]:
     """Every Tic on the USB bus, with a note where its serial number cannot be read."""
     out = []
-    for dev in _usb_find(backend):
-        product = PRODUCTS.get(dev.idProduct)
-        if product is None:
-            continue
+    for dev, product in _tic_devices(backend):
         try:
             serial, problem = dev.serial_number, None
         except ValueError:  # "The device has no langid": no permission to open it
@@ -141,10 +146,7 @@ def list_tics(backend=None) -> list[TicInfo]:
 def open_tic(serial_number: str | None = None, backend=None) -> PyUsbTransport:
     """The Tic with this serial number (or the only Tic when None)."""
     found = []
-    for dev in _usb_find(backend):
-        product = PRODUCTS.get(dev.idProduct)
-        if product is None:
-            continue
+    for dev, product in _tic_devices(backend):
         try:
             serial = dev.serial_number
         except ValueError:
