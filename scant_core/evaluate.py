@@ -294,6 +294,9 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
         out["mesh"] = mesh_scores(pred, truth, tau_fraction * length, truth_labels=labels, label_names=names)
         out["mesh"]["specimen_length_mm"] = length
         out["mesh"]["watertight"] = bool(pred.is_watertight)
+        apps = appendage_scores(pred, v, f, labels, names, out["mesh"]["tau_mm"], info.get("joints"))
+        out["mesh"]["appendages"] = apps
+        out["mesh"]["appendages_connected"] = all(a["connected"] for a in apps.values()) if apps else None
         if info.get("kind") == "gauge_blocks":
             out["gauge_steps"] = gauge_steps(pred, truth, labels, names, info["steps_mm"])
         if (tex := _texture_against_truth(paths)) is not None:
@@ -331,4 +334,158 @@ def gauge_steps(pred, truth, truth_labels: np.ndarray, label_names: list[str], s
         out.append({"step": r.step, "true_mm": r.nominal_mm, "measured_mm": r.mean_mm, "error_um": r.error_um,
                     "relative_error": r.relative_error, "std_um": 1000 * r.std_mm,
                     "plane_rms_um": 1000 * r.plane_rms_mm, "points": r.points})
+    return out
+
+
+# ------------------------------------------------------------------ appendages (legs, antennae) whole
+
+
+def _axis_projection(points: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Arc length (from the first point) of each point's nearest point on the polyline ``axis``."""
+    a, b = axis[:-1], axis[1:]
+    ab = b - a
+    seg = np.linalg.norm(ab, axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    ap = points[:, None, :] - a[None]
+    t = np.clip(np.einsum("nsk,sk->ns", ap, ab) / np.maximum(seg ** 2, 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(ap - t[..., None] * ab[None], axis=2)
+    k = d.argmin(axis=1)
+    return cum[k] + t[np.arange(len(points)), k] * seg[k]
+
+
+def _principal_axis(points: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """Two-point axis along a part's principal direction, its first end the one nearer ``towards``."""
+    c = points.mean(axis=0)
+    u = np.linalg.svd(points - c, full_matrices=False)[2][0]
+    s = (points - c) @ u
+    ends = np.array([c + s.min() * u, c + s.max() * u])
+    return ends if np.linalg.norm(ends[0] - towards) <= np.linalg.norm(ends[1] - towards) else ends[::-1]
+
+
+def appendage_scores(pred, truth_vertices: np.ndarray, truth_faces: np.ndarray, truth_labels: np.ndarray,
+                     label_names: list[str], tau_mm: float, joints: dict | None = None,
+                     connect_factor: float = 3.0, exclude: tuple[str, ...] = ("pin",)) -> dict:
+    """Per leg and antenna of the truth: is the model's part of it one piece with the body, how long
+    is it, and how far from the base does it reach without a gap.
+
+    An appendage is a joint chain of ``joints`` (``specimen.json``: ``leg_front_left`` with base, knee,
+    ankle, tip) whose name prefixes labels starting with ``THIN_PREFIXES``; without joints, every such
+    label on its own, its axis its true vertices' principal axis (base end nearer the body). The
+    body is every other label except wings and ``exclude``. With d = ``connect_factor`` x tau:
+
+    - the model's part of an appendage is every model face with a vertex within d of its true
+      surface; the model's body part every face with a vertex within d of the true body;
+    - ``connected``: the model restricted to both parts, split into edge-connected pieces; the
+      body's piece is the one holding most of the body part's area. Connected when the body's
+      piece covers some of its axis more than d beyond where the axis leaves the true body, and
+      no other piece covers a stretch of it the body's piece does not (a leg cut in two, or
+      missing, is not connected);
+    - ``length_error``: the farthest model vertex of the appendage's part (all pieces), projected
+      on the true axis, over the true axis length, minus 1 (a model longer than the truth by more
+      than d is not credited: its overshoot counts in accuracy);
+    - ``reach``: the axis cut in bins of d; a bin is covered where a face of the body's piece
+      spans it (its vertices' projections), or where the axis runs inside the true body (the
+      buried base); the covered run from the base to the first empty bin, as a fraction of the
+      length.
+    """
+    import trimesh
+
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    labels = np.asarray(truth_labels)
+    tv, tf = np.asarray(truth_vertices, np.float64), np.asarray(truth_faces, np.int64)
+    d_conn = connect_factor * tau_mm
+    thin = [i for i, n in enumerate(label_names) if n.startswith(THIN_PREFIXES)]
+    body = [i for i, n in enumerate(label_names)
+            if i not in thin and n not in exclude and not n.startswith("wing")]
+    if not thin or not body:
+        return {}
+    groups: dict[str, tuple[list[int], np.ndarray | None]] = {}
+    for key, chain in (joints or {}).items():
+        if key.startswith(THIN_PREFIXES) and isinstance(chain, dict):
+            ids = [i for i in thin if label_names[i] == key or label_names[i].startswith(key + "_")]
+            if ids:
+                groups[key] = (ids, np.array(list(chain.values()), np.float64))
+    grouped = {i for ids, _ in groups.values() for i in ids}
+    for i in thin:
+        if i not in grouped:
+            groups[label_names[i]] = ([i], None)
+
+    def part(ids):
+        return trimesh.Trimesh(tv, tf[np.isin(labels, ids)], process=True)
+
+    body_mesh = part(body)
+    body_parts = [part([i]) for i in body]
+    pv, pf = np.asarray(pred.vertices), np.asarray(pred.faces)
+
+    def near(mesh):
+        lo, hi = mesh.bounds[0] - d_conn, mesh.bounds[1] + d_conn
+        cand = np.flatnonzero(np.all((pv >= lo) & (pv <= hi), axis=1))
+        hit = np.zeros(len(pv), bool)
+        if len(cand):
+            hit[cand] = surface_distances(pv[cand], mesh) < d_conn
+        return hit[pf].any(axis=1)
+
+    near_body = near(body_mesh)
+    adj = np.asarray(pred.face_adjacency)
+    area = np.asarray(pred.area_faces)
+    out = {}
+    for name, (ids, axis) in groups.items():
+        tm = part(ids)
+        if axis is None:
+            axis = _principal_axis(np.asarray(tm.vertices), body_mesh.centroid)
+        length = float(np.sum(np.linalg.norm(np.diff(axis, axis=0), axis=1)))
+        near_app = near(tm)
+        keep = near_app | near_body
+        idx = np.flatnonzero(keep)
+        res = {"connected": False, "length_error": -1.0, "reach": 0.0, "true_length_mm": length,
+               "length_mm": 0.0}
+        nbins = max(1, int(np.ceil(length / d_conn)))
+        # The buried base: axis samples inside a closed true body part count as covered.
+        s_axis = np.linspace(0.0, length, 4 * nbins + 1)
+        cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(axis, axis=0), axis=1))]
+        samples = np.stack([np.interp(s_axis, cum, axis[:, k]) for k in range(3)], axis=1)
+        inside = np.zeros(len(samples), bool)
+        for bp in body_parts:
+            if bp.is_watertight:
+                inside |= bp.contains(samples)
+        buried = np.zeros(nbins, bool)
+        buried[np.minimum((s_axis[inside] / d_conn).astype(int), nbins - 1)] = True
+        if near_app.any():
+            pos = np.full(len(pf), -1)
+            pos[idx] = np.arange(len(idx))
+            e = adj[keep[adj].all(axis=1)]
+            g = coo_matrix((np.ones(len(e)), (pos[e[:, 0]], pos[e[:, 1]])), shape=(len(idx), len(idx)))
+            _, comp = connected_components(g, directed=False)
+            body_comp = np.bincount(comp, weights=area[idx] * near_body[idx]).argmax()
+            app_faces = idx[near_app[idx]]
+            app_comp = comp[near_app[idx]]
+            s = _axis_projection(pv[pf[app_faces]].reshape(-1, 3), axis).reshape(-1, 3)
+            lo = np.minimum((s.min(axis=1) / d_conn).astype(int), nbins - 1)
+            hi = np.minimum((s.max(axis=1) / d_conn).astype(int), nbins - 1)
+
+            def cover(sel):
+                c = np.zeros(nbins + 1, int)
+                np.add.at(c, lo[sel], 1)
+                np.add.at(c, hi[sel] + 1, -1)
+                return np.cumsum(c)[:nbins] > 0
+
+            mine = app_comp == body_comp
+            covered = cover(mine) | buried
+            others = cover(~mine) & ~covered
+            near_vert = np.unique(pf[app_faces])
+            # Vertices (not whole faces) within d of the true part: how far the model's part goes.
+            lo_b, hi_b = tm.bounds[0] - d_conn, tm.bounds[1] + d_conn
+            nv = near_vert[np.all((pv[near_vert] >= lo_b) & (pv[near_vert] <= hi_b), axis=1)]
+            nv = nv[surface_distances(pv[nv], tm) < d_conn] if len(nv) else nv
+            measured = float(_axis_projection(pv[nv], axis).max()) if len(nv) else 0.0
+            run = int(np.argmin(covered)) if not covered.all() else nbins
+            # Some of the body's piece must stand out of the body, by more than d beyond the buried base.
+            base_run = int(np.argmin(buried)) if not buried.all() else nbins
+            outside = cover(mine)[min(nbins, base_run + 1):].any()
+            res.update(connected=bool(outside and not others.any()),
+                       length_error=measured / length - 1.0, length_mm=measured,
+                       reach=min(1.0, run * d_conn / length))
+        out[name] = res
     return out

@@ -315,6 +315,13 @@ def write_report(root: Path, preview: bool = True) -> ReportResult:
         thin = m.get("thin_completeness") or {}
         if thin:
             rows.append(("thin parts complete (worst)", min(thin.values())))
+        apps = m.get("appendages") or {}
+        if apps:
+            rows.append(("legs, antennae one piece with the body",
+                         f"{sum(a['connected'] for a in apps.values())} of {len(apps)}"))
+            rows += [(f"{k}: connected / length error / reach",
+                      f"{'yes' if a['connected'] else 'no'} / {a['length_error']:+.1%} / {a['reach']:.0%}")
+                     for k, a in apps.items()]
         tex = ev.get("texture") or {}
         if tex.get("colour_error_mean") is not None:
             rows.append(("texture colour error against the true all-in-focus images (mean / median, of 255)",

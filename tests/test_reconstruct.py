@@ -203,6 +203,14 @@ def test_evaluation_scores_the_model_and_finds_every_leg_and_antenna(small_scan,
     for prefix in ("leg_front_left", "leg_front_right", "leg_middle_left", "leg_middle_right", "leg_hind_left",
                    "leg_hind_right", "antenna_left", "antenna_right"):
         assert max(v for k, v in parts.items() if k.startswith(prefix)) > 0.5, prefix
+    # Thin parts whole (issue 18.5): every leg and antenna's joint chain scored; the values are what this
+    # 24-view, 512 px model gives (see docs/reconstruction.md, Evaluation), only checked for range here.
+    apps = m["appendages"]
+    assert set(apps) == {"leg_front_left", "leg_front_right", "leg_middle_left", "leg_middle_right",
+                         "leg_hind_left", "leg_hind_right", "antenna_left", "antenna_right"}
+    for a in apps.values():
+        assert isinstance(a["connected"], bool) and -1.0 <= a["length_error"] <= 0.1 and 0.0 <= a["reach"] <= 1.0
+    assert m["appendages_connected"] == all(a["connected"] for a in apps.values())
     # The masking stage's masks and the model's texture (baked from the project's own EDOFs and masks)
     # against the truth; measured: IoU 0.969 (worst 0.921), colour error 8.9 / 255 (median 5.2).
     assert ev["masks"]["views"] == 24 and ev["masks"]["iou_mean"] > 0.93 and ev["masks"]["iou_worst"] > 0.85

@@ -122,6 +122,13 @@ def cmd_evaluate(args) -> int:
         t.add_row("area error", f"{m['area_error']:+.1%}")
         if m.get("thin_completeness_min") is not None:
             t.add_row("thinnest part's completeness (legs, antennae)", f"{m['thin_completeness_min']:.3f}")
+        apps = m.get("appendages") or {}
+        if apps:
+            whole = [k for k, a in apps.items() if a["connected"]]
+            t.add_row("legs, antennae one piece with the body", f"{len(whole)} of {len(apps)}")
+            for k, a in apps.items():
+                t.add_row(f"  {k}: connected / length error / reach",
+                          f"{'yes' if a['connected'] else 'no'} / {a['length_error']:+.1%} / {a['reach']:.0%}")
     tx = out_.get("texture")
     if tx and tx.get("colour_error_mean") is not None:
         t.add_row("texture colour error vs the true all-in-focus images (mean / median, of 255)",

@@ -22,6 +22,12 @@ class CleanupOptions:
     taubin_lambda: float = 0.5
     taubin_mu: float = -0.53
     target_faces: int = 60_000  # decimate to this many faces (0: keep); xatlas time grows with faces
+    # Pin fragments: a separate piece lying wholly within this distance of the pin axis (the frame's Z
+    # axis, x = y = 0), with less than ``pin_fragment_fraction`` of the largest piece's area, is a bit
+    # of the pin the frame or the photo step cut off (its head above the body, a stub below) and is
+    # removed. Pieces off the axis (a cut-off tarsus) are kept whatever their size. 0: keep them all.
+    pin_fragment_radius_mm: float = 1.5
+    pin_fragment_fraction: float = 0.05
 
 
 @dataclass
@@ -89,6 +95,14 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
              mincomponentdiag=pymeshlab.PercentageValue(opt.min_component_fraction * 100), removeunref=True)
     m = ms.current_mesh()
     v, f = m.vertex_matrix().copy(), m.face_matrix().astype(np.int64).copy()
+    if opt.pin_fragment_radius_mm > 0 and len(f):
+        keep = _not_pin_fragments(v, f, opt.pin_fragment_radius_mm, opt.pin_fragment_fraction)
+        steps.append({"step": "remove pin fragments", "faces_before": len(f), "faces_after": int(keep.sum())})
+        if not keep.all():
+            used = np.unique(f[keep])
+            remap = np.full(len(v), -1, np.int64)
+            remap[used] = np.arange(len(used))
+            v, f = v[used], remap[f[keep]]
     tm = trimesh.Trimesh(v, f, process=False)
     if not tm.is_watertight:  # tiny holes pymeshlab leaves (e.g. three edges round a pinched vertex)
         tm = trimesh.Trimesh(v, f, process=True)
@@ -99,3 +113,23 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
         f = f[:, ::-1].copy()
         tm = trimesh.Trimesh(v, f, process=False)
     return CleanupResult(v, f, steps, bool(tm.is_watertight), time.perf_counter() - t0)
+
+
+def _not_pin_fragments(v: np.ndarray, f: np.ndarray, radius_mm: float, fraction: float) -> np.ndarray:
+    """Faces to keep: all but those of separate pieces (sharing no vertex with the rest) that lie
+    wholly within ``radius_mm`` of the Z axis and have under ``fraction`` of the largest piece's area."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(v)
+    g = coo_matrix((np.ones(2 * len(f)), (np.r_[f[:, 0], f[:, 1]], np.r_[f[:, 1], f[:, 2]])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    fc = comp[f[:, 0]]
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    piece_area = np.bincount(fc, weights=area, minlength=comp.max() + 1)
+    r = np.hypot(v[:, 0], v[:, 1])
+    piece_r = np.zeros(comp.max() + 1)
+    np.maximum.at(piece_r, comp, r)
+    fragment = (piece_r <= radius_mm) & (piece_area < fraction * piece_area.max())
+    return ~fragment[fc]
