@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 
@@ -163,14 +165,21 @@ def mesh_scores(pred, truth, tau_mm: float, samples: int = 50_000, seed: int = 0
 # ------------------------------------------------------------------ a project against its ground truth
 
 
-def camera_errors(estimated: dict, truth: dict) -> dict:
-    """Camera-centre error (mm and % of the distance) and rotation error (deg) per scan."""
+def camera_errors(estimated: dict, truth: dict, y_zero_offset_deg: float = 0.0) -> dict:
+    """Camera-centre error (mm and % of the distance) and rotation error (deg) per scan.
+
+    ``y_zero_offset_deg``: where the Tic's Y zero lies in the true specimen frame (a synthetic scan
+    records it, ``ground_truth/scanner.json``). Y has no switch, so the estimate's frame is the
+    counter's and the truth's the mechanics', a backlash apart; that known turn about the pin is
+    removed, nothing fitted."""
+    from .geometry import rot_z
     from .poses import angle_between
 
     common = sorted(set(estimated) & set(truth))
-    centre = np.array([np.linalg.norm(estimated[k].center - truth[k].center) for k in common])
+    W = rot_z(y_zero_offset_deg)  # true frame -> the estimate's
+    centre = np.array([np.linalg.norm(W.T @ estimated[k].center - truth[k].center) for k in common])
     rel = centre / np.array([np.linalg.norm(truth[k].center) for k in common])
-    rot = np.array([angle_between(estimated[k].R, truth[k].R) for k in common])
+    rot = np.array([angle_between(estimated[k].R @ W, truth[k].R) for k in common])
     return {"views": len(common), "centre_error_mm_mean": float(centre.mean()), "centre_error_mm_max": float(centre.max()),
             "centre_error_pct_max": float(100 * rel.max()), "rotation_error_deg_mean": float(rot.mean()),
             "rotation_error_deg_max": float(rot.max())}
@@ -282,7 +291,8 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
         out["masks"] = masks
     cams = paths.cameras_json
     if cams.exists():
-        out["cameras"] = camera_errors(load_cameras_json(cams), load_cameras_json(paths.gt_cameras))
+        y0 = json.loads(paths.gt_scanner.read_text()).get("y_zero_offset_deg", 0.0) if paths.gt_scanner.exists() else 0.0
+        out["cameras"] = camera_errors(load_cameras_json(cams), load_cameras_json(paths.gt_cameras), y0)
     model = paths.model_file("ply")
     if model.exists():
         v, f, labels, names = read_labelled_ply(paths.gt_mesh)

@@ -102,12 +102,15 @@ def _gt_in_worker(root: str, x: float, y: float, actual: dict | None = None) -> 
     return write_view_ground_truth(_WORKER["config"], _WORKER["camera"], Path(root), x, y, actual)
 
 
-def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPaths, entries: list[dict]) -> None:
+def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPaths, entries: list[dict],
+                       y_zero_offset_deg: float = 0.0) -> None:
     sp = sc.specimen
     write_labelled_ply(paths.gt_mesh, sp.vertices, sp.faces, sp.labels, sp.label_names)
     write_json(paths.gt_specimen, {"labels": sp.label_names, **sp.info})
     # The true scanner: what calibration and self-calibration are scored against.
-    write_json(paths.gt_scanner, {"scanner": config.simulation.scanner, **sc.imperfections.to_dict()})
+    write_json(paths.gt_scanner, {"scanner": config.simulation.scanner, **sc.imperfections.to_dict(),
+                                  # Where the Tic's Y zero is in the true frame (backlash): evaluation removes it.
+                                  "y_zero_offset_deg": y_zero_offset_deg})
     write_json(paths.gt_cameras, {
         "units": "mm",
         "frame": "specimen: pin along +Z through the rotation centre (origin)",
@@ -214,7 +217,9 @@ def simulate_scan(config: ScanConfig, out: Path, progress: Progress | None = Non
         finally:
             processor.close()
     sc = SyntheticCamera(config)
-    _write_scene_truth(config, sc, paths, [entries[view_name(x, y)] for x, y in config.views()])
+    lag = [_true_pose(r)[1] - r["y_actual_deg"] for r in Manifest(paths.manifest).read()]
+    _write_scene_truth(config, sc, paths, [entries[view_name(x, y)] for x, y in config.views()],
+                       float(np.median(lag)) if lag else 0.0)
     return _result(config, paths, t0, processed=True)
 
 
