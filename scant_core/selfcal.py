@@ -29,18 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from .config import ScanConfig
-from .geometry import R_CAM_FROM_LAB, PinholeCamera, distort, intrinsics, undistort
+from .geometry import R_CAM_FROM_LAB, PinholeCamera, distort, intrinsics, rotation_about, undistort
 
 
-def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    th = np.radians(deg)
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
-
-
-def _rz(deg: float) -> np.ndarray:
-    return _rot(np.array([0.0, 0.0, 1.0]), deg)
+_rot = rotation_about
 
 
 @dataclass(frozen=True)
@@ -100,20 +92,10 @@ class GimbalModel:
 
     def camera(self, config: ScanConfig, x_deg: float, y_deg: float, z_mm: float,
                size: tuple[int, int] | None = None) -> PinholeCamera:
+        """The camera of one recorded position under this model."""
         w, h = size or (config.camera.width_px, config.camera.height_px)
-        s = w / config.camera.width_px
-        K = intrinsics(config.camera)
-        f = np.exp(self.log_focal) * s
-        K[0, 0] *= f
-        K[1, 1] *= f
-        K[0, 2], K[1, 2] = w / 2.0 + self.cx_px * s, h / 2.0 + self.cy_px * s
-        a = _rot([0.0, 0.0, 1.0], self.x_axis_b_deg) @ _rot([0.0, 1.0, 0.0], self.x_axis_a_deg) @ [1.0, 0.0, 0.0]
-        rx = _rot(a, x_deg + self.x_offset_deg)
-        A, b = rx @ _rz(y_deg), rx @ np.array([0.0, self.pin_y_mm, self.pin_z_mm])
-        Rc = _rot([1.0, 0.0, 0.0], self.point_x_deg) @ _rot([0.0, 1.0, 0.0], self.point_y_deg) @ R_CAM_FROM_LAB
-        C = np.array([self.shift_x_mm, -config.hardware.geometry.pupil_distance.at(z_mm), self.shift_z_mm])
-        return PinholeCamera(K=K, R=Rc @ A, t=Rc @ (b - C), width=w, height=h,
-                             dist=np.array([self.k1, self.k2, self.p1, self.p2, 0.0]))
+        R, t, K, dist = self.arrays(config, np.array([[x_deg, y_deg, z_mm]], float), (w, h))
+        return PinholeCamera(K=K, R=R[0], t=t[0], width=w, height=h, dist=dist)
 
 
 # Prior standard deviations: weak, but they part the near-degenerate pairs and keep the distortion

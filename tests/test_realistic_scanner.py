@@ -169,3 +169,25 @@ def test_reconstruction_undistorts_images_and_masks_of_distorted_cameras():
     for u, v in uv2:
         assert np.hypot(lit[:, 1] + 0.5 - u, lit[:, 0] + 0.5 - v).min() < 1.0
         assert np.hypot(on[:, 1] + 0.5 - u, on[:, 0] + 0.5 - v).min() < 1.0
+
+
+def test_the_estimators_model_spans_the_truths_where_they_share_parameters():
+    """GimbalModel (the estimator's, in the core) and ScannerImperfections (the simulator's) are written
+    apart; set to the same physical scanner they give the same camera at the reference slice."""
+    from scant_core.geometry import reference_slice
+    from scant_core.selfcal import GimbalModel
+
+    cfg = ScanConfig()
+    imp = ScannerImperfections(focal_scale=1.01, principal_offset=(0.01, -0.02), dist=(0.05, 0.01, 0.001, -0.001, 0.0),
+                               x_axis_tilt_deg=(0.5, -0.8), pin_offset_mm=(0.4, -0.3), camera_pointing_deg=(0.3, -0.2),
+                               camera_lateral_deg=(0.4, -0.6))
+    d = cfg.hardware.geometry.pupil_distance.at(reference_slice(cfg))
+    m = GimbalModel(log_focal=np.log(1.01), cx_px=0.01 * 1024, cy_px=-0.02 * 768, k1=0.05, k2=0.01, p1=0.001,
+                    p2=-0.001, x_axis_a_deg=0.5, x_axis_b_deg=-0.8, pin_y_mm=0.4, pin_z_mm=-0.3, point_x_deg=0.3,
+                    point_y_deg=-0.2, shift_x_mm=d * np.tan(np.radians(0.4)), shift_z_mm=d * np.tan(np.radians(-0.6)))
+    z = reference_slice(cfg)
+    for x, y in ((20, 70), (-30, 200), (0, 0)):
+        a, b = imp.camera(cfg, x, y, z), m.camera(cfg, x, y, z)
+        assert np.allclose(a.R, b.R, atol=1e-12) and np.allclose(a.t, b.t, atol=1e-9) and np.allclose(a.K, b.K)
+        assert np.allclose(a.dist, b.dist)
+    assert GimbalModel().camera(cfg, 10, 30, z).center == pytest.approx(gimbal_camera(cfg, 10, 30, z).center)

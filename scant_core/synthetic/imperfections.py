@@ -29,15 +29,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..config import ScanConfig
-from ..geometry import R_CAM_FROM_LAB, PinholeCamera, intrinsics, reference_slice, rot_z
+from ..geometry import R_CAM_FROM_LAB, PinholeCamera, intrinsics, reference_slice, rot_z, rotation_about
 
 
-def rotation(axis: np.ndarray, deg: float) -> np.ndarray:
-    """Rotation by ``deg`` about a unit ``axis`` (Rodrigues)."""
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    th = np.radians(deg)
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
+rotation = rotation_about
 
 
 def small_rotation(about_x_deg: float, about_y_deg: float) -> np.ndarray:
