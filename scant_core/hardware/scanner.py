@@ -191,10 +191,14 @@ class Scanner:
                           before[n].uptime_ms) for n, ax in self.axes.items()}
         return before, trust
 
-    def record(self, moving: str | None = None, target: int | None = None) -> None:
-        """Write every axis's counter, homed flag and its Tic's uptime to the state store."""
+    def record(self, axes: tuple[str, ...] = AXES, moving: str | None = None, target: int | None = None) -> None:
+        """Write the axes' counters, homed flags and their Tics' uptimes to the state store.
+
+        A move or a homing records only its own axis: the others' records still hold (nothing of
+        theirs changed, and each is judged against the wall time it was written at)."""
         recs = self.state.load()
-        for n, ax in self.axes.items():
+        for n in axes:
+            ax = self.axes[n]
             try:
                 st = ax.tic.status()
             except TicError:
@@ -276,10 +280,10 @@ class Scanner:
             bound = ax.travel() / ax.homing_speed() * 1.5 + 10.0
             forward = ax.cal.home_direction is HomeDirection.forward
             ax.homed = False
-            self.record()  # a homing cut off leaves the axis unhomed
+            self.record((name,))  # a homing cut off leaves the axis unhomed
             self._guard(ax.tic.home, forward, bound, self._keep_others_alive(name))
             ax.homed, ax.lost = True, ""
-            self.record()
+            self.record((name,))
 
     def check_target(self, name: str, value: float) -> int:
         ax = self.axes[name]
@@ -299,9 +303,9 @@ class Scanner:
         ax = self.axes[name]
         steps = self.check_target(name, value)
         distance = abs(value - ax.position())
-        self.record(moving=name, target=steps)  # a move cut off leaves the counter between here and there
+        self.record((name,), moving=name, target=steps)  # a move cut off leaves the counter between here and there
         st = self._guard(ax.tic.move_to, steps, ax.move_time_bound(distance), self._keep_others_alive(name))
-        self.record()
+        self.record((name,))
         return ax.cal.from_microsteps(st.current_position)
 
     def move(self, x: float | None = None, y: float | None = None, z: float | None = None) -> Position:
