@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import ScanConfig
 from .geometry import R_CAM_FROM_LAB, rot_x, rot_z
-from .poses import CalibrationCorrection, PoseError, PoseResult, estimate_poses
+from .poses import CalibrationCorrection, PoseError, PoseResult, camera_for_position, estimate_poses
 from .project import ProjectPaths, write_json
 
 
@@ -118,6 +118,15 @@ def _rotations(result: PoseResult, x_off: float) -> np.ndarray:
 
 def _cameras(theta, result: PoseResult, prior: CalibrationCorrection, refine_focal: bool):
     x_off, log_f = theta[0], (theta[1] if refine_focal else 0.0)
+    if result.config is not None and result.config.hardware.geometry.model is not None:
+        # A calibrated scanner: the cameras come from its model (axes' offsets and tilts, the camera's
+        # pointing, principal point), with only the corrections varied; the ideal gimbal below would throw
+        # the calibration away.
+        corr = CalibrationCorrection(prior.x_offset_deg + x_off, prior.distance_scale,
+                                     prior.focal_scale * float(np.exp(log_f)))
+        cams = [camera_for_position(result.config, *v.mechanics, corr, (v.camera.width, v.camera.height))
+                for v in result.views]
+        return np.stack([c.R for c in cams]), np.stack([c.t for c in cams]), cams[0].K.copy()
     R = _rotations(result, prior.x_offset_deg + x_off)
     t = np.array([[0.0, 0.0, v.camera.t[2]] for v in result.views])  # prior distances: the gauge
     K = result.views[0].camera.K.copy()
@@ -213,6 +222,20 @@ def _focus_depths(root: Path, config: ScanConfig, result: PoseResult, obs_image,
     return depth
 
 
+def _undistorted(tracks: dict, result: PoseResult) -> dict:
+    """The tracks with their pixel coordinates undistorted through the (calibrated) lens, for the pinhole
+    adjustment; the raw ones stay for sampling the focus stacks. Without distortion, the tracks as they are."""
+    cam = result.views[0].camera
+    if not cam.distorted or not len(tracks["obs_xy"]):
+        return tracks
+    # COLMAP's pixel centres at +0.5, as K's: the undistortion maps through K either way.
+    # Iterated to convergence: the default five rounds leave tenths of a pixel at a macro frame's corners.
+    xy = cv2.undistortPointsIter(tracks["obs_xy"].reshape(-1, 1, 2).astype(np.float64), cam.K,
+                                 np.asarray(cam.dist, np.float64), None, cam.K,
+                                 (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
+    return {**tracks, "obs_xy": xy}
+
+
 def _adjust(result: PoseResult, prior: CalibrationCorrection, tracks: dict, opt: RefineOptions):
     """One scanner-model adjustment on fixed tracks: (x offset, focal scale, residuals before, after)."""
     from scipy.optimize import least_squares
@@ -249,7 +272,7 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
             if len(tracks["points"]) < 20:
                 raise PoseError(f"pose refinement found only {len(tracks['points'])} points in {len(result.views)} "
                                 "views: too little texture inside the masks, or the prior poses are far off")
-            x_off, f_scale, r0, r1 = _adjust(result, current, tracks, opt)
+            x_off, f_scale, r0, r1 = _adjust(result, current, _undistorted(tracks, result), opt)
             if n == 0:
                 first_r0 = r0
             current = CalibrationCorrection(current.x_offset_deg + x_off, current.distance_scale,
@@ -258,7 +281,7 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
     points, obs_point, obs_image, obs_xy = tracks["points"], tracks["obs_point"], tracks["obs_image"], tracks["obs_xy"]
     warnings = []
     Rr, tr_, Kr = _cameras(np.zeros(2), result, current, False)  # the poses in force, nothing added
-    X = triangulate(Rr, tr_, Kr, obs_point, obs_image, obs_xy, len(points))
+    X = triangulate(Rr, tr_, Kr, obs_point, obs_image, _undistorted(tracks, result)["obs_xy"], len(points))
     # Scale from the focus stacks.
     dist_scale, n_scale = 1.0, 0
     if opt.refine_distance:

@@ -21,13 +21,26 @@ import PIL.Image  # noqa: F401
 import pycolmap  # noqa: E402
 
 
+def colmap_camera_model(cam: dict) -> tuple[str, list[float]]:
+    """COLMAP's model and parameters for a camera dict (``PinholeCamera.to_dict``): a calibrated lens's
+    distortion goes to COLMAP too, so its matching and triangulation see the same camera refine.py does."""
+    K = np.array(cam["K"])
+    params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    k1, k2, p1, p2, k3 = (list(cam.get("dist") or []) + [0.0] * 5)[:5]
+    if not any((k1, k2, p1, p2, k3)):
+        return "PINHOLE", params
+    if k3 == 0:
+        return "OPENCV", params + [k1, k2, p1, p2]
+    return "FULL_OPENCV", params + [k1, k2, p1, p2, k3, 0.0, 0.0, 0.0]  # OpenCV's five terms, k4..k6 = 0
+
+
 def _write_model(folder: Path, camera_id: int, cam: dict, images: list[dict], ids: dict[str, int]) -> None:
     from scipy.spatial.transform import Rotation
 
     folder.mkdir(parents=True, exist_ok=True)
-    K = np.array(cam["K"])
+    model, params = colmap_camera_model(cam)
     (folder / "cameras.txt").write_text(
-        f"{camera_id} PINHOLE {cam['width']} {cam['height']} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n")
+        f"{camera_id} {model} {cam['width']} {cam['height']} " + " ".join(repr(float(v)) for v in params) + "\n")
     lines = []
     for im in images:
         x, y, z, w = Rotation.from_matrix(np.array(im["R"])).as_quat()
@@ -60,11 +73,10 @@ def run(job: dict) -> dict:
             raise SystemExit(f"{im['mask']}: unreadable mask")
         cv2.imwrite(str(mask_dir / f"{im['name']}.png"), np.where(mask > 127, 255, 0).astype(np.uint8))
         names.append(im["name"])
-    cam = job["camera"]
-    K = np.array(cam["K"])
+    model, params = colmap_camera_model(job["camera"])
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    reader.camera_model = model
+    reader.camera_params = ",".join(repr(float(v)) for v in params)
     reader.mask_path = str(mask_dir)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = job.get("threads", 2)

@@ -257,3 +257,52 @@ def test_scant_poses_refine_writes_the_refinement_and_refined_cameras(small_scan
     assert abs(c["x_offset_deg"]) < 0.05 and abs(c["distance_scale"] - 1) < 0.002
     cams = json.loads(ProjectPaths(dst).cameras_json.read_text())
     assert cams["correction"] == c
+
+
+def test_refinement_of_a_calibrated_scanner_varies_the_calibrated_model_not_an_ideal_gimbal(small_scan, tmp_path):
+    """With ``hardware.geometry.model`` written by `scant calibrate`, `--refine` must build its cameras from
+    that model (the corrections on top of it), not from the ideal gimbal: here the model's own X home angle
+    is 2 deg off and its pupil distance 2 % long, and the refinement takes both back off the model."""
+    from dataclasses import asdict
+
+    from scant_core.config import load_config, save_config
+    from scant_core.config_hardware import GeometryModel
+    from scant_core.evaluate import camera_errors
+    from scant_core.refine import refine_poses
+    from scant_core.selfcal import GimbalModel
+
+    dst = tmp_path / "p"
+    shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("cutouts", "model", "cameras"))
+    cfg = load_config(ProjectPaths(dst).config)
+    cfg.hardware.geometry.model = GeometryModel(parameters=asdict(GimbalModel(x_offset_deg=2.0)), method="test")
+    cfg.hardware.geometry.pupil_distance.at_z0_mm *= 1.02
+    save_config(cfg, ProjectPaths(dst).config)
+    truth = load_cameras_json(ProjectPaths(dst).gt_cameras)
+    before = camera_errors(estimate_poses(dst).cameras(), truth)
+    refined, info = refine_poses(dst)
+    after = camera_errors(refined.cameras(), truth)
+    assert before["rotation_error_deg_max"] > 1.9
+    # The ideal gimbal's refinement would have started from 0 deg and found nothing to correct.
+    assert abs(info.correction.x_offset_deg + 2.0) < 0.05, info.record()
+    # As on the ideal gimbal (the test above): 0.19 % measured, the focus stacks' scale.
+    assert after["rotation_error_deg_max"] < 0.05 and after["centre_error_pct_max"] < 0.25, (info.record(), after)
+
+
+def test_refinement_undistorts_its_tracks_through_the_calibrated_lens():
+    """The adjustment is pinhole: a distorted camera's tracks are undistorted first, to well under a
+    hundredth of a pixel even at the frame's corners."""
+    from scant_core.geometry import PinholeCamera
+    from scant_core.poses import PoseResult, ViewPose
+    from scant_core.refine import _undistorted
+
+    K = np.array([[3000.0, 0, 1020.0], [0, 3000.0, 770.0], [0, 0, 1]])
+    cam = PinholeCamera(K, np.eye(3), np.array([0.0, 0.0, 80.0]), 2048, 1536, np.array([-0.3, 0.4, 1e-3, -5e-4, 0.2]))
+    rng = np.random.default_rng(1)
+    X = np.column_stack([rng.uniform(-27, 27, 400), rng.uniform(-20, 20, 400), rng.uniform(-3, 3, 400)])
+    raw, _ = cam.project(X)
+    pinhole = (X + cam.t) @ K.T
+    pinhole = pinhole[:, :2] / pinhole[:, 2:]
+    result = PoseResult([ViewPose("x", 0.0, 0.0, 0.0, cam, Path("x.png"))], CalibrationCorrection(), "edof")
+    tracks = {"obs_xy": raw, "obs_point": np.arange(400), "obs_image": np.zeros(400, int)}
+    assert np.abs(raw - pinhole).max() > 20  # the lens is strong
+    assert np.abs(_undistorted(tracks, result)["obs_xy"] - pinhole).max() < 0.01
