@@ -221,12 +221,16 @@ def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCo
 
 
 def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
+    """The image's width and height from its header: decoding every EDOF (a 20 MP 16-bit TIFF is 130 MB,
+    and refinement estimates poses several times) cost minutes on a full scan for two numbers. A
+    truncated body is reported by the stage that decodes it."""
+    from PIL import Image, UnidentifiedImageError
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise PoseError(f"{path}: unreadable image; re-run `scant process --force` for its view")
-    return img.shape[1], img.shape[0]
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, UnidentifiedImageError, ValueError):
+        raise PoseError(f"{path}: unreadable image; re-run `scant process --force` for its view") from None
 
 
 # ------------------------------------------------------------------ exports
