@@ -275,6 +275,9 @@ def _tmp_for(path: Path) -> Path:
     return path.with_name(f".{path.stem}.partial{path.suffix}")
 
 
+EIGHT_BIT_SUFFIXES = (".jpg", ".jpeg", ".bmp", ".webp")  # formats OpenCV writes at 8 bits only
+
+
 def write_image(path: Path, rgb: np.ndarray, params: list[int] | None = None) -> Path:
     """Write an RGB, RGBA or single-channel image atomically; a clear error when it fails.
 
@@ -287,6 +290,9 @@ def write_image(path: Path, rgb: np.ndarray, params: list[int] | None = None) ->
         data = rgb
     else:
         data = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR if rgb.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    if data.dtype == np.uint16 and path.suffix.lower() in EIGHT_BIT_SUFFIXES:
+        # OpenCV would saturate 16-bit values into 8 bits (a white picture); the top byte, rounded.
+        data = ((data.astype(np.uint32) + 128) // 257).astype(np.uint8)
     if params is None:
         params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
     try:
@@ -309,6 +315,16 @@ def write_image(path: Path, rgb: np.ndarray, params: list[int] | None = None) ->
 def read_image(path: Path, bgr: bool = False) -> np.ndarray:
     """Read an image as RGB (``bgr``: in OpenCV's stored order, unswapped); a truncated or
     unreadable file is a one-line error."""
+    from .rawimage import RawDecodeError, decode_raw, is_raw
+
+    if is_raw(path):  # camera RAW: linear 16-bit RGB (rawimage.py)
+        if not Path(path).exists():
+            raise ProjectError(f"{path}: no such image")
+        try:
+            rgb = decode_raw(path)
+        except RawDecodeError as exc:
+            raise ProjectError(str(exc)) from None
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if bgr else rgb
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None:
         if not Path(path).exists():

@@ -22,7 +22,13 @@ def cmd_stack(args) -> int:
         result = focus_stack([Path(p) for p in args.images], opts)
     except StackingError as exc:
         return _err(str(exc))
-    write_image(Path(args.output), result.edof)
+    edof = result.edof
+    from ..project import EIGHT_BIT_SUFFIXES
+    from ..rawimage import is_raw, to_display8
+
+    if Path(args.output).suffix.lower() in EIGHT_BIT_SUFFIXES and all(is_raw(p) for p in args.images):
+        edof = to_display8(edof)  # RAW slices are linear: a JPEG is for viewing, so sRGB's curve
+    write_image(Path(args.output), edof)
     if args.depth_map:
         write_image(Path(args.depth_map), result.depth)
     if args.record:
@@ -100,8 +106,10 @@ def cmd_process(args) -> int:
 
 def add_parsers(sub) -> None:
     st = sub.add_parser("stack", help="fuse a focus stack (images in Z order) into one EDOF image")
-    st.add_argument("images", nargs="+")
-    st.add_argument("--output", "-o", required=True)
+    st.add_argument("images", nargs="+", help="the slices: JPEG, PNG, 8/16-bit TIFF, or camera RAW (CR2, NEF, ARW, "
+                    "DNG, ...: decoded linear 16-bit with rawpy)")
+    st.add_argument("--output", "-o", required=True, help="the EDOF image: a TIFF or PNG keeps 16 bits (linear for "
+                    "RAW slices); a JPEG is 8-bit, sRGB for RAW slices")
     st.add_argument("--depth-map", help="write the source-slice index per pixel here (PNG)")
     st.add_argument("--record", help="write the per-stack record (JSON) here")
     st.add_argument("--threshold", type=float, help="sharpness threshold (default: automatic)")

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ...config import parse_shutter_us as parse_shutter
+from ...rawimage import RAW_SUFFIXES
 from .base import AppliedSettings, CameraCapabilities, CameraError, CameraInfo, CameraUnsupported, Frame
 
 GP_ERROR_NOT_SUPPORTED = -6
@@ -34,8 +35,6 @@ WIDGETS = {"shutterspeed": ("shutterspeed", "shutterspeed2"), "aperture": ("aper
            "imageformat": ("imageformat", "imagequality"), "imagequality": ("imagequality", "imageformat"),
            "compression": ("compression", "imagequality", "imageformat")}  # scAnt's name (import-reference)
 READ_BACK = ("shutterspeed", "aperture", "iso", "whitebalance", "imageformat")
-RAW_SUFFIXES = {".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".raf", ".orf", ".rw2", ".pef",
-                ".dng", ".srw", ".x3f", ".3fr", ".iiq", ".erf", ".kdc", ".mrw", ".raw", ".rwl"}
 _RAW_FORMAT = re.compile(r"raw|nef|arw|orf|rw2|raf|dng|cr2|cr3|\+|&", re.I)
 
 
