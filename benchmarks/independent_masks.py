@@ -40,6 +40,11 @@ class IndependentView:
     labels: np.ndarray  # (H, W) uint8, index into LABELS: the part covering most of the pixel
     variant: str
     seed: int
+    # The specimen's true opacity in the image as rendered: 1 where opaque, the membrane's alpha on
+    # the bare wing, blurred by the camera and reduced as the image was. What a perfect matte
+    # recovers; `coverage` is the geometry before the camera's blur.
+    opacity: np.ndarray | None = None
+    wing: np.ndarray | None = None  # (H, W) float32, the bare membrane's share of each pixel
 
     @property
     def truth(self) -> np.ndarray:
@@ -225,7 +230,12 @@ def make_view(seed: int, size: tuple[int, int] = (1280, 960), variant: str | Non
     votes = np.stack([cv2.resize((lab4 == i).astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
                       for i in range(len(LABELS))])
     labels = votes.argmax(axis=0).astype(np.uint8)
-    return IndependentView(image, cov.astype(np.float32), labels, variant, seed)
+    op4 = np.where(wing_only > 0, np.float32(membrane_alpha), np.float32(0.0))
+    op4[(body | legs | antennae | hairs | (veins & wing_only)) > 0] = 1.0
+    opacity = cv2.resize(cv2.GaussianBlur(op4, (0, 0), sigma), (W, H), interpolation=cv2.INTER_AREA)
+    bare = cv2.resize(((wing_only > 0) & ~((veins & wing_only) > 0)).astype(np.float32), (W, H),
+                      interpolation=cv2.INTER_AREA)
+    return IndependentView(image, cov.astype(np.float32), labels, variant, seed, opacity, bare)
 
 
 def enclosed_background(truth: np.ndarray, clear_px: float = 1.0) -> np.ndarray:

@@ -166,7 +166,10 @@ def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
         scores = mask_scores(mask, truth, labels, names)
         assert scores["iou"] > 0.95 and scores["thin_recall"] > 0.9, (v, scores)
         cut = read_image(paths.cutout_png(v))
-        assert cut.shape[2] == 4 and np.array_equal(cut[:, :, 3], mask)
+        cross = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+        inner, outer = cv2.erode(mask, cross) > 0, cv2.dilate(mask, cross) > 0
+        # Alpha is the mask, soft only in the one-pixel band round its outline (matting).
+        assert cut.shape[2] == 4 and (cut[:, :, 3][inner] == 255).all() and (cut[:, :, 3][~outer] == 0).all()
         assert paths.cutout_jpg(v).is_file()
         rec = json.loads(paths.mask_record(v).read_text())
         assert rec["source"] == f"edof/{v}.tif"
@@ -194,4 +197,4 @@ def test_demo_ends_with_cameras_a_textured_model_and_its_evaluation(project):
     assert ev["cameras"]["centre_error_mm_max"] < 0.01 and ev["cameras"]["rotation_error_deg_max"] < 0.01
     glb = trimesh.load(root / "model" / "specimen.glb", force="mesh")
     truth = trimesh.Trimesh(*read_labelled_ply(root / "ground_truth" / "specimen.ply")[:2], process=False)
-    assert abs(glb.extents[0] / truth.extents[0] - 1) < 0.15
+    assert abs(1000 * glb.extents[0] / truth.extents[0] - 1) < 0.15  # the GLB in metres, the truth in mm

@@ -70,8 +70,14 @@ def test_sixteen_bit_and_alpha_cutouts_keep_the_pixels(tmp_path, views):
     cut = read_image(tmp_path / "c.png")
     assert cut.dtype == np.uint16 and cut.shape[2] == 4
     on = m16 > 0
-    assert np.array_equal(cut[:, :, :3][on], img16[on])  # colour exactly the EDOF's where the mask is set
-    assert np.array_equal(cut[:, :, 3] > 0, on)
+    cross = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+    inner = cv2.erode(on.astype(np.uint8), cross) > 0
+    outer = cv2.dilate(on.astype(np.uint8), cross) > 0
+    # Inside, colour exactly the EDOF's and opaque; beyond the one-pixel outline band, transparent.
+    assert np.array_equal(cut[:, :, :3][inner], img16[inner]) and (cut[:, :, 3][inner] == 65535).all()
+    assert (cut[:, :, 3][~outer] == 0).all()
+    soft = (cut[:, :, 3] > 0) & (cut[:, :, 3] < 65535)
+    assert soft.sum() > 0.2 * (outer & ~inner).sum()  # the outline is soft, not a staircase
     jpg = read_image(tmp_path / "c.jpg")
     far = cv2.dilate(on.astype(np.uint8), np.ones((33, 33), np.uint8)) == 0  # a block beyond JPEG ringing
     assert jpg[far].max() <= 2

@@ -77,3 +77,27 @@ def test_a_small_pocket_between_legs_stays_dome_and_a_pinhole_fills():
     mask = mask_image(img).mask > 0
     assert (~mask[pocket]).all(), int(mask[pocket].sum())
     assert mask[spot].all()
+
+
+def outline_band(v) -> np.ndarray:
+    """Pixels the specimen's outline partly covers as rendered (true opacity strictly between 0 and 1,
+    grown by a pixel), away from the semi-transparent wing, whose inside is partial everywhere."""
+    off_wing = cv2.dilate(v.wing, np.ones((5, 5), np.uint8)) == 0
+    edge = ((v.opacity > 0.02) & (v.opacity < 0.98) & off_wing).astype(np.uint8)
+    return (cv2.dilate(edge, np.ones((3, 3), np.uint8)) > 0) & off_wing
+
+
+def test_cutout_alpha_follows_the_rendered_opacity_on_the_outline(views, tmp_path):
+    """The cut-out's soft alpha against the image's true opacity on the outline: less than half the
+    hard mask's error (measured: 0.17-0.18 hard, 0.07-0.08 soft), so no dome-coloured rim."""
+    from scant_core.masking import write_cutouts
+    from scant_core.project import read_image
+
+    for v in views:
+        band = outline_band(v)
+        mask = mask_image(v.image).mask
+        write_cutouts(v.image, mask, tmp_path / "c.png", tmp_path / "c.jpg")
+        alpha = read_image(tmp_path / "c.png")[:, :, 3].astype(np.float32) / 255.0
+        hard_err = float(np.abs((mask > 0) - v.opacity)[band].mean())
+        soft_err = float(np.abs(alpha - v.opacity)[band].mean())
+        assert band.sum() > 2000 and soft_err < 0.5 * hard_err, (v.seed, v.variant, soft_err, hard_err)

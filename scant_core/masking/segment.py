@@ -329,14 +329,18 @@ def _fill_small_holes(binary: np.ndarray, max_px: int) -> np.ndarray:
 
 def write_cutouts(image: np.ndarray, mask: np.ndarray, png: Path, jpg: Path | None = None,
                   jpeg_quality: int = 95) -> None:
-    """RGBA cut-out (alpha = mask, colour untouched) and a black-background JPEG."""
+    """RGBA cut-out and a black-background JPEG: alpha is the mask, soft on the outline (matting.py: each
+    outline pixel's coverage, its colour un-mixed from the dome's); colour untouched inside."""
     from ..project import write_image
+    from .matting import soft_alpha
 
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
     image = image[:, :, :3]
-    alpha = mask if image.dtype == np.uint8 else mask.astype(np.uint16) * 257
-    write_image(png, np.dstack([image, alpha]))
+    a, colour = soft_alpha(image, mask)
+    top = 255.0 if image.dtype == np.uint8 else 65535.0
+    alpha = np.clip(a * top + 0.5, 0, top).astype(image.dtype)
+    write_image(png, np.dstack([colour, alpha]))
     if jpg is not None:
-        black = np.where(mask[:, :, None] > 0, to_uint8(image), 0).astype(np.uint8)
+        black = (to_uint8(colour).astype(np.float32) * a[:, :, None] + 0.5).astype(np.uint8)
         write_image(jpg, black, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
