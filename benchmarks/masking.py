@@ -76,8 +76,8 @@ def grabcut_mask(img: np.ndarray) -> np.ndarray:
 
 
 METHODS = {
-    "scant (edge forest + dome distance)": lambda img: mask_image(img).mask,
-    "scant without the edge forest": lambda img: mask_image(img, MaskOptions(edge_probability=2.0)).mask,
+    "scant (dome distance)": lambda img: mask_image(img).mask,
+    "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
     "Otsu on dome distance (baseline)": otsu_mask,
     "GrabCut from Otsu (baseline)": grabcut_mask,
 }
@@ -113,7 +113,7 @@ def main() -> int:
     t0 = time.perf_counter()
     views = [random_view(rng, i, BENCH_SEED, size) for i in range(args.views)]
     console.print(f"rendered {len(views)} views at {size[0]} x {size[1]} in {time.perf_counter() - t0:.0f} s")
-    mask_image(views[0][0])  # load the forest once
+    mask_image(views[0][0], MaskOptions(detector="forest"))  # load the forest once
     tables = [(f"{len(views)} views at {size[0]} x {size[1]} ({size[0] * size[1] / 1e6:.1f} MP)", run(views, METHODS))]
     if args.big:
         big = tuple(int(v) for v in args.big.split("x"))
@@ -130,7 +130,7 @@ def main() -> int:
         t = Table(title=title)
         for col in ("method", "IoU", "min IoU", "boundary F (2 px)", "thin recall", "s / image", "time vs scant"):
             t.add_column(col, justify="left" if col == "method" else "right")
-        ours = rows["scant (edge forest + dome distance)"]["seconds"]
+        ours = rows["scant (dome distance)"]["seconds"]
         for name, r in rows.items():
             t.add_row(name, f"{r['iou']:.4f}", f"{r['min_iou']:.4f}", f"{r['boundary_f']:.4f}",
                       f"{r['thin_recall']:.4f}", f"{r['seconds']:.2f}", f"{r['seconds'] / ours:.1f}x")

@@ -86,6 +86,8 @@ METHODS = {
     # holes under min_hole_fraction filled whatever their colour.
     "scant before (edge_fraction 0.25, holes by size)":
         lambda img: mask_image(img, MaskOptions(edge_fraction=0.25, enclosed_min_px=0)).mask,
+    # The same pipeline with the learned edge forest for the outline (the default thresholds the distance).
+    "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
     "Otsu on dome distance": otsu_mask,
     "GrabCut from Otsu": grabcut_mask,
 }

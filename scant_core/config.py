@@ -210,9 +210,11 @@ class MaskingOptions(_Model):
     """Background removal (see docs/masking.md); sizes are fractions of the image area."""
 
     enabled: bool = True
-    detector: Literal["forest", "structured"] = Field(
-        "forest", description="forest: the edge forest shipped with scant; structured: OpenCV's structured "
-        "edge detector, which needs structured_model.")
+    detector: Literal["threshold", "forest", "structured"] = Field(
+        "threshold", description="threshold: outline where the smoothed distance from the dome passes the "
+        "threshold (the default: on the varied benchmark worlds as good as the forest, and faster; "
+        "docs/masking.md); forest: the edge forest shipped with scant; structured: OpenCV's structured edge "
+        "detector, which needs structured_model.")
     structured_model: str | None = Field(None, description="Path to an OpenCV structured-edge model (.yml.gz).")
     clahe_clip: Annotated[float, Field(gt=0, le=40)] = 1.0
     clahe_tiles: Annotated[int, Field(ge=1, le=64)] = 7

@@ -67,7 +67,7 @@ def test_masking_on_sixteen_unseen_views_at_2mp_meets_its_targets():
     views = [bench.random_view(rng, i, bench.BENCH_SEED, (1632, 1224)) for i in range(16)]
     methods = {k: v for k, v in bench.METHODS.items() if "GrabCut" not in k}
     rows = bench.run(views, methods)
-    ours = rows["scant (edge forest + dome distance)"]
+    ours = rows["scant (dome distance)"]
     otsu = next(v for k, v in rows.items() if k.startswith("Otsu"))
     assert ours["iou"] >= 0.97 and ours["thin_recall"] >= 0.9, ours
     assert ours["min_iou"] > otsu["min_iou"] + 0.3

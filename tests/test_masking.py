@@ -154,7 +154,7 @@ def test_config_masking_options_convert_the_reference_pixel_sizes():
     from scant_core.config import MaskingOptions
 
     m = MaskingOptions.model_validate({"min_artifact_white_px": 2250, "threshold_min": 175})
-    assert m.min_speck_fraction == pytest.approx(2250 / 1500**2) and m.detector == "forest"
+    assert m.min_speck_fraction == pytest.approx(2250 / 1500**2) and m.detector == "threshold"
     with pytest.raises(ValueError, match="structured_model"):
         MaskingOptions(detector="structured")
 

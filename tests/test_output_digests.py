@@ -15,7 +15,7 @@ from scant_core.masking import MaskOptions, mask_image
 from scant_core.stacking import StackOptions, focus_stack
 
 STACK_DIGEST = "d681c0ce48fa6c19"  # 2026-12-18: per-slice finest level, bicubic tiles, full-res refinement (issue 19)
-MASK_DIGEST = "b5a093fd6c1f2a65"
+MASK_DIGEST = "9cb6a6102c6783fb"  # 2026-12-18: the outline from the distance threshold by default, not the forest (issue 19)
 
 
 def _digest(*arrays: np.ndarray) -> str:

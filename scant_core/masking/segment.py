@@ -3,8 +3,9 @@
 1. Fit the dome (:mod:`.background`) and measure every pixel's relative
    colour distance from it (full resolution, 8-bit arithmetic).
 2. At a working resolution: contrast-enhance (CLAHE), find outline pixels
-   with the edge forest, join them with the clearly-specimen pixels, keep the
-   largest outline (and any other large part) and fill it.
+   (where the smoothed distance passes the threshold near the dome; or the edge
+   forest, ``detector="forest"``), join them with the clearly-specimen pixels,
+   keep the largest outline (and any other large part) and fill it.
 3. Inside the filled outline, regions that match the dome (the gap between
    a leg and the body) are background again: thresholding against the
    fitted dome adapts to its gradient and vignetting.
@@ -34,9 +35,11 @@ SLIT_SCALE = 0.5
 
 @dataclass
 class MaskOptions:
-    detector: str = "forest"  # or "structured"
+    # "threshold" (no learning: as good as the forest on both benchmark worlds, 0.4 s less per image;
+    # docs/masking.md), "forest" (the shipped edge forest) or "structured" (OpenCV's, with a model file).
+    detector: str = "threshold"
     structured_model: str | None = None
-    forest_path: Path | None = None  # None: the model shipped with scant
+    forest_path: Path | None = None  # a forest of one's own (setting it selects the forest); None: scant's
     clahe_clip: float = 1.0
     clahe_tiles: int = 7
     threshold: float | None = None  # relative distance; None: from the dome's noise
@@ -129,8 +132,10 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     feats, cand = edge_features(rgb_w, bg_w, dist_w, thr, opts.clahe_clip, opts.clahe_tiles)
     if opts.detector == "structured":
         edges = structured_edges(rgb_w, opts.structured_model)
-    else:
+    elif opts.detector == "forest" or opts.forest_path is not None:
         edges = _forest(opts.forest_path).probability(feats, cand)
+    else:  # "threshold": an outline candidate is outline where the smoothed distance passes the threshold
+        edges = (cand & (feats[:, :, 1] > 1.0)).astype(np.float32)
     timings["edges"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()

@@ -1,6 +1,6 @@
 """Train the edge forest on synthetic scans with known outlines.
 
-    python -m scant_core.masking.train [--seed 0] [--images 48] [--out scant_core/masking/edge_forest.yml.gz]
+    python -m scant_core.masking.train [--seed 0] [--images 48] [--independent 0] [--out scant_core/masking/edge_forest.yml.gz]
 
 Every training image is a different procedural specimen (seed, size, with or
 without wings, sometimes gauge blocks) seen from a random gimbal pose, on a
@@ -11,6 +11,12 @@ ground-truth silhouette (2 x 2 rays per pixel) changes. Positive and
 negative candidates are sampled in equal numbers. The same seed gives the
 same images, samples and forest; the seeds of the masking tests and the
 benchmark are outside the training range.
+
+``--independent N`` adds N views of the independent mask world (``benchmarks/independent_masks.py``,
+drawn without scant_core.synthetic: crossing legs, sub-pixel hairs, a semi-transparent wing,
+highlights, dust, vignetted corners, pale-on-pale and dark-on-dark), seeds from
+:data:`INDEPENDENT_SEED_BASE`, outside the benchmark's (1000...) and the tests' (2000...). It needs a
+source checkout (the benchmarks folder).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from .background import fit_background, relative_distance
 from .edges import FEATURES, MODEL_NOTE, MODEL_PATH, edge_features
 
 TRAIN_SEED_BASE = 100_000  # specimen seeds used for training start here
+INDEPENDENT_SEED_BASE = 50_000  # independent-world seeds used for training start here
 
 
 @dataclass
@@ -39,6 +46,7 @@ class TrainOptions:
     trees: int = 40
     max_depth: int = 12
     min_samples: int = 10
+    independent: int = 0  # views of the independent mask world (benchmarks/independent_masks.py) added
 
 
 def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None):
@@ -113,6 +121,15 @@ def train(opts: TrainOptions, out: Path = MODEL_PATH, log=print) -> dict:
         ys.append(y)
         missed.append(miss)
         log(f"image {i + 1}/{opts.images}: {len(y)} samples")
+    if opts.independent:
+        make_view = _independent_world()
+        for i in range(opts.independent):
+            v = make_view(INDEPENDENT_SEED_BASE + opts.seed * 1000 + i)
+            x, y, miss = view_samples(v.image, v.truth, rng, opts.samples_per_class)
+            xs.append(x)
+            ys.append(y)
+            missed.append(miss)
+            log(f"independent image {i + 1}/{opts.independent} ({v.variant}): {len(y)} samples")
     X = np.concatenate(xs).astype(np.float32)
     Y = np.concatenate(ys).astype(np.int32)
     cv2.setRNGSeed(opts.seed)  # the forest's bootstrap and feature draws
@@ -130,13 +147,16 @@ def train(opts: TrainOptions, out: Path = MODEL_PATH, log=print) -> dict:
     importance = model.getVarImportance().ravel()
     note = {
         "features": list(FEATURES),
-        "trained_with": f"python -m scant_core.masking.train --seed {opts.seed} --images {opts.images}",
+        "trained_with": f"python -m scant_core.masking.train --seed {opts.seed} --images {opts.images}"
+                        + (f" --independent {opts.independent}" if opts.independent else ""),
         "options": opts.__dict__,
         "data": f"{opts.images} synthetic views (scant_core.synthetic): arthropods with seeds "
                 f"{TRAIN_SEED_BASE + opts.seed * 1000}..{TRAIN_SEED_BASE + opts.seed * 1000 + opts.images - 1} "
                 "(10 % gauge blocks), 10-28 mm, wings in 60 %, random gimbal pose, dome radiance 0.55-1.0 "
                 "and gradient -0.08..0.15, exposure 16-42 ms, gamma 0.45-1.0, white balance 0.85-1.2, "
-                "sensor noise, residual blur sigma 0-0.9 px; 640x480 to 1024x768",
+                "sensor noise, residual blur sigma 0-0.9 px; 640x480 to 1024x768"
+                + (f"; and {opts.independent} views of the independent mask world (benchmarks/independent_masks.py, "
+                   f"seeds {INDEPENDENT_SEED_BASE + opts.seed * 1000}.., 1280x960)" if opts.independent else ""),
         "samples": int(len(Y)), "outline_samples": int(Y.sum()),
         "training_accuracy": round(float((pred.ravel() == Y).mean()), 4),
         "outline_outside_candidates": round(float(np.mean(missed)), 4),
@@ -148,14 +168,30 @@ def train(opts: TrainOptions, out: Path = MODEL_PATH, log=print) -> dict:
     return note
 
 
+def _independent_world():
+    """``make_view`` of benchmarks/independent_masks.py, from the source checkout this module is in."""
+    import sys
+
+    bench = Path(__file__).resolve().parents[2] / "benchmarks"
+    if not (bench / "independent_masks.py").is_file():
+        raise SystemExit(f"{bench}/independent_masks.py: not found; --independent needs scant's source checkout")
+    sys.path.insert(0, str(bench))
+    from independent_masks import make_view
+
+    return make_view
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--images", type=int, default=TrainOptions.images)
     ap.add_argument("--trees", type=int, default=TrainOptions.trees)
+    ap.add_argument("--independent", type=int, default=TrainOptions.independent,
+                    help="also this many views of the independent mask world (a source checkout's benchmarks/)")
     ap.add_argument("--out", type=Path, default=MODEL_PATH)
     args = ap.parse_args(argv)
-    note = train(TrainOptions(seed=args.seed, images=args.images, trees=args.trees), args.out)
+    note = train(TrainOptions(seed=args.seed, images=args.images, trees=args.trees, independent=args.independent),
+                 args.out)
     print(json.dumps({k: note[k] for k in ("samples", "training_accuracy", "size_bytes", "seconds")}))
     return 0
 
