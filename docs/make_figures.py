@@ -161,7 +161,7 @@ def masking_figure() -> list[Path]:
     a = (res.mask > 0)[:, :, None]
     cut = np.where(a, edof, checker)
     iou = mask_scores(res.mask, truth.astype(np.uint8) * 255)["iou"]
-    tiles = [label(edof, "EDOF (stacked from 11 slices)"), label(edges, "edge forest: P(outline)"),
+    tiles = [label(edof, "EDOF (stacked from 11 slices)"), label(edges, "outline: distance above threshold"),
              label(np.repeat(res.mask[:, :, None], 3, axis=2), f"mask (IoU {iou:.3f} vs truth)"),
              label(cut, "RGBA cut-out over a checkerboard")]
     fig = cv2.resize(np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])]), None, fx=0.5, fy=0.5,
