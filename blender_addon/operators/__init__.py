@@ -1,5 +1,5 @@
 """Operators: one module per task; each module lists its classes in CLASSES."""
 
-from . import animate, postprocess, project, scanning
+from . import animate, landmarks, postprocess, project, scanning
 
-CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES]
+CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES]

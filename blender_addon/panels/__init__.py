@@ -1,5 +1,5 @@
 """Panels: layout only; every button calls an operator. One sidebar tab, "scant"."""
 
-from . import animate, postprocess, project, scanner
+from . import animate, landmarks, postprocess, project, scanner
 
-CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES]
+CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES]
