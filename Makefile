@@ -37,10 +37,13 @@ test: $(STAMP)
 test-all: $(STAMP)
 	SCANT_SLOW=1 $(BIN)/python -m pytest -q
 
-# The Blender extension zip (add-on + scant_core + dependency wheels for Linux x86-64) in dist/;
-# install it in Blender with Edit > Preferences > Get Extensions > Install from Disk.
+# The Blender extension zips (add-on + scant_core + dependency wheels), one per platform, in dist/:
+# scant-0.1.0-linux_x64.zip, -windows_x64.zip, -macos_arm64.zip, each checked by Blender's extension
+# tool; `make addon ADDON_PLATFORMS=linux-x64` builds one. Install a zip in Blender with
+# Edit > Preferences > Get Extensions > Install from Disk.
+ADDON_PLATFORMS ?= linux-x64,windows-x64,macos-arm64
 addon: $(STAMP)
-	$(BIN)/python tools/build_addon.py --out dist
+	$(BIN)/python tools/build_addon.py --out dist --platforms $(ADDON_PLATFORMS)
 
 benchmarks: $(STAMP)
 	$(BIN)/python benchmarks/bench_synthetic_render.py

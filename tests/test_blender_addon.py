@@ -94,10 +94,10 @@ def test_extension_zip_installs_enables_and_unregisters_through_blender(tmp_path
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    build = subprocess.run([sys.executable, str(root / "tools" / "build_addon.py"), "--no-deps", "--out",
-                            str(tmp_path / "dist")], capture_output=True, text=True, timeout=300)
+    build = subprocess.run([sys.executable, str(root / "tools" / "build_addon.py"), "--no-deps", "--platforms",
+                            "linux-x64", "--out", str(tmp_path / "dist")], capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stdout + build.stderr
-    zip_path = next((tmp_path / "dist").glob("scant-*.zip"))
+    zip_path = next((tmp_path / "dist").glob("scant-*-linux_x64.zip"))
     import zipfile
 
     names = zipfile.ZipFile(zip_path).namelist()

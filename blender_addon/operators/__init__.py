@@ -1,5 +1,6 @@
 """Operators: one module per task; each module lists its classes in CLASSES."""
 
-from . import animate, landmarks, postprocess, project, scanning
+from . import animate, landmarks, postprocess, project, scanning, turntable
 
-CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES]
+CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES,
+           *turntable.CLASSES]

@@ -1,5 +1,6 @@
 """Panels: layout only; every button calls an operator. One sidebar tab, "scant"."""
 
-from . import animate, landmarks, postprocess, project, scanner
+from . import animate, landmarks, postprocess, project, scanner, turntable
 
-CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES]
+CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES,
+           *turntable.CLASSES]

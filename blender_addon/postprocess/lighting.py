@@ -22,6 +22,11 @@ from mathutils import Matrix, Vector
 from .mesh import PostprocessError
 
 COLLECTION = "scanner lighting"
+WORLD = "scant dark"
+MATERIALS = ("scant dome grey", "scant LED", "scant diffuser")
+# The scene's world before scanner lighting replaced it: an ID pointer (it keeps the world alive, a
+# name would not), or "" for a scene that had none.
+SAVED_WORLD = "scant_world_before_lighting"
 
 
 @dataclass
@@ -105,20 +110,24 @@ def _torus(name: str, major: float, minor: float, y: float, segments: int = 96, 
     return bpy.data.objects.new(name, me)
 
 
-def build_scanner_lighting(camera_obj, options: DomeOptions | None = None) -> list:
-    """Dome, LED rings and diffusers around the rotation centre, fixed to ``camera_obj``'s frame."""
+def build_scanner_lighting(camera_obj, options: DomeOptions | None = None, centre=None) -> list:
+    """Dome, LED rings and diffusers around the rotation centre, fixed to ``camera_obj``'s frame.
+
+    Everything goes in the ``scanner lighting`` collection and the scene gets the dark world
+    ``scant dark``; the user's world is kept (``remove_scanner_lighting`` puts it back). Building
+    again replaces the set, meshes included: no orphan data is left behind.
+    """
     if camera_obj is None or camera_obj.type != "CAMERA":
         raise PostprocessError("no scan camera: import the scan's cameras and pick a view first")
     o = options or DomeOptions()
-    old = bpy.data.collections.get(COLLECTION)
-    if old is not None:
-        for ob in list(old.objects):
-            bpy.data.objects.remove(ob)
-        bpy.data.collections.remove(old)
-    coll = bpy.data.collections.new(COLLECTION)
-    bpy.context.scene.collection.children.link(coll)
+    scene = bpy.context.scene
+    _clear_lighting_objects()  # a rebuild replaces the set; the saved world stays the user's
+    coll = bpy.data.collections.get(COLLECTION) or bpy.data.collections.new(COLLECTION)
+    if coll.name not in scene.collection.children:
+        scene.collection.children.link(coll)
     cam_m = camera_obj.matrix_world.copy()
-    centre_world = Vector((0.0, 0.0, 0.0))  # the rotation centre: the specimen frame's origin
+    # The rotation centre: the specimen frame's origin, unless the caller centres it elsewhere.
+    centre_world = Vector((0.0, 0.0, 0.0)) if centre is None else Vector(centre)
     dist = (cam_m.translation - centre_world).length
     R = o.radius_fraction * dist
     # The rig's frame: the camera's axes, origin at the rotation centre; camera direction is +Z there.
@@ -145,12 +154,49 @@ def build_scanner_lighting(camera_obj, options: DomeOptions | None = None) -> li
         ob.matrix_world = rig
         coll.objects.link(ob)
         ob["scant_lighting"] = True
-    world = bpy.data.worlds.get("scant dark") or bpy.data.worlds.new("scant dark")
+    world = bpy.data.worlds.get(WORLD) or bpy.data.worlds.new(WORLD)
     if bpy.app.version < (5, 0, 0):
         world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    bpy.context.scene.world = world
+    if SAVED_WORLD not in scene and scene.world is not world:
+        scene[SAVED_WORLD] = scene.world if scene.world is not None else ""
+    scene.world = world
     return made
+
+
+def _clear_lighting_objects() -> int:
+    """Delete the lighting objects with their meshes; returns how many objects went."""
+    coll = bpy.data.collections.get(COLLECTION)
+    obs = list(coll.objects) if coll is not None else []
+    obs += [ob for ob in bpy.data.objects if ob.get("scant_lighting") and ob not in obs]
+    for ob in obs:
+        data = ob.data
+        bpy.data.objects.remove(ob)
+        if isinstance(data, bpy.types.Mesh) and data.users == 0:
+            bpy.data.meshes.remove(data)
+    return len(obs)
+
+
+def remove_scanner_lighting() -> int:
+    """Remove the scanner lighting: objects, meshes, its materials and world, the collection; the
+    scene's world before it is put back. Returns the number of objects removed (0: there was none)."""
+    scene = bpy.context.scene
+    n = _clear_lighting_objects()
+    coll = bpy.data.collections.get(COLLECTION)
+    if coll is not None:
+        bpy.data.collections.remove(coll)
+    for name in MATERIALS:
+        mat = bpy.data.materials.get(name)
+        if mat is not None and mat.users == 0:
+            bpy.data.materials.remove(mat)
+    if SAVED_WORLD in scene:
+        saved = scene[SAVED_WORLD]
+        scene.world = saved if isinstance(saved, bpy.types.World) else None
+        del scene[SAVED_WORLD]
+    world = bpy.data.worlds.get(WORLD)
+    if world is not None and world.users == 0:
+        bpy.data.worlds.remove(world)
+    return n
 
 
 def render_inspection(camera_obj, path: Path, samples: int = 32, matte: bool = False,
@@ -190,26 +236,7 @@ def render_inspection(camera_obj, path: Path, samples: int = 32, matte: bool = F
 
 
 def setup_turntable(objects, frames: int = 120, name: str = "turntable") -> bpy.types.Object:
-    """Parent ``objects`` to an empty on the yaw axis that turns once, linearly, over ``frames``."""
-    if not objects:
-        raise PostprocessError("select the specimen (and its wing planes) to turn")
-    scene = bpy.context.scene
-    empty = bpy.data.objects.get(name) or bpy.data.objects.new(name, None)
-    if empty.name not in scene.collection.objects:
-        scene.collection.objects.link(empty)
-    empty.location = (0.0, 0.0, 0.0)
-    for ob in objects:
-        if ob is not empty and ob.parent is None:
-            ob.parent = empty
-    prefs = bpy.context.preferences.edit
-    old = prefs.keyframe_new_interpolation_type
-    prefs.keyframe_new_interpolation_type = "LINEAR"  # a steady turn: no ease in or out
-    try:
-        empty.rotation_euler = (0.0, 0.0, 0.0)
-        empty.keyframe_insert("rotation_euler", index=2, frame=1)
-        empty.rotation_euler = (0.0, 0.0, 2 * math.pi)
-        empty.keyframe_insert("rotation_euler", index=2, frame=frames + 1)
-    finally:
-        prefs.keyframe_new_interpolation_type = old
-    scene.frame_start, scene.frame_end = 1, frames  # frame frames+1 equals frame 1: a seamless loop
-    return empty
+    """Turn ``objects`` once about a vertical axis through their centre (``scene.setup_turntable``)."""
+    from .scene import setup_turntable as turntable
+
+    return turntable(objects, frames=frames, name=name)
