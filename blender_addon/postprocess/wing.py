@@ -169,3 +169,51 @@ def _remove_behind(mesh_obj, cam, region: np.ndarray, crop, point: np.ndarray, n
     bm.free()
     mesh_obj.data.update()
     return len(doomed)
+
+
+BODY_BONES = ("thorax", "head", "abdomen")
+
+
+def parent_to_nearest_bone(plane_obj, armature_obj, bones=BODY_BONES) -> str | None:
+    """Parent a wing plane to the bone that carries it, keeping it where it is, so posing the rig carries the
+    wing: the thorax where the rig has one (a wing articulates on it, however far back over the abdomen it
+    lies), else the body bone nearest the plane's centre. Returns the bone's name (None: no bones)."""
+    from scant_core.postprocess.rig import _segment_distance
+
+    names = [b for b in bones if b in armature_obj.pose.bones] or [b.name for b in armature_obj.pose.bones]
+    if not names:
+        return None
+    if "thorax" in names:
+        names = ["thorax"]
+    M = armature_obj.matrix_world
+    centre = np.mean([np.array(plane_obj.matrix_world @ v.co) for v in plane_obj.data.vertices], axis=0)
+    d = [float(_segment_distance(centre[None], np.array(M @ armature_obj.pose.bones[n].head),
+                                 np.array(M @ armature_obj.pose.bones[n].tail))[0]) for n in names]
+    bone = names[int(np.argmin(d))]
+    world = plane_obj.matrix_world.copy()
+    plane_obj.parent = armature_obj
+    plane_obj.parent_type = "BONE"
+    plane_obj.parent_bone = bone
+    bpy.context.view_layer.update()
+    plane_obj.matrix_world = world
+    bpy.context.view_layer.update()
+    return bone
+
+
+def wing_from_clicks(project: Path, view: str, wing_points, body_points=(), lasso=None) -> np.ndarray:
+    """The wing's pixels in ``view`` from clicks on it (and optionally on what is not wing), refined by
+    the cut-out (``scant_core.postprocess.wing.wing_from_clicks``)."""
+    import cv2
+
+    from scant_core.project import read_image
+
+    paths = ProjectPaths(Path(bpy.path.abspath(str(project))))
+    rgba = cv2.imread(str(paths.cutout_png(view)), cv2.IMREAD_UNCHANGED)
+    if rgba is None or rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise PostprocessError(f"{paths.cutout_png(view)}: missing or not an RGBA cut-out; run `scant process "
+                               f"{paths.root}` first")
+    image = read_image(paths.edof_image(view)) if paths.edof_image(view).exists() else rgba[:, :, 2::-1]
+    try:
+        return geom.wing_from_clicks(image, rgba[:, :, 3] > 0, wing_points, body_points, lasso)
+    except ValueError as exc:
+        raise PostprocessError(f"view {view}: {exc}") from None

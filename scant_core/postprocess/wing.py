@@ -118,3 +118,66 @@ def vertices_behind(world: np.ndarray, cam, region: np.ndarray, crop, point: np.
     depth = float((point - cam.center) @ cam.R[2])
     band = band_fraction * depth * max(x1 - x0, y1 - y0) / cam.K[0, 0] + 0.05
     return np.flatnonzero(inside & (np.abs((world - point) @ normal) < band))
+
+
+def wing_from_clicks(image: np.ndarray, specimen: np.ndarray, wing_points, body_points=(), lasso=None,
+                     radius_px: float | None = None, iterations: int = 5) -> np.ndarray:
+    """The wing's pixels (bool) in a view from a few clicks, refined by the cut-out: what the user marks
+    in the Image Editor instead of typing a crop.
+
+    ``image`` is the view's RGB (or RGBA) EDOF, ``specimen`` its mask (the cut-out's alpha > 0);
+    ``wing_points`` are clicks on the wing and ``body_points`` optional clicks on what is not wing
+    (the body, a leg), as (x, y) pixels. GrabCut separates the two by colour inside the specimen:
+    everything off the specimen is surely not wing, a disc round each click surely what it says,
+    the rest of the specimen possibly not wing. A ``lasso`` (polygon of (x, y)) limits the wing to
+    its inside instead. The result is the part of GrabCut's wing connected to the wing clicks.
+    """
+    import cv2
+
+    spec = np.asarray(specimen, bool)
+    H, W = spec.shape
+    pts = np.asarray(list(wing_points), float).reshape(-1, 2)
+    if not len(pts):
+        raise ValueError("mark the wing: at least one click on it")
+    outside = [tuple(p) for p in pts if not (0 <= p[0] < W and 0 <= p[1] < H)]
+    if outside:
+        raise ValueError(f"click {outside[0]} lies outside the {W} x {H} image")
+    off = [tuple(p) for p in pts if not spec[int(p[1]), int(p[0])]]
+    if off:
+        raise ValueError(f"click {off[0]} is off the specimen's cut-out: click on the wing itself")
+    allowed = spec.copy()
+    if lasso is not None:
+        poly = np.round(np.asarray(lasso, float).reshape(-1, 2)).astype(np.int32)
+        if len(poly) < 3:
+            raise ValueError("a lasso needs at least three points")
+        inside = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(inside, [poly], 1)
+        allowed &= inside > 0
+    r = int(round(radius_px if radius_px is not None else max(2.0, 0.006 * max(H, W))))
+    gc = np.where(allowed, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
+    fg = np.zeros((H, W), np.uint8)
+    for x, y in pts:
+        cv2.circle(fg, (int(x), int(y)), r, 1, -1)
+    bg = np.zeros((H, W), np.uint8)
+    for x, y in np.asarray(list(body_points), float).reshape(-1, 2):
+        cv2.circle(bg, (int(x), int(y)), r, 1, -1)
+    gc[(bg > 0) & allowed] = cv2.GC_BGD
+    gc[(fg > 0) & allowed] = cv2.GC_FGD
+    # GrabCut on the specimen's box only (plus a margin): the dome is settled and costs time.
+    rows, cols = np.nonzero(allowed)
+    m = 8
+    y0, y1, x0, x1 = max(rows.min() - m, 0), min(rows.max() + m + 1, H), max(cols.min() - m, 0), min(cols.max() + m + 1, W)
+    rgb = np.asarray(image)[y0:y1, x0:x1, :3]
+    if rgb.dtype != np.uint8:
+        rgb = (rgb.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    sub = np.ascontiguousarray(gc[y0:y1, x0:x1])
+    if (sub == cv2.GC_PR_BGD).any():
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.grabCut(np.ascontiguousarray(rgb[:, :, ::-1]), sub, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    wing = np.zeros((H, W), bool)
+    wing[y0:y1, x0:x1] = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
+    wing &= allowed
+    # Only the parts the wing clicks are in: GrabCut may also take look-alike patches elsewhere.
+    n, lab = cv2.connectedComponents(wing.astype(np.uint8), connectivity=8)
+    keep = {int(lab[int(y), int(x)]) for x, y in pts} - {0}
+    return np.isin(lab, list(keep)) if keep else wing & (fg > 0)
