@@ -19,6 +19,9 @@ def register():
 
 
 def unregister():
+    from . import session
+
+    session.shutdown()  # the scan thread, background jobs, timers and devices: nothing left running
     del bpy.types.Scene.scant
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -155,6 +155,48 @@ def current_session() -> ScanSession | None:
     return _SESSION
 
 
+_TIMERS: list = []  # every timer the add-on registered (live view, scan progress, processing)
+_RUNNERS: list = []  # background jobs with a cancel() (the Process panel's subprocesses)
+
+
+def add_timer(fn, first_interval: float = 0.0) -> None:
+    """``bpy.app.timers.register``, remembered so that :func:`shutdown` can take it off again."""
+    _TIMERS[:] = [t for t in _TIMERS if bpy.app.timers.is_registered(t)]
+    bpy.app.timers.register(fn, first_interval=first_interval)
+    _TIMERS.append(fn)
+
+
+def add_runner(runner) -> None:
+    _RUNNERS.append(runner)
+
+
+def shutdown(timeout_s: float = 30.0) -> list[str]:
+    """Stop everything the add-on started (``unregister()`` and quitting call it): the scan thread is told
+    to abort after its current capture and waited for (what it captured stays, the scan resumes later),
+    background jobs are cancelled, timers taken off, devices closed. Returns what it stopped."""
+    global _SESSION
+    stopped = []
+    for fn in list(_TIMERS):
+        if bpy.app.timers.is_registered(fn):
+            bpy.app.timers.unregister(fn)
+            stopped.append("timer")
+    _TIMERS.clear()
+    for r in list(_RUNNERS):
+        if getattr(r, "running", False):
+            r.cancel()
+            stopped.append("job")
+    _RUNNERS.clear()
+    if _SESSION is not None and _SESSION.running:
+        _SESSION.abort.set()
+        _SESSION.thread.join(timeout_s)
+        stopped.append("scan" if not _SESSION.running else "scan (still finishing its capture)")
+    _SESSION = None
+    if _DEVICES is not None:
+        close_devices()
+        stopped.append("devices")
+    return stopped
+
+
 def start_scan(settings) -> ScanSession:
     """Start a scan of the panel's plan into the project folder on a worker thread."""
     from scant_core.pipeline import view_stages

@@ -162,7 +162,7 @@ class SCANT_OT_live_view(_HardwareOperator, bpy.types.Operator):
                 _redraw()
                 return st.live_interval
 
-            bpy.app.timers.register(tick, first_interval=s.live_interval)
+            session.add_timer(tick, first_interval=s.live_interval)
             return "live view on"
         return "live view off"
 
@@ -266,7 +266,7 @@ class SCANT_OT_start_scan(_HardwareOperator, bpy.types.Operator):
             _redraw()
             return 0.25 if alive else None
 
-        bpy.app.timers.register(tick, first_interval=0.25)
+        session.add_timer(tick, first_interval=0.25)
         return f"scanning {s.views or ''} views into {sess.root}".replace("  ", " ")
 
 
