@@ -6,7 +6,7 @@ import argparse
 
 from ..config import ConfigError
 from ..project import ProjectError
-from . import animate, batch, configure, demo, hardware, processing, reconstruction
+from . import animate, batch, configure, demo, hardware, processing, reconstruction, synthdata
 from .common import EXIT_BAD_INPUT, EXIT_HARDWARE, EXIT_PROCESSING, _err, console
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_HARDWARE", "EXIT_PROCESSING", "build_parser", "main"]
@@ -15,7 +15,8 @@ __all__ = ["EXIT_BAD_INPUT", "EXIT_HARDWARE", "EXIT_PROCESSING", "build_parser",
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scant", description="Scan small specimens into textured 3D models.")
     sub = p.add_subparsers(dest="command", required=True)
-    for group in (configure, hardware, processing, batch, reconstruction, animate, demo):  # the order of scant --help
+    # the order of scant --help
+    for group in (configure, hardware, processing, batch, reconstruction, animate, synthdata, demo):
         group.add_parsers(sub)
     return p
 

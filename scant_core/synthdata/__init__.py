@@ -1,7 +1,8 @@
 """Synthetic labelled training images: the label data model and its writers (COCO, YOLO, DeepLabCut).
 
 The writers are plain functions on ``Sample`` lists (no Blender): ``write_coco``, ``write_yolo``,
-``write_dlc``. Rendering the samples from rigged specimens is a later step (docs/synthetic-data.md).
+``write_dlc``. ``generate.generate`` (``scant synth-data``) renders the samples from rigged specimens
+in a Blender subprocess on Dask and calls them (docs/synthetic-data.md).
 """
 
 from .coco import encode_mask, write_coco
