@@ -67,7 +67,7 @@ def _noise_1f(rng, h, w, octaves=5) -> np.ndarray:
 
 
 def _dome(rng, H, W, variant) -> np.ndarray:
-    base = {"normal": (205, 200, 190), "pale": (222, 220, 214), "dark": (78, 78, 84)}[variant]
+    base = {"normal": (205, 200, 190), "pale": (222, 220, 214), "dark": (78, 78, 84), "chroma": (60, 165, 80)}[variant]
     base = np.array(base, np.float32) * rng.uniform(0.93, 1.05, 3).astype(np.float32)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     x, y = xx / W * 2 - 1, yy / H * 2 - 1
@@ -101,7 +101,7 @@ def make_view(seed: int, size: tuple[int, int] = (1280, 960), variant: str | Non
     u = min(W, H) * SS / 960.0  # drawing unit: 4x pixels at 960 px short side
     dome = _dome(rng, H, W, variant)
     dome4 = cv2.resize(dome, (w, h), interpolation=cv2.INTER_LINEAR)
-    if variant == "normal":
+    if variant in ("normal", "chroma"):
         body_col, leg_col = np.array([95, 62, 35], np.float32), np.array([70, 45, 25], np.float32)
     elif variant == "pale":
         body_col, leg_col = np.array([196, 186, 160], np.float32), np.array([178, 165, 135], np.float32)
@@ -181,6 +181,14 @@ def make_view(seed: int, size: tuple[int, int] = (1280, 960), variant: str | Non
     veins &= wing
     wing_only = wing & (1 - body) & (1 - legs)
 
+    if variant == "chroma":
+        # A green screen a little behind the specimen: the light from one side casts a soft shadow of
+        # the whole specimen onto it, down to half the screen's brightness (not drawn from rng: the
+        # other variants' draws stay as they were).
+        sil = (body | legs | antennae | hairs | wing).astype(np.float32)
+        off = np.float32([[1, 0, 40 * u], [0, 1, 28 * u]])
+        cast = cv2.GaussianBlur(cv2.warpAffine(sil, off, (w, h)), (0, 0), 14 * u)
+        dome4 = dome4 * (1 - 0.5 * np.clip(cast * 1.4, 0, 1))[:, :, None]
     # Colours at 4x: dome, then the wing membrane over it, legs, body (textured), veins, highlights.
     img = dome4.copy()
     membrane_alpha = rng.uniform(0.25, 0.45)

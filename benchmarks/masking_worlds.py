@@ -15,7 +15,7 @@ symmetric, pixel outlines), both counting only predicted pixels within 8 px of t
 specimen (what lies farther, dark corners or dust, is counted by IoU and by "far px", the
 predicted pixels farther than that per image); seconds per image.
 
-    .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--project-views 6] [--size 1280x960]
+    .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--chroma-views 4] [--project-views 6] [--size 1280x960]
 """
 
 from __future__ import annotations
@@ -88,15 +88,17 @@ METHODS = {
         lambda img: mask_image(img, MaskOptions(edge_fraction=0.25, enclosed_min_px=0)).mask,
     # The same pipeline with the learned edge forest for the outline (the default thresholds the distance).
     "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
+    # The background model forced to the dome's (the default is auto: chroma on a saturated screen).
+    "scant, background: dome": lambda img: mask_image(img, MaskOptions(background="dome")).mask,
     "Otsu on dome distance": otsu_mask,
     "GrabCut from Otsu": grabcut_mask,
 }
 
 
-def independent_world(n: int, size):
+def independent_world(n: int, size, variant: str | None = None):
     out = []
     for i in range(n):
-        v = make_view(1000 + i, size)
+        v = make_view(1000 + i, size, variant)
         out.append((v.image, v.truth, thin_mask(v.labels, v.label_names), float(v.coverage.sum()), v.variant))
     return out
 
@@ -147,6 +149,8 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=6, help="independent views (normal, pale, dark in turn)")
     ap.add_argument("--size", default="1280x960")
     ap.add_argument("--project-views", type=int, default=6)
+    ap.add_argument("--chroma-views", type=int, default=4, help="independent views on a green screen with cast "
+                    "shadows (variant chroma)")
     ap.add_argument("--project-size", default="1024x768")
     ap.add_argument("--per-view", action="store_true")
     args = ap.parse_args()
@@ -155,6 +159,9 @@ def main() -> int:
     mask_image(np.full((64, 64, 3), 200, np.uint8))  # load the forest outside the timing
     t0 = time.perf_counter()
     worlds = [(f"independent world, {args.views} views at {size[0]} x {size[1]}", independent_world(args.views, size))]
+    if args.chroma_views:
+        worlds.append((f"independent world on a green screen with cast shadows, {args.chroma_views} views at "
+                       f"{size[0]} x {size[1]}", independent_world(args.chroma_views, size, "chroma")))
     if args.project_views:
         worlds.append((f"project world (random_view, seed {BENCH_SEED}), {args.project_views} views at "
                        f"{psize[0]} x {psize[1]}", project_world(args.project_views, psize)))

@@ -216,6 +216,10 @@ class MaskingOptions(_Model):
         "docs/masking.md); forest: the edge forest shipped with scant; structured: OpenCV's structured edge "
         "detector, which needs structured_model.")
     structured_model: str | None = Field(None, description="Path to an OpenCV structured-edge model (.yml.gz).")
+    background: Literal["auto", "dome", "chroma"] = Field(
+        "auto", description="dome: the illumination dome (a pixel's largest channel difference); chroma: a green "
+        "or blue screen (shadows keep its colour and stay background); auto: chroma when the fitted background "
+        "is saturated.")
     clahe_clip: Annotated[float, Field(gt=0, le=40)] = 1.0
     clahe_tiles: Annotated[int, Field(ge=1, le=64)] = 7
     threshold: float | Literal["auto"] = Field(

@@ -101,3 +101,17 @@ def test_cutout_alpha_follows_the_rendered_opacity_on_the_outline(views, tmp_pat
         hard_err = float(np.abs((mask > 0) - v.opacity)[band].mean())
         soft_err = float(np.abs(alpha - v.opacity)[band].mean())
         assert band.sum() > 2000 and soft_err < 0.5 * hard_err, (v.seed, v.variant, soft_err, hard_err)
+
+
+def test_on_a_green_screen_cast_shadows_stay_background():
+    """A green screen with the specimen's soft shadow cast on it (variant chroma): the auto background
+    model switches to chroma and the shadow stays background (measured IoU 0.96-0.97; the dome model
+    takes the shadow for specimen: 0.59-0.66), while on the white dome auto stays the dome's."""
+    from scant_core.masking import MaskOptions
+
+    v = make_view(2003, (800, 600), variant="chroma")
+    auto, dome = mask_image(v.image), mask_image(v.image, MaskOptions(background="dome"))
+    iou = lambda m: ((m > 0) & v.truth).sum() / ((m > 0) | v.truth).sum()  # noqa: E731
+    assert auto.mode == "chroma" and auto.record()["background"] == "chroma"
+    assert iou(auto.mask) > 0.95 and iou(dome.mask) < 0.8, (iou(auto.mask), iou(dome.mask))
+    assert mask_image(make_view(2000, (400, 300)).image).mode == "dome"

@@ -52,7 +52,7 @@ def cmd_mask(args) -> int:
         image = read_image(Path(args.image))
     except ProjectError as exc:
         return _err(str(exc))
-    opts = MaskOptions(threshold=args.threshold, work_px=args.work_px)
+    opts = MaskOptions(threshold=args.threshold, work_px=args.work_px, background=args.background)
     if args.structured_model:
         opts.detector, opts.structured_model = "structured", args.structured_model
     try:
@@ -128,6 +128,9 @@ def add_parsers(sub) -> None:
     mk.add_argument("--jpeg", action="store_true", help="also a black-background JPEG next to the cut-out")
     mk.add_argument("--threshold", type=float, help="relative distance from the dome (default: automatic)")
     mk.add_argument("--work-px", type=int, default=1280, help="long side at which the outline is traced")
+    mk.add_argument("--background", choices=("auto", "dome", "chroma"), default="auto",
+                    help="dome (the illumination dome), chroma (a green or blue screen: shadows stay background), "
+                    "or auto: chroma when the background is saturated (default)")
     mk.add_argument("--structured-model", help="use OpenCV's structured-edge detector with this model file")
     mk.add_argument("--json", action="store_true", help="print the result as one JSON line")
     mk.set_defaults(func=cmd_mask)

@@ -133,3 +133,50 @@ def _dome_noise(rgb8, image, luminance, inliers_small) -> float:
     diff = np.abs(rgb8[sub].astype(np.int16) - image[sub].astype(np.int16)).max(axis=2)
     rel = diff[sel] / luminance[sub][sel].astype(np.float32)
     return float(np.percentile(rel, 99.9))
+
+
+# Chroma backgrounds (a green or blue screen): a shadow the specimen casts darkens the screen without
+# changing its colour, so the distance there is the colour's departure from the screen's, whatever the
+# brightness; only what is brighter than the screen, or darker than its deepest shadow, counts by
+# brightness (a black specimen on green looks like shadow otherwise).
+CHROMA_SATURATION = 0.35  # a fitted background this saturated ((max - min) / max) is a chroma screen
+CHROMA_SHADOW = 0.45  # the deepest shadow expected on the screen, as a share of its brightness
+
+
+def background_saturation(bg: Background) -> float:
+    """The fitted background's mean colour's saturation: 0.05 for a white dome, 0.6 for a green screen."""
+    c = cv2.resize(bg.image, (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(np.float32).mean(axis=0)
+    return float((c.max() - c.min()) / max(c.max(), 1.0))
+
+
+def chroma_distance(rgb8: np.ndarray, bg: Background, shadow: float = CHROMA_SHADOW) -> np.ndarray:
+    """The departure from the screen's colour at any brightness, relative to the screen's (uint8, 255 = 1.0)."""
+    img = rgb8.astype(np.float32)
+    b = bg.image.astype(np.float32)
+    bb = np.maximum(np.einsum("ijk,ijk->ij", b, b), 1.0)
+    k = np.einsum("ijk,ijk->ij", img, b) / bb  # brightness as a share of the screen's, along its colour
+    off = img - k[:, :, None] * b
+    # The departure as the sine of the angle between the pixel's colour and the screen's: as strong for a
+    # dark leg as for a pale one (measured against the screen's brightness, a dark leg in shadow scored a
+    # third of its distance on the dome, too weak to ring an enclosed gap). Floored at a quarter of the
+    # screen's brightness, below which the shadow term decides and noise would dominate the angle.
+    norm = np.maximum(np.sqrt(np.einsum("ijk,ijk->ij", img, img)), 0.25 * np.sqrt(bb))
+    colour = np.sqrt(np.einsum("ijk,ijk->ij", off, off)) / norm
+    lum = np.maximum(k - 1.0, 0.0) + np.maximum(shadow - k, 0.0)
+    return np.clip(np.maximum(colour, lum) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def chroma_noise(rgb8: np.ndarray, bg: Background) -> float:
+    """The chroma distance's spread on pure screen pixels (99.9th percentile), as ``_dome_noise``'s."""
+    H, W = rgb8.shape[:2]
+    h, w = bg.inliers_small.shape
+    keep = cv2.erode(bg.inliers_small.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    step = max(1, int(np.sqrt(H * W / 2e5)))
+    rows, cols = np.arange(0, H, step), np.arange(0, W, step)
+    sel = keep[(rows * h // H)[:, None], (cols * w // W)[None, :]]
+    if sel.sum() < 100:
+        return 0.02
+    sub = np.ix_(rows, cols)
+    sample = Background(bg.image[sub], bg.luminance[sub], bg.noise, bg.fraction, bg.inliers_small)
+    d = chroma_distance(np.ascontiguousarray(rgb8[sub]), sample)
+    return float(np.percentile(d[sel], 99.9)) / 255.0

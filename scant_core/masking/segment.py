@@ -19,13 +19,14 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .background import Background, fit_background, relative_distance
+from .background import (CHROMA_SATURATION, Background, background_saturation, chroma_distance, chroma_noise,
+                         fit_background, relative_distance)
 from .edges import EdgeForest, edge_features, structured_edges
 
 _FOREST: dict[str, EdgeForest] = {}
@@ -56,10 +57,14 @@ class MaskOptions:
     # up (0: only those of min_hole_fraction, as before).
     enclosed_min_px: int = 2
     frame_gap_fraction: float = 0.03  # longest gap closed along the frame's edge, of its short side
+    # What is behind the specimen: "dome" (the illumination dome: the distance is the largest channel's
+    # difference), "chroma" (a green or blue screen: shadows keep its colour and stay background), or
+    # "auto" (chroma when the fitted background is saturated, else dome).
+    background: str = "auto"
 
     @classmethod
     def from_config(cls, masking) -> "MaskOptions":
-        return cls(detector=masking.detector, structured_model=masking.structured_model,
+        return cls(detector=masking.detector, structured_model=masking.structured_model, background=masking.background,
                    clahe_clip=masking.clahe_clip, clahe_tiles=masking.clahe_tiles,
                    threshold=None if masking.threshold == "auto" else float(masking.threshold),
                    min_speck_fraction=masking.min_speck_fraction, min_hole_fraction=masking.min_hole_fraction,
@@ -74,13 +79,15 @@ class MaskResult:
     edges: np.ndarray  # working-resolution outline probability (0..1)
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    mode: str = "dome"  # the background model used: dome or chroma
 
     @property
     def coverage(self) -> float:
         return float(np.count_nonzero(self.mask)) / self.mask.size
 
     def record(self) -> dict:
-        return {"threshold": round(self.threshold, 5), "dome_noise": round(self.background.noise, 5),
+        return {"threshold": round(self.threshold, 5), "background": self.mode,
+                "dome_noise": round(self.background.noise, 5),
                 "dome_fraction": round(self.background.fraction, 4), "coverage": round(self.coverage, 5),
                 "warnings": self.warnings, "timings_s": {k: round(v, 4) for k, v in self.timings.items()}}
 
@@ -113,7 +120,17 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     rgb = to_uint8(image)
     H, W = rgb.shape[:2]
     bg = fit_background(rgb)
-    dist = relative_distance(rgb, bg)
+    mode = opts.background
+    if mode not in ("dome", "chroma", "auto"):
+        raise ValueError(f"masking background {mode!r}: use dome, chroma or auto")
+    if mode == "auto":
+        mode = "chroma" if background_saturation(bg) > CHROMA_SATURATION else "dome"
+    if mode == "chroma":
+        # A shadow on a green screen keeps the screen's colour: the distance ignores brightness.
+        bg = replace(bg, noise=chroma_noise(rgb, bg))
+        dist = chroma_distance(rgb, bg)
+    else:
+        dist = relative_distance(rgb, bg)
     # Clearly above the dome's own scatter, and never below 3 % (dust, dome texture).
     thr = opts.threshold if opts.threshold is not None else max(1.25 * bg.noise, 0.03)
     t_low = int(np.ceil(thr * 255))
@@ -148,7 +165,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     if not solid.any():
         warnings.append("no specimen found: the image looks like empty dome")
         timings["total"] = time.perf_counter() - t0
-        return MaskResult(np.zeros((H, W), np.uint8), thr, bg, edges, warnings, timings)
+        return MaskResult(np.zeros((H, W), np.uint8), thr, bg, edges, warnings, timings, mode)
     # Where the specimen leaves the frame (the pin, mostly), a short gap along the frame's edge
     # between two of its runs is closed, so that what they enclose is judged like any enclosed part.
     filled = _fill_holes(_close_frame_gaps(solid, max(int(opts.frame_gap_fraction * min(solid.shape)), 2)))
@@ -218,7 +235,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     timings["total"] = time.perf_counter() - t0
     if bg.fraction < 0.3:
         warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
-    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings)
+    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode)
 
 
 def _keep_large_parts(binary: np.ndarray, min_px: int) -> np.ndarray:
