@@ -326,6 +326,11 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
             out["gauge_steps"] = gauge_steps(pred, truth, labels, names, info["steps_mm"])
         if (tex := _texture_against_truth(paths)) is not None:
             out["texture"] = tex
+        from .evaluate_rig import rig_against_truth  # model/rig.json of `scant rig`, where there is one
+
+        if (rig := rig_against_truth(paths.model_dir, v, f, labels, names, info, length,
+                                     out.get("cameras", {}).get("truth_to_estimate"))) is not None:
+            out["rig"] = rig
     if not out:
         raise ProjectError(f"{paths.root}: nothing to evaluate yet; run `scant process`, `scant poses` and "
                            "`scant reconstruct`")

@@ -68,7 +68,9 @@ class SCANT_OT_export_landmarks(ScantOperator, bpy.types.Operator):
     def invoke(self, context, event):
         s = context.scene.scant
         if not self.directory and s.project_dir:
-            self.directory = str(Path(bpy.path.abspath(s.project_dir)) / "model" / "landmarks")
+            from scant_core.project import ProjectPaths
+
+            self.directory = str(ProjectPaths(Path(bpy.path.abspath(s.project_dir))).model_dir / "landmarks")
         if not self.directory:
             context.window_manager.fileselect_add(self)
             return {"RUNNING_MODAL"}

@@ -1,7 +1,7 @@
 """Panels: layout only; every button calls an operator. One sidebar tab, "scant"."""
 
-from . import animate, landmarks, postprocess, process, project, scanner, synthdata, turntable, wing
+from . import animate, landmarks, postprocess, process, project, rig, scanner, synthdata, turntable, wing
 
 CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES,
            *turntable.CLASSES, *wing.CLASSES, *process.CLASSES,
-           *synthdata.CLASSES]
+           *synthdata.CLASSES, *rig.CLASSES]
