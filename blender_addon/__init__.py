@@ -16,12 +16,14 @@ def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Scene.scant = bpy.props.PointerProperty(type=properties.SCANT_PG_settings)
+    operators.export.menu_register()  # File › Export › scant specimen
 
 
 def unregister():
     from . import session
 
     session.shutdown()  # the scan thread, background jobs, timers and devices: nothing left running
+    operators.export.menu_unregister()
     del bpy.types.Scene.scant
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -234,6 +234,7 @@ def reconstruction_figures() -> list[Path]:
 
     model = trimesh.load(root / "model" / "specimen.glb", force="mesh")
     model.apply_transform(np.linalg.inv(Z_UP_TO_GLTF))  # the GLB is in glTF's Y-up frame; cameras are Z-up
+    model.apply_scale(1000.0)  # ... and in metres, glTF's unit; the cameras are in mm
     tiles.append(label(render_mesh(model.vertices, model.faces, cam),
                        f"+ free-space carving, photo-consistency (F {ev['f_score']:.2f} at {ev['tau_mm']:.1f} mm)"))
     tex = np.asarray(model.visual.material.baseColorTexture.convert("RGB"))

@@ -438,13 +438,13 @@ def test_import_brings_the_model_in_mm_with_texture_and_matching_cameras(addon, 
             assert np.allclose(got, want, atol=1e-3)
     assert (s.render.resolution_x, s.render.resolution_y) == (c.width, c.height)
     # The GLB is Y-up as glTF wants; Blender's glTF importer brings it back into the scan's frame
-    # (upright; glTF's unit is the metre, so the mm-valued file arrives 1000 times too large in a mm scene).
+    # (upright; the file is in metres, glTF's unit, and the importer converts to the scene's unit: mm here).
     before = set(bpy.data.objects)
     bpy.ops.import_scene.gltf(filepath=str(small_model / "model" / "specimen.glb"))
     glb = next(o for o in bpy.data.objects if o not in before and o.type == "MESH")
     gv, _ = pm.mesh_arrays(glb)
     M = np.array(glb.matrix_world)
-    gv = (gv @ M[:3, :3].T + M[:3, 3]) / 1000.0
+    gv = gv @ M[:3, :3].T + M[:3, 3]
     assert np.allclose(gv.min(0), ply.bounds[0], atol=1e-3) and np.allclose(gv.max(0), ply.bounds[1], atol=1e-3)
 
 

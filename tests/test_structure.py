@@ -55,6 +55,7 @@ def test_ground_truth_is_read_only_where_it_is_truth():
     allowed = {
         "scant_core/project.py": "the path contract",
         "scant_core/evaluate.py": "scant evaluate: the scores against the truth",
+        "scant_core/evaluate_pin.py": "pin removal scored against the truth: benchmarks and tests only",
         "scant_core/synthetic/": "the synthetic scanner writes it",
         "scant_core/poses.py": "estimate_poses(inputs='ground_truth'): benchmarks and tests only",
         "scant_core/reconstruct/model.py": "ReconstructOptions(inputs='ground_truth'): benchmarks and tests only",

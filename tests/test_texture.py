@@ -158,9 +158,9 @@ def test_write_model_round_trips(scene, baked, tmp_path):
     assert len(geoms) == 1
     g = geoms[0]
     assert len(g.faces) == len(scene["faces"])
-    # Millimetres, not metres, and glTF's Y-up: (x, y, z) of the scan frame is (x, z, -y) there.
-    yup = v @ Z_UP_TO_GLTF[:3, :3].T
-    np.testing.assert_allclose(g.bounds, [yup.min(axis=0), yup.max(axis=0)], atol=1e-4)
+    # Metres, glTF's unit (the scene is in mm), and glTF's Y-up: (x, y, z) of the scan frame is (x, z, -y) there.
+    yup = v @ Z_UP_TO_GLTF[:3, :3].T * 0.001
+    np.testing.assert_allclose(g.bounds, [yup.min(axis=0), yup.max(axis=0)], atol=1e-7)
     image = np.asarray(g.visual.material.baseColorTexture.convert("RGB"))
     assert image.shape == (SIZE, SIZE, 3)
     np.testing.assert_array_equal(image, baked.texture)

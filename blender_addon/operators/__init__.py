@@ -1,7 +1,7 @@
 """Operators: one module per task; each module lists its classes in CLASSES."""
 
-from . import animate, landmarks, postprocess, process, project, rig, scanning, synthdata, turntable, wing
+from . import animate, export, landmarks, postprocess, process, project, rig, scanning, synthdata, turntable, wing
 
-CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES,
-           *turntable.CLASSES, *wing.CLASSES, *process.CLASSES,
-           *synthdata.CLASSES, *rig.CLASSES]
+CLASSES = [*project.CLASSES, *scanning.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *rig.CLASSES,
+           *synthdata.CLASSES, *turntable.CLASSES, *export.CLASSES,
+           *landmarks.CLASSES, *wing.CLASSES, *process.CLASSES]

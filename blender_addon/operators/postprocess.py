@@ -16,6 +16,14 @@ def _project(settings) -> Path:
     return Path(bpy.path.abspath(settings.project_dir))
 
 
+def _log_step(obj, step: str) -> None:
+    """Record a clean-up step on the object, for the measurement rows (``scant_steps``)."""
+    if obj is not None:
+        from ..postprocess.measure import add_step
+
+        add_step(obj, step)
+
+
 class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
     """Import the project's model (mm, textured) and its scan cameras with their EDOF images"""
 
@@ -46,8 +54,13 @@ class SCANT_OT_remove_pin(ScantOperator, bpy.types.Operator):
 
         res = mesh.remove_pin(mesh.require_mesh(context.active_object),
                               PinOptions(max_radius_mm=s.pin_max_radius), fill=s.fill_mode)
-        return (f"pin (radius {res.pin.radius_mm:.3f} mm) cut at {len(res.pin.cuts)} place(s): "
-                f"{res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed")
+        msg = (f"pin (radius {res.pin.radius_mm:.3f} mm) cut flush with the body at {len(res.pin.cuts)} place(s): "
+               f"{res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed; "
+               f"watertight: {'yes' if res.watertight else 'no'}")
+        if res.holes_left:
+            msg += "; left open: " + "; ".join(res.holes_left[:2])
+        _log_step(context.active_object, "remove_pin")
+        return msg
 
 
 class SCANT_OT_fill_holes(ScantOperator, bpy.types.Operator):
@@ -58,8 +71,9 @@ class SCANT_OT_fill_holes(ScantOperator, bpy.types.Operator):
 
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
-        n = mesh.fill_holes(obj, s.fill_mode)
-        return f"{n} hole(s) filled; watertight: {'yes' if mesh.is_watertight(obj) else 'no'}"
+        res = mesh.fill_holes_report(obj, s.fill_mode)
+        _log_step(obj, "fill_holes")
+        return res.summary()
 
 
 class SCANT_OT_smooth(ScantOperator, bpy.types.Operator):
@@ -71,6 +85,7 @@ class SCANT_OT_smooth(ScantOperator, bpy.types.Operator):
     def run(self, context, s):
         n = mesh.smooth(mesh.require_mesh(context.active_object), s.smooth_method, s.smooth_iterations,
                         s.smooth_factor, s.smooth_selected)
+        _log_step(context.active_object, f"smooth_{s.smooth_method}_{s.smooth_iterations}")
         return f"{s.smooth_method} smoothing: {n} vertices, {s.smooth_iterations} iterations"
 
 
@@ -121,21 +136,29 @@ class SCANT_OT_straighten(ScantOperator, bpy.types.Operator):
 
 
 class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
-    """Area, volume (and the distance between two selected vertices) in mm; appended to measurements.csv"""
+    """Measure the mesh as posed (pose and modifiers applied): area, volume (watertight only), body length, per-part sizes, a named distance between two selected vertices; rows replace earlier ones in measurements.csv"""
 
     bl_idname = "scant.measure"
     bl_label = "Measure"
 
+    distance_name: bpy.props.StringProperty(
+        name="Distance name", default="distance",
+        description="What the distance between the two selected vertices measures (e.g. pronotum_width)")
+
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
-        s.area_mm2, s.volume_mm3 = measure.area_and_volume(obj)
+        area, volume = measure.area_and_volume(obj)
+        s.area_mm2 = area
+        s.volume_mm3 = -1.0 if volume is None else volume  # the panel shows -1 as "not watertight"
         pts = measure.selected_points(obj)
         s.distance_mm = measure.distance_mm(pts[0], pts[1]) if len(pts) == 2 else 0.0
-        msg = f"area {s.area_mm2:.2f} mm², volume {s.volume_mm3:.2f} mm³"
+        msg = f"area {area:.2f} mm², " + ("volume: none, the mesh is not watertight (Fill Holes first)"
+                                          if volume is None else f"volume {volume:.2f} mm³")
         if s.project_dir:
-            path = measure.export_measurements(obj, ProjectPaths(_project(s)).measurements_csv,
-                                               specimen=s.project_name or obj.name)
-            msg += f"; written to {path}"
+            path, rows, _ = measure.export_measurements(obj, ProjectPaths(_project(s)).measurements_csv,
+                                                        specimen=s.project_name or obj.name,
+                                                        distance_name=self.distance_name)
+            msg += f"; {len(rows)} rows written to {path}"
         return msg
 
 

@@ -2,6 +2,5 @@
 
 from . import animate, landmarks, postprocess, process, project, rig, scanner, synthdata, turntable, wing
 
-CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *landmarks.CLASSES,
-           *turntable.CLASSES, *wing.CLASSES, *process.CLASSES,
-           *synthdata.CLASSES, *rig.CLASSES]
+CLASSES = [*project.CLASSES, *scanner.CLASSES, *postprocess.CLASSES, *animate.CLASSES, *rig.CLASSES,
+           *synthdata.CLASSES, *turntable.CLASSES, *landmarks.CLASSES, *wing.CLASSES, *process.CLASSES]

@@ -51,7 +51,8 @@ class VIEW3D_PT_scant_measure(_ScantPanel, bpy.types.Panel):
         layout = self.layout
         layout.operator("scant.measure", icon="DRIVER_DISTANCE")
         col = layout.column(align=True)
-        col.label(text=f"area {s.area_mm2:.3f} mm²   volume {s.volume_mm3:.3f} mm³")
+        vol = "not watertight" if s.volume_mm3 < 0 else f"{s.volume_mm3:.3f} mm³"
+        col.label(text=f"area {s.area_mm2:.3f} mm²   volume {vol}")
         if s.distance_mm:
             col.label(text=f"distance {s.distance_mm:.4f} mm")
         layout.prop(s, "gauge_nominal")

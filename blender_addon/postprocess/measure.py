@@ -20,58 +20,119 @@ def mm_per_unit(scene) -> float:
     return float(scene.unit_settings.scale_length) * 1000.0
 
 
-def area_and_volume(obj, scene=None) -> tuple[float, float]:
-    """Surface area (mm²) and enclosed volume (mm³) of a mesh object in world space."""
-    from scant_core.postprocess.measure import enclosed_volume, surface_area
+def add_step(obj, step: str) -> None:
+    """Note a clean-up step on the object (``scant_steps``), for the measurement rows."""
+    done = [x for x in str(obj.get("scant_steps", "")).split(";") if x]
+    if not done or done[-1] != step:  # pressing a button twice is one step
+        done.append(step)
+    obj["scant_steps"] = ";".join(done)
 
+
+def steps(obj) -> str:
+    return str(obj.get("scant_steps", ""))
+
+
+def evaluated_arrays(obj, scene=None) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertices (mm) and triangles of the mesh as the user sees it: the pose, the
+    modifiers and the object's transform applied (``obj.evaluated_get(depsgraph)``)."""
     require_mesh(obj)
-    s = mm_per_unit(scene or bpy.context.scene)
-    v, f = world_arrays(obj)
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(dg)
+    me = ev.to_mesh()
+    try:
+        v = np.empty(len(me.vertices) * 3)
+        me.vertices.foreach_get("co", v)
+        me.calc_loop_triangles()
+        t = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
+        me.loop_triangles.foreach_get("vertices", t)
+    finally:
+        ev.to_mesh_clear()
+    M = np.array(ev.matrix_world)
+    v = v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    return v * mm_per_unit(scene or bpy.context.scene), t.reshape(-1, 3)
+
+
+def group_vertices(obj, count: int | None = None) -> dict[str, np.ndarray]:
+    """Vertex indices (weight over 0.5) of each vertex group. Taken from the mesh's own data, which
+    numbers vertices as the evaluated mesh does while the modifiers only deform (an armature); none
+    when a modifier changed the vertex count."""
+    me = obj.data
+    if count is not None and count != len(me.vertices):
+        return {}
+    members: dict[int, list[int]] = {g.index: [] for g in obj.vertex_groups}
+    for vert in me.vertices:
+        for ge in vert.groups:
+            if ge.group in members and ge.weight > 0.5:
+                members[ge.group].append(vert.index)
+    return {g.name: np.array(members[g.index], np.int64) for g in obj.vertex_groups}
+
+
+def area_and_volume(obj, scene=None) -> tuple[float, float | None]:
+    """Surface area (mm²) and enclosed volume (mm³; None unless the mesh is watertight) as posed."""
+    from scant_core.postprocess.measure import enclosed_volume, is_closed, is_oriented, surface_area
+
+    v, f = evaluated_arrays(obj, scene)
     if not len(f):
         raise PostprocessError(f"{obj.name}: the mesh has no faces to measure")
-    return surface_area(v, f) * s * s, enclosed_volume(v, f) * s ** 3
+    return surface_area(v, f), (enclosed_volume(v, f) if is_closed(f) and is_oriented(f) else None)
 
 
-def selected_points(obj) -> np.ndarray:
-    """World positions of the selected vertices (in edit mode or as stored)."""
+def selected_indices(obj) -> np.ndarray:
     require_mesh(obj)
     bm = bmesh.new()
     bm.from_mesh(obj.data)
-    M = np.array(obj.matrix_world)
-    pts = np.array([v.co for v in bm.verts if v.select]).reshape(-1, 3)
+    idx = np.array([v.index for v in bm.verts if v.select], np.int64)
     bm.free()
-    return pts @ M[:3, :3].T + M[:3, 3]
+    return idx
+
+
+def selected_points(obj, scene=None) -> np.ndarray:
+    """Positions (mm, as posed) of the selected vertices."""
+    idx = selected_indices(obj)
+    v, _ = evaluated_arrays(obj, scene)
+    if len(v) != len(obj.data.vertices):  # a modifier changed the topology: the rest positions
+        M = np.array(obj.matrix_world)
+        co = np.array([obj.data.vertices[i].co for i in idx]).reshape(-1, 3)
+        return (co @ M[:3, :3].T + M[:3, 3]) * mm_per_unit(scene or bpy.context.scene)
+    return v[idx]
 
 
 def distance_mm(a, b, scene=None) -> float:
-    return float(np.linalg.norm(np.asarray(a, float) - np.asarray(b, float))) * mm_per_unit(scene or bpy.context.scene)
+    """Distance between two points already in mm (``selected_points``)."""
+    return float(np.linalg.norm(np.asarray(a, float) - np.asarray(b, float)))
 
 
 def picked_distance(obj, scene=None) -> float:
-    """Distance between the two selected vertices of a mesh, in mm."""
-    pts = selected_points(obj)
+    """Distance between the two selected vertices of a mesh, in mm, as posed."""
+    pts = selected_points(obj, scene)
     if len(pts) != 2:
         raise PostprocessError(f"select exactly two vertices to measure between (selected: {len(pts)})")
-    return distance_mm(pts[0], pts[1], scene)
+    return distance_mm(pts[0], pts[1])
 
 
-def measurement_rows(obj, scene=None) -> list[dict]:
-    area, volume = area_and_volume(obj, scene)
-    rows = [{"quantity": "surface_area", "value": f"{area:.4f}", "unit": "mm^2"},
-            {"quantity": "volume", "value": f"{volume:.4f}", "unit": "mm^3"}]
-    pts = selected_points(obj)
-    if len(pts) == 2:
-        rows.append({"quantity": "distance", "value": f"{distance_mm(pts[0], pts[1], scene):.4f}", "unit": "mm",
-                     "detail": "between the two selected vertices"})
-    return rows
+def measurement_rows(obj, scene=None, distance_name: str = "distance") -> tuple[list[dict], list[str]]:
+    """Rows for the posed mesh (``scant_core.postprocess.measure.morphometry``) and notes on what
+    was not measured (no volume for an open mesh)."""
+    from scant_core.postprocess.measure import morphometry
+
+    v, f = evaluated_arrays(obj, scene)
+    if not len(f):
+        raise PostprocessError(f"{obj.name}: the mesh has no faces to measure")
+    groups = group_vertices(obj, len(v))
+    pts = selected_points(obj, scene)
+    named = {distance_name or "distance": (pts[0], pts[1])} if len(pts) == 2 else {}
+    return morphometry(v, f, groups, named)
 
 
-def export_measurements(obj, path: Path, specimen: str | None = None, scene=None) -> Path:
-    """Append area, volume (and a picked distance) for the object to a CSV named for the specimen."""
+def export_measurements(obj, path: Path, specimen: str | None = None, scene=None, distance_name: str = "distance"):
+    """Write the object's measurements to a CSV, one row each, replacing the specimen's earlier
+    rows for the same quantities; returns (path, rows, notes)."""
     from scant_core.postprocess.measure import write_measurements_csv
 
     name = specimen or obj.get("scant_specimen") or obj.name
-    return write_measurements_csv(Path(bpy.path.abspath(str(path))), name, measurement_rows(obj, scene))
+    rows, notes = measurement_rows(obj, scene, distance_name)
+    out = write_measurements_csv(Path(bpy.path.abspath(str(path))), name, rows, steps=steps(obj))
+    return out, rows, notes
 
 
 def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None,
@@ -91,7 +152,10 @@ def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None
     s = mm_per_unit(scene or bpy.context.scene)
     v, _ = world_arrays(obj)
     v = v * s
-    groups = sorted((g for g in obj.vertex_groups if g.name.startswith("gauge_")), key=lambda g: g.name)
+    from scant_core.postprocess.measure import natural_sorted
+
+    by_name = {g.name: g for g in obj.vertex_groups if g.name.startswith("gauge_")}
+    groups = [by_name[n] for n in natural_sorted(by_name)]  # gauge_2 before gauge_10
     if groups:
         if not nominal_mm or len(nominal_mm) != len(groups) - 1:
             raise PostprocessError(f"{len(groups)} gauge groups need {len(groups) - 1} nominal step heights")

@@ -64,16 +64,19 @@ class PinRemoval:
     removed_fragments: int
     removed_points: np.ndarray = field(repr=False)  # local coordinates of every deleted vertex
     holes_filled: int = 0
+    holes_left: list = field(default_factory=list)  # why each hole near the cut that stayed open did
+    watertight: bool = False
 
 
 def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
-    """Cut the pin where it enters the body, delete it and its floating fragments, close the cut.
+    """Cut the pin flush with the body, delete all of it outside the body, close the cut.
 
-    Only faces within the pin's radius beyond each cut are deleted, and then
-    only components that lie wholly beyond a cut near the axis (the rest of
-    the shaft, the pin head); nothing of the specimen outside the pin's radius
-    goes. ``fill`` closes the cut: "centre" (collapse to the centre), "fill"
-    (one face, triangulated) or None.
+    Each cut (``scant_core.postprocess.pin.find_pin``) is the body's tangent plane where the pin
+    leaves it; the faces beyond it within its radius (the shaft and the fillet the reconstruction
+    grew round it) are deleted, and then every piece the deletion cut loose that lies wholly beyond
+    the cut: the rest of the shaft however it wanders off the axis or breaks up, and the pin head.
+    Nothing on the body side of a cut goes. ``fill`` closes the cut: "centre" (a fan from the
+    centre), "fill" (one face, triangulated) or None.
     """
     from scant_core.postprocess.pin import PinOptions, find_pin
 
@@ -83,13 +86,13 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     pin = find_pin(v, f, o)
     bm = bmesh.new()
     bm.from_mesh(obj.data)
-    a, p0 = pin.axis_direction, pin.axis_point
     for cut in pin.cuts:
+        point, normal = pin.cut_plane(cut)
         co = np.array([x.co for x in bm.verts])
-        near = pin.radial(co) < 2.0 * cut.radius
+        near = pin.radial(co) < 1.5 * cut.radius + 0.2
         verts = [x for x, n in zip(bm.verts, near) if n]
         geom = list({e for x in verts for e in x.link_edges}) + list({g for x in verts for g in x.link_faces}) + verts
-        bmesh.ops.bisect_plane(bm, geom=geom, dist=1e-6, plane_co=tuple(p0 + a * cut.height), plane_no=tuple(a))
+        bmesh.ops.bisect_plane(bm, geom=geom, dist=1e-6, plane_co=tuple(point), plane_no=tuple(normal))
         _split_at_radius(bm, pin, cut)
     # bmesh operators reuse element indices as scratch space: tag the vertices in a layer instead.
     tag = bm.verts.layers.int.new("scant_orig")
@@ -98,17 +101,26 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     before = np.array([x.co for x in bm.verts])
     bm.faces.ensure_lookup_table()
     centres = np.array([x.calc_center_median() for x in bm.faces]) if len(bm.faces) else np.zeros((0, 3))
-    doomed_faces = set(np.flatnonzero(pin.beyond_cut(centres)))
-    bmesh.ops.delete(bm, geom=[bm.faces[i] for i in doomed_faces], context="FACES_ONLY")
-    # Floating fragments: components wholly beyond a cut, near the axis (shaft ends, the pin head).
-    margin = 4.0 * max(c.radius for c in pin.cuts)
+    doomed_faces = [bm.faces[i] for i in np.flatnonzero(pin.beyond_cut(centres))]
+    touched = {x for g in doomed_faces for x in g.verts}
+    bmesh.ops.delete(bm, geom=doomed_faces, context="FACES_ONLY")
+    # Pieces left wholly beyond a cut: the shaft's rest (cut loose by the deletion, wherever it
+    # wanders) and fragments near the axis (a pin head or shaft end the reconstruction split off).
+    reach = max(2.0, 3.0 * max(c.radius for c in pin.cuts))
+    close = 4.0 * pin.radius_mm
     fragments = 0
     doomed = []
     for comp in _components(list(bm.faces)):
-        pts = np.array([x.co for g in comp for x in g.verts])
-        if pin.beyond_cut(pts, margin).all():
-            doomed.extend(comp)
-            fragments += 1
+        cverts = {x for g in comp for x in g.verts}
+        pts = np.array([x.co for x in cverts])
+        r = pin.radial(pts)
+        for c in pin.cuts:
+            if not (c.signed(pin, pts) > -1e-4).all():
+                continue
+            if (r < close).all() or ((r < reach).all() and not touched.isdisjoint(cverts)):
+                doomed.extend(comp)
+                fragments += 1
+                break
     bmesh.ops.delete(bm, geom=doomed, context="FACES_ONLY")
     loose = [x for x in bm.verts if not x.link_faces]
     bmesh.ops.delete(bm, geom=loose, context="VERTS")
@@ -117,15 +129,24 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     kept = np.zeros(len(before), bool)
     kept[[x[tag] for x in bm.verts]] = True
     bm.verts.layers.int.remove(tag)
-    holes = 0
+    holes, left = 0, []
     if fill:
-        holes = _fill_boundaries(bm, fill, near=lambda pts: pin.radial(pts) < 2.0 * max(c.radius for c in pin.cuts))
+        limit = 1.2 * max(c.radius for c in pin.cuts) + 0.2
+
+        def onto_cut(v):  # the fan's centre on the cut plane, so the patch is flush with the body
+            p = np.array(v.co)
+            cut = min(pin.cuts, key=lambda c: abs(c.signed(pin, p[None])[0]))
+            point, normal = pin.cut_plane(cut)
+            v.co = p - ((p - point) @ normal) * normal
+
+        holes, left = _fill_boundaries(bm, fill, near=lambda pts: pin.radial(pts) < limit, place_centre=onto_cut)
+    watertight = _bm_watertight(bm)
     bm.to_mesh(obj.data)
     bm.free()
     obj.data.update()
     removed = before[~kept]
     return PinRemoval(pin=pin, removed_vertices=len(removed), removed_fragments=fragments,
-                      removed_points=removed, holes_filled=holes)
+                      removed_points=removed, holes_filled=holes, holes_left=left, watertight=watertight)
 
 
 def _split_at_radius(bm, pin, cut) -> int:
@@ -140,7 +161,7 @@ def _split_at_radius(bm, pin, cut) -> int:
         return 0
     co = np.array([v.co for v in bm.verts])
     ends = np.array([(e.verts[0].index, e.verts[1].index) for e in edges])
-    beyond = ((pin.height(co) - cut.height) * cut.direction >= -1e-6)[ends].all(axis=1)
+    beyond = (cut.signed(pin, co) >= -1e-6)[ends].all(axis=1)
     # |radial(p + t (q - p))| = R, a quadratic in t on the components across the axis; an edge with
     # one end inside the cylinder and one outside has exactly one root in (0, 1).
     p, q = co[ends[:, 0]] - pin.axis_point, co[ends[:, 1]] - pin.axis_point
@@ -168,77 +189,137 @@ def _split_at_radius(bm, pin, cut) -> int:
 
 
 def _boundary_loops(bm) -> list[list]:
-    """Each closed chain of boundary edges (edges with one face) as its vertices in order, walked
-    against the direction the neighbouring faces use, so a face made from them continues the
-    surface's winding. Pinched chains (a vertex on four boundary edges) are left out."""
+    """Each hole's boundary as simple cycles of vertices in order, walked against the direction the
+    neighbouring faces use, so a face made from them continues the surface's winding. Where two
+    holes touch at a vertex (a pinch: four boundary edges there) the walk splits them into one
+    simple cycle each, so a pinched hole is closed like any other."""
     boundary = [e for e in bm.edges if e.is_boundary]  # index order: the same loops every run
     # A boundary edge's one face runs a -> b; the face that closes it must run b -> a.
-    step = {}
+    out_edges: dict = {}
     for e in boundary:
         loop = e.link_loops[0]
         a, b = loop.vert, loop.link_loop_next.vert
-        if b in step:
-            step[b] = None  # a pinch: two boundary chains meet here
-        else:
-            step[b] = a
-    loops, seen = [], set()
+        out_edges.setdefault(b, []).append(a)
+    loops = []
     for e in boundary:
-        start = e.link_loops[0].link_loop_next.vert
-        if start in seen:
+        loop = e.link_loops[0]
+        start = loop.link_loop_next.vert
+        if not out_edges.get(start):
             continue
-        chain, v = [], start
-        while v is not None and v not in seen:
-            seen.add(v)
-            chain.append(v)
-            v = step.get(v)
-        if v is start and len(chain) >= 3:
-            loops.append(chain)
+        path, at = [start], {start: 0}
+        v = start
+        while out_edges.get(v):
+            nxt = out_edges[v].pop()
+            if nxt in at:  # a cycle closes: cut it off the path (a pinch, or the start again)
+                k = at[nxt]
+                cycle = path[k:]
+                for x in cycle[1:]:
+                    del at[x]
+                path = path[:k + 1]
+                if len(cycle) >= 3:
+                    loops.append(cycle)
+                v = nxt
+                if v is start and not out_edges.get(v):
+                    break
+                continue
+            at[nxt] = len(path)
+            path.append(nxt)
+            v = nxt
     return loops
 
 
-def _fill_boundaries(bm, mode: str, near=None, max_sides: int = 0) -> int:
+@dataclass
+class HoleFilling:
+    filled: int
+    left: list = field(default_factory=list)  # one line per hole left open: where it is and why
+    watertight: bool = False
+
+    def summary(self) -> str:
+        msg = f"{self.filled} hole(s) filled; watertight: {'yes' if self.watertight else 'no'}"
+        if self.left:
+            msg += f"; {len(self.left)} left open: " + "; ".join(self.left[:3]) + (" ..." if len(self.left) > 3 else "")
+        return msg
+
+
+def _where(verts) -> str:
+    c = np.mean([tuple(v.co) for v in verts], axis=0)
+    return f"({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f})"
+
+
+def _fill_boundaries(bm, mode: str, near=None, max_sides: int = 0, place_centre=None) -> tuple[int, list]:
     """Close boundary loops with one face each, then fan it from its centre ("centre") or
-    triangulate it ("fill"). The face is made directly rather than with bmesh's holes_fill, which
-    silently makes nothing for a loop with a chord (an inner edge between two of its vertices), as
-    a cut through a thin sliver of triangles leaves (manifold3d 4's unions have them where the pin
-    enters the body). Triangulating such a loop could reuse the chord, so it is fanned instead."""
-    filled = 0
+    triangulate it ("fill"); returns how many were closed and why each other one was not. The face
+    is made directly rather than with bmesh's holes_fill, which silently makes nothing for a loop
+    with a chord (an inner edge between two of its vertices), as a cut through a thin sliver of
+    triangles leaves (manifold3d 4's unions have them where the pin enters the body). Triangulating
+    such a loop could reuse the chord, so it is fanned instead."""
+    filled, left = 0, []
     for verts in _boundary_loops(bm):
-        if max_sides and len(verts) > max_sides:
-            continue
         if near is not None and not near(np.array([v.co for v in verts])).all():
+            continue
+        if max_sides and len(verts) > max_sides:
+            left.append(f"{len(verts)}-sided hole at {_where(verts)}: more sides than the limit {max_sides}")
             continue
         on_loop = set(verts)
         chord = any(not e.is_boundary and e.other_vert(v) in on_loop for v in verts for e in v.link_edges)
         # The neighbouring face lends its material and smooth flag, as holes_fill would.
-        face = bm.faces.new(verts, bm.edges.get(verts[:2]).link_faces[0])
-        if mode == "centre" or chord:
-            bmesh.ops.poke(bm, faces=[face], center_mode="MEAN")
+        edge = bm.edges.get(verts[:2])
+        try:
+            face = bm.faces.new(verts, edge.link_faces[0] if edge and edge.link_faces else None)
+        except ValueError:
+            left.append(f"{len(verts)}-sided hole at {_where(verts)}: a face on these vertices exists already "
+                        "(a doubled surface); delete it and fill again")
+            continue
+        if mode == "centre" or chord or place_centre is not None:
+            poked = bmesh.ops.poke(bm, faces=[face], center_mode="MEAN")
+            if place_centre is not None:
+                for v in poked["verts"]:
+                    place_centre(v)
         else:
             tri = bmesh.ops.triangulate(bm, faces=[face], quad_method="BEAUTY", ngon_method="BEAUTY")
             bmesh.ops.beautify_fill(bm, faces=tri["faces"], edges=tri["edges"])
         filled += 1
-    return filled
+    return filled, left
+
+
+def _bm_watertight(bm) -> bool:
+    return len(bm.edges) > 0 and all(len(e.link_faces) == 2 for e in bm.edges)
+
+
+def fill_holes_report(obj, mode: str = "fill", max_sides: int = 0) -> HoleFilling:
+    """Close every hole (boundary loop) with at most ``max_sides`` edges (0: any); say why any stayed
+    open, and name what else keeps the mesh from being watertight (edges with three or more faces)."""
+    require_mesh(obj)
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    # No normal recalculation: each patch already follows its neighbours' winding, and recalculating
+    # a reconstruction's several bodies turned one inside out (seed 4242: 214 mm³ became -53).
+    n, left = _fill_boundaries(bm, mode, max_sides=max_sides)
+    open_edges = [e for e in bm.edges if e.is_boundary]
+    if open_edges and not left:
+        left.append(f"{len(open_edges)} boundary edge(s) near {_where([v for e in open_edges for v in e.verts])} "
+                    "form no closed loop")
+    many = [e for e in bm.edges if len(e.link_faces) > 2]
+    if many:
+        left.append(f"{len(many)} edge(s) with three or more faces near {_where([v for e in many for v in e.verts])} "
+                    "(non-manifold, not a hole): Mesh > Clean Up > Split Non-Manifold or remesh")
+    watertight = _bm_watertight(bm)
+    bm.to_mesh(obj.data)
+    bm.free()
+    obj.data.update()
+    return HoleFilling(n, left, watertight)
 
 
 def fill_holes(obj, mode: str = "fill", max_sides: int = 0) -> int:
     """Close every hole (boundary loop) with at most ``max_sides`` edges (0: any); returns how many."""
-    require_mesh(obj)
-    bm = bmesh.new()
-    bm.from_mesh(obj.data)
-    n = _fill_boundaries(bm, mode, max_sides=max_sides)
-    bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
-    bm.to_mesh(obj.data)
-    bm.free()
-    obj.data.update()
-    return n
+    return fill_holes_report(obj, mode, max_sides).filled
 
 
 def is_watertight(obj) -> bool:
     """Every edge has exactly two faces (closed, manifold)."""
     bm = bmesh.new()
     bm.from_mesh(obj.data)
-    ok = len(bm.edges) > 0 and all(len(e.link_faces) == 2 for e in bm.edges)
+    ok = _bm_watertight(bm)
     bm.free()
     return ok
 

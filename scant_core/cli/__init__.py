@@ -6,7 +6,7 @@ import argparse
 
 from ..config import ConfigError
 from ..project import ProjectError
-from . import animate, batch, configure, demo, hardware, processing, reconstruction, rig, synthdata
+from . import animate, batch, configure, demo, export, hardware, processing, reconstruction, rig, synthdata
 from .common import EXIT_BAD_INPUT, EXIT_HARDWARE, EXIT_PROCESSING, _err, console
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_HARDWARE", "EXIT_PROCESSING", "build_parser", "main"]
@@ -16,7 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scant", description="Scan small specimens into textured 3D models.")
     sub = p.add_subparsers(dest="command", required=True)
     # the order of scant --help
-    for group in (configure, hardware, processing, batch, reconstruction, rig, animate, synthdata, demo):
+    for group in (configure, hardware, processing, batch, reconstruction, export, rig, animate, synthdata, demo):
         group.add_parsers(sub)
     return p
 

@@ -178,30 +178,168 @@ def format_gauge_table(rows: list[StepMeasurement]) -> str:
     return "\n".join(lines)
 
 
-def write_measurements_csv(path: Path, specimen: str, rows: list[dict]) -> Path:
-    """Append measurement rows (dicts with ``quantity``, ``value``, ``unit`` and more) for a specimen.
+MEASUREMENT_FIELDS = ["specimen", "quantity", "part", "value", "unit", "detail", "date", "software", "steps"]
 
-    The file is written next to its old self and moved into place, so a crash
-    never leaves half a table; an existing file's rows are kept.
+
+def software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return f"scant {version('scant')}"
+    except PackageNotFoundError:
+        return "scant (not installed)"
+
+
+def write_measurements_csv(path: Path, specimen: str, rows: list[dict], steps: str = "") -> Path:
+    """Write measurement rows (dicts with ``quantity``, ``value``, ``unit``; ``part``, ``detail``
+    optional) for a specimen, one row per measurement.
+
+    A row replaces the file's row for the same specimen, quantity and part, so measuring again
+    updates the table instead of adding duplicates; other rows are kept. Each row carries the date
+    (UTC), the software version and the clean-up ``steps`` applied before measuring. The file is
+    written next to its old self and moved into place, so a crash never leaves half a table.
     """
+    from datetime import datetime, timezone
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fields = ["specimen", "quantity", "value", "unit", "detail"]
     old = []
     if path.exists():
         with open(path, newline="") as fh:
             old = list(csv.DictReader(fh))
+    date = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    new = [{"specimen": specimen, "quantity": r["quantity"], "part": r.get("part", ""), "value": r["value"],
+            "unit": r.get("unit", ""), "detail": r.get("detail", ""), "date": date, "software": software_version(),
+            "steps": steps} for r in rows]
+    keys = {(r["specimen"], r["quantity"], r["part"]) for r in new}
+    kept = [r for r in old if (r.get("specimen", ""), r.get("quantity", ""), r.get("part") or "") not in keys]
     tmp = path.with_name(f".{path.name}.partial")
     with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields)
+        w = csv.DictWriter(fh, fieldnames=MEASUREMENT_FIELDS)
         w.writeheader()
-        for r in old:
-            w.writerow({k: r.get(k, "") for k in fields})
-        for r in rows:
-            w.writerow({"specimen": specimen, "quantity": r["quantity"], "value": r["value"],
-                        "unit": r.get("unit", ""), "detail": r.get("detail", "")})
+        for r in kept + new:
+            w.writerow({k: r.get(k) or "" for k in MEASUREMENT_FIELDS})
     os.replace(tmp, path)
     return path
+
+
+def is_closed(faces: np.ndarray) -> bool:
+    """Every edge of the triangles is shared by exactly two of them (closed, manifold)."""
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if not len(f):
+        return False
+    e = np.sort(np.r_[f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return bool((counts == 2).all())
+
+
+def is_oriented(faces: np.ndarray, tolerance: float = 1e-3) -> bool:
+    """Neighbouring triangles run their shared edge in opposite directions (a consistent winding),
+    which the divergence-theorem volume needs as much as a closed surface. A few flipped slivers
+    (under ``tolerance`` of the edges: a reconstruction's clean-up leaves some, 34 of 178 626 on
+    seed 4242) change the volume by a negligible amount and are allowed."""
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    d = np.r_[f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]
+    return len(d) - len(np.unique(d, axis=0)) <= tolerance * len(d)
+
+
+def diameter(points: np.ndarray) -> float:
+    """The largest distance between two of the points (on their convex hull), mm."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
+    if len(p) > 50:
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            p = p[ConvexHull(p).vertices]
+        except QhullError:  # flat or degenerate: all of them
+            pass
+    d = p[:, None, :] - p[None, :, :]
+    return float(np.sqrt((d * d).sum(axis=2).max()))
+
+
+def span(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest distance from a point of ``a`` to one of ``b`` (an appendage's base to its tip)."""
+    a, b = np.asarray(a, float).reshape(-1, 3), np.asarray(b, float).reshape(-1, 3)
+    if not len(a) or not len(b):
+        return 0.0
+    return float(max(np.linalg.norm(b - x, axis=1).max() for x in a))
+
+
+def _natural_key(name: str):
+    import re
+
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+def natural_sorted(names) -> list[str]:
+    """Names with their numbers in numeric order: gauge_2 before gauge_10."""
+    return sorted(names, key=_natural_key)
+
+
+BODY_PARTS = ("head", "thorax", "abdomen")
+
+
+def chains(groups: list[str]) -> dict[str, list[str]]:
+    """Appendages as chains of segment groups, base first: ``leg_front_left`` -> femur, tibia, tarsus."""
+    order = {"coxa": 0, "trochanter": 1, "femur": 2, "tibia": 3, "tarsus": 4, "scape": 0, "pedicel": 1,
+             "flagellum": 2}
+    out: dict[str, list[str]] = {}
+    for g in groups:
+        head, _, seg = g.rpartition("_")
+        if head and seg in order and (head.startswith("leg_") or head.startswith("antenna_")):
+            out.setdefault(head, []).append(g)
+    return {k: sorted(v, key=lambda g: order[g.rpartition("_")[2]])
+            for k, v in sorted(out.items(), key=lambda kv: _natural_key(kv[0])) if len(v) >= 2}
+
+
+def morphometry(vertices: np.ndarray, faces: np.ndarray, groups: dict[str, np.ndarray] | None = None,
+                distances: dict[str, tuple] | None = None) -> tuple[list[dict], list[str]]:
+    """Measurement rows for a mesh as posed (world mm) and messages for what could not be measured.
+
+    Whole mesh: surface area, and volume only when the mesh is closed (otherwise no number and a
+    message why). Per vertex group (``groups``: name -> vertex indices; a rig's segments): the
+    area of the faces wholly in the group, its volume where those faces close on themselves, its
+    length (the largest distance between two of its points). Body length: the largest distance
+    across head, thorax and abdomen together, or across the whole mesh without those groups.
+    Appendages (``leg_*``/``antenna_*`` chains): the span from the base segment to the tip
+    segment, which is what a pose changes. ``distances``: named pairs of points (mm).
+    """
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    rows: list[dict] = []
+    notes: list[str] = []
+    rows.append({"quantity": "surface_area", "value": f"{surface_area(v, f):.4f}", "unit": "mm^2"})
+    if is_closed(f) and is_oriented(f):
+        rows.append({"quantity": "volume", "value": f"{enclosed_volume(v, f):.4f}", "unit": "mm^3"})
+    else:
+        msg = ("the mesh is not watertight (open or non-manifold edges): no volume; run Fill Holes first"
+               if not is_closed(f) else "the mesh is not watertight: its faces are not consistently oriented "
+               "(some turned inside out): no volume; Mesh > Normals > Recalculate Outside first")
+        rows.append({"quantity": "volume", "value": "", "unit": "mm^3", "detail": msg})
+        notes.append(msg)
+    groups = {k: np.asarray(idx, np.int64) for k, idx in (groups or {}).items() if len(idx)}
+    body = [g for g in BODY_PARTS if g in groups]
+    pts = np.concatenate([groups[g] for g in body]) if body else np.arange(len(v))
+    rows.append({"quantity": "body_length", "value": f"{diameter(v[pts]):.4f}", "unit": "mm",
+                 "detail": ("across " + ", ".join(body)) if body else "across the whole mesh"})
+    for name in natural_sorted(groups):
+        idx = groups[name]
+        inside = np.zeros(len(v), bool)
+        inside[idx] = True
+        pf = f[inside[f].all(axis=1)]
+        rows.append({"quantity": "length", "part": name, "value": f"{diameter(v[idx]):.4f}", "unit": "mm"})
+        rows.append({"quantity": "surface_area", "part": name, "value": f"{surface_area(v, pf):.4f}", "unit": "mm^2"})
+        if len(pf) and is_closed(pf):
+            rows.append({"quantity": "volume", "part": name, "value": f"{enclosed_volume(v, pf):.4f}", "unit": "mm^3"})
+    for name, segs in chains(list(groups)).items():
+        rows.append({"quantity": "span", "part": name, "value": f"{span(v[groups[segs[0]]], v[groups[segs[-1]]]):.4f}",
+                     "unit": "mm", "detail": f"from {segs[0]} to {segs[-1]}"})
+    for name, (a, b) in (distances or {}).items():
+        rows.append({"quantity": name, "value": f"{np.linalg.norm(np.asarray(a, float) - np.asarray(b, float)):.4f}",
+                     "unit": "mm", "detail": "between two picked points"})
+    return rows, notes
 
 
 def step_rows(rows: list[StepMeasurement]) -> list[dict]:

@@ -81,15 +81,17 @@ def _ply_bytes(mesh: TexturedMesh) -> bytes:
 # glTF is Y-up; the scan's frame is Z-up (the pin along +Z). Turning the GLB by -90 deg about X
 # makes viewers (and Blender's glTF importer, which turns it back) show the specimen upright.
 Z_UP_TO_GLTF = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
+# glTF's unit is the metre (glTF 2.0 spec, "Coordinate System and Units"); every other file here is in mm.
+GLTF_METRES_PER_MM = 0.001
 
 
 def write_model(mesh: TexturedMesh, folder: Path, name: str = "specimen") -> dict[str, Path]:
     """Write <name>.glb (texture embedded), .obj + .mtl + .png, and .ply (vertex colours).
 
-    Units are millimetres (glTF readers assume metres: scale by 0.001 on import
-    if a viewer needs true size). The OBJ and PLY are in the scan's Z-up frame;
-    the GLB in glTF's Y-up one (``Z_UP_TO_GLTF``), so each format's readers see
-    the specimen upright. Every file is written to a temporary name and
+    The OBJ and PLY are in millimetres in the scan's Z-up frame; the GLB in
+    metres (glTF's unit, ``GLTF_METRES_PER_MM``) in glTF's Y-up frame
+    (``Z_UP_TO_GLTF``), so every format's readers see the specimen upright and
+    at its true size. Every file is written to a temporary name and
     renamed, the texture before the material and the material before the OBJ,
     so a crash never leaves a half file or an OBJ that points at nothing.
     """
@@ -115,6 +117,7 @@ def write_model(mesh: TexturedMesh, folder: Path, name: str = "specimen") -> dic
     _atomic_write(out["obj"], _obj_text(mesh, name).encode("utf-8"))
     glb = mesh.to_trimesh()
     glb.apply_transform(Z_UP_TO_GLTF)
+    glb.apply_scale(GLTF_METRES_PER_MM)
     _atomic_write(out["glb"], glb.export(file_type="glb"))
     _atomic_write(out["ply"], _ply_bytes(mesh))
     return out
