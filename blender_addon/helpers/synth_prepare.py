@@ -171,7 +171,10 @@ def _from_project(root: Path, which: str):
 
 def _from_blend(path: Path):
     bpy.ops.wm.open_mainfile(filepath=str(path))
-    arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    # The mesh the user chose (the add-on tags it before saving the copy), else the first rigged one.
+    tagged = [o for o in bpy.data.objects if o.type == "MESH" and o.get("scant_synth_source")]
+    arms = [m.object for o in tagged for m in o.modifiers if m.type == "ARMATURE" and m.object] or \
+        [o for o in bpy.data.objects if o.type == "ARMATURE"]
     for arm in arms:
         meshes = [o for o in bpy.data.objects if o.type == "MESH" and any(
             m.type == "ARMATURE" and m.object == arm for m in o.modifiers)]
@@ -179,7 +182,7 @@ def _from_blend(path: Path):
             break
     else:
         raise WorkerError(f"{path}: no mesh bound to an armature (rig the specimen in the add-on, then save)")
-    mesh = meshes[0]
+    mesh = next((o for o in meshes if o.get("scant_synth_source")), meshes[0])
     for o in list(bpy.data.objects):
         if o not in (arm, mesh):
             bpy.data.objects.remove(o)

@@ -49,13 +49,19 @@ class SCANT_OT_synth_data(ScantOperator, bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
     def run(self, context, s):
-        if _bound_mesh(context) is None:
+        chosen = _bound_mesh(context)
+        if chosen is None:
             raise ValueError("no mesh bound to an armature: rig the specimen first (Rig panel)")
         out = Path(bpy.path.abspath(self.out)).resolve()
         out.mkdir(parents=True, exist_ok=True)
         source = out / "source.blend"
         # A copy of this file as it is now: the worker opens it in its own Blender process.
-        bpy.ops.wm.save_as_mainfile(filepath=str(source), copy=True)
+        # The chosen specimen is tagged in the copy: a file may hold several rigs.
+        chosen["scant_synth_source"] = True
+        try:
+            bpy.ops.wm.save_as_mainfile(filepath=str(source), copy=True)
+        finally:
+            del chosen["scant_synth_source"]
         cmd = [sys.executable, "-m", "scant_core.cli", "synth-data", str(source), "--n", str(self.n),
                "--out", str(out), "--size", f"{self.size}x{self.size}", "--seed", str(self.seed),
                "--engine", self.engine, "--samples", str(self.samples)]
