@@ -358,3 +358,22 @@ def test_addon_operator_renders_the_rig_in_this_file(tmp_path):
         for o in made:
             bpy.data.objects.remove(o)
         blender_addon.unregister()
+
+
+def test_a_project_rigged_by_scant_rig_is_rendered_from_its_automatic_rig(tmp_path):
+    """A project folder whose model `scant rig` rigged (model/specimen.blend) is rendered from that rig,
+    not the synthetic truth's; the truth's rig only by asking for the true mesh, and a project with
+    neither says to run `scant rig`."""
+    from scant_core.synthdata.generate import SynthError, model_files
+
+    p = tmp_path / "p"
+    (p / "model").mkdir(parents=True)
+    (p / "ground_truth").mkdir()
+    with pytest.raises(SynthError, match=r"run `scant rig"):
+        model_files(p, "model")
+    (p / "ground_truth" / "specimen.json").write_text("{}")
+    (p / "ground_truth" / "specimen.ply").write_text("ply")
+    assert model_files(p, "model") == [p / "ground_truth" / "specimen.json", p / "ground_truth" / "specimen.ply"]
+    (p / "model" / "specimen.blend").write_bytes(b"BLENDER")
+    assert model_files(p, "model") == [p / "model" / "specimen.blend"]
+    assert p / "model" / "specimen.blend" not in model_files(p, "truth")

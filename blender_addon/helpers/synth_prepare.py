@@ -169,6 +169,30 @@ def _from_project(root: Path, which: str):
     return arm, mesh, root.name, float(info.get("length_mm", 0)) or None
 
 
+def _drop_pin(mesh) -> int:
+    """Delete the faces ``scant rig`` labelled pin (its ``scant_part`` attribute): a pin in a training
+    image is not the animal. Returns how many went."""
+    import bmesh
+
+    parts = list(mesh.get("scant_parts") or [])
+    attr = mesh.data.attributes.get("scant_part")
+    if "pin" not in parts or attr is None or attr.domain != "FACE":
+        return 0
+    pin = parts.index("pin")
+    values = np.empty(len(mesh.data.polygons), np.int32)
+    attr.data.foreach_get("value", values)
+    bm = bmesh.new()
+    bm.from_mesh(mesh.data)
+    bm.faces.ensure_lookup_table()
+    doomed = [bm.faces[i] for i in np.flatnonzero(values == pin)]
+    bmesh.ops.delete(bm, geom=doomed, context="FACES")
+    loose = [v for v in bm.verts if not v.link_faces]
+    bmesh.ops.delete(bm, geom=loose, context="VERTS")
+    bm.to_mesh(mesh.data)
+    bm.free()
+    return len(doomed)
+
+
 def _from_blend(path: Path):
     bpy.ops.wm.open_mainfile(filepath=str(path))
     # The mesh the user chose (the add-on tags it before saving the copy), else the first rigged one.
@@ -183,6 +207,7 @@ def _from_blend(path: Path):
     else:
         raise WorkerError(f"{path}: no mesh bound to an armature (rig the specimen in the add-on, then save)")
     mesh = next((o for o in meshes if o.get("scant_synth_source")), meshes[0])
+    _drop_pin(mesh)
     for o in list(bpy.data.objects):
         if o not in (arm, mesh):
             bpy.data.objects.remove(o)
@@ -210,7 +235,12 @@ def _face_bones(mesh, bone_names: list[str]) -> np.ndarray:
 def prepare(job: dict) -> None:
     src = Path(job["model"])
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    if src.is_dir():
+    rigged = ProjectPaths(src).model_file("blend") if src.is_dir() else None
+    if rigged is not None and job.get("mesh", "model") == "model" and rigged.is_file():
+        # `scant rig`'s automatic rig of the reconstructed model: what a real scan has.
+        arm, mesh, _, length = _from_blend(rigged)
+        name = src.name
+    elif src.is_dir():
         arm, mesh, name, length = _from_project(src, job.get("mesh", "model"))
     elif src.suffix.lower() == ".blend" and src.is_file():
         arm, mesh, name, length = _from_blend(src)

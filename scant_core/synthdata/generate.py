@@ -148,10 +148,13 @@ def model_files(model: Path, mesh: str) -> list[Path]:
         from ..project import ProjectPaths
 
         paths = ProjectPaths(model)
+        rigged = paths.model_file("blend")  # `scant rig`'s automatic rig of the reconstructed model: first choice
+        if mesh == "model" and rigged.is_file():
+            return [rigged]
         spec = paths.gt_specimen  # a synthetic project's true joints: the rig (issue 21's accepted input)
         if not spec.is_file():
-            raise SynthError(f"{model}: no rig (ground_truth/specimen.json is missing); rig the model in Blender "
-                             "and pass the saved .blend instead")
+            raise SynthError(f"{model}: no rig (no model/specimen.blend and no ground_truth/specimen.json); run "
+                             f"`scant rig {model}`, or rig the model in Blender and pass the saved .blend")
         files = [spec, paths.gt_mesh]
         if mesh == "model" and paths.model_file("obj").is_file():
             files += [p for p in (paths.model_file(x) for x in ("obj", "mtl", "png")) if p.is_file()]
