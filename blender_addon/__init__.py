@@ -16,6 +16,7 @@ def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Scene.scant = bpy.props.PointerProperty(type=properties.SCANT_PG_settings)
+    bpy.types.WindowManager.scant_runtime = bpy.props.PointerProperty(type=properties.SCANT_PG_runtime)
     operators.export.menu_register()  # File › Export › scant specimen
 
 
@@ -25,5 +26,6 @@ def unregister():
     session.shutdown()  # the scan thread, background jobs, timers and devices: nothing left running
     operators.export.menu_unregister()
     del bpy.types.Scene.scant
+    del bpy.types.WindowManager.scant_runtime
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -1,4 +1,12 @@
-"""The add-on's settings: one PointerProperty on the scene (``scene.scant``)."""
+"""The add-on's settings: one PointerProperty on the scene (``scene.scant``), and its runtime state.
+
+What the user sets (the project, the plan, the camera, the clean-up options) lives on the scene: it is
+saved with the .blend and undone with Ctrl-Z. What the add-on is doing (the status line, scanning,
+progress, the log, live view, the axes' positions) lives on the window manager (``SCANT_PG_runtime``),
+which Blender neither saves nor undoes: a .blend saved mid-scan does not reopen "scanning", and Ctrl-Z
+does not rewind a progress bar. ``scene.scant.status`` and the other runtime names still read and write
+through to it, so operators keep one settings object.
+"""
 
 import bpy
 
@@ -17,7 +25,6 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
     views: bpy.props.IntProperty(name="Views", description="Views in the scan plan", min=0)
     slices: bpy.props.IntProperty(name="Slices", description="Focus slices per view", min=0)
     captures: bpy.props.IntProperty(name="Captures", description="Captures listed in manifest.jsonl", min=0)
-    status: bpy.props.StringProperty(name="Status")
     preset_path: bpy.props.StringProperty(name="Preset", subtype="FILE_PATH",
                                           description="A scan.yaml to load settings from or save them to")
 
@@ -29,20 +36,13 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
     wb_blue: bpy.props.FloatProperty(name="WB blue", min=0.01, max=8.0, default=1.0)
 
     # Live view
-    live: bpy.props.BoolProperty(name="Live", description="Refresh the live image on a timer")
     live_interval: bpy.props.FloatProperty(name="Interval (s)", min=0.05, max=10.0, default=0.5)
     highlight_overexposed: bpy.props.BoolProperty(name="Highlight overexposure", default=True)
-    focus_score: bpy.props.FloatProperty(name="Focus")
-    overexposed_fraction: bpy.props.FloatProperty(name="Overexposed", subtype="FACTOR", min=0.0, max=1.0)
 
     # Stepper control
     target_x: bpy.props.FloatProperty(name="X (°)", default=0.0)
     target_y: bpy.props.FloatProperty(name="Y (°)", default=0.0)
     target_z: bpy.props.FloatProperty(name="Z (mm)", default=-50.0)
-    pos_x: bpy.props.FloatProperty(name="X")
-    pos_y: bpy.props.FloatProperty(name="Y")
-    pos_z: bpy.props.FloatProperty(name="Z")
-    homed: bpy.props.BoolProperty(name="Homed")
 
     # Scanner setup
     x_min: bpy.props.FloatProperty(name="X min", default=-30.0)
@@ -57,9 +57,6 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
     stack: bpy.props.BoolProperty(name="Stack while scanning", default=True)
     drop_blurred: bpy.props.BoolProperty(name="Drop blurred slices", default=True)
     mask: bpy.props.BoolProperty(name="Mask", default=True)
-    scanning: bpy.props.BoolProperty(name="Scanning")
-    progress: bpy.props.FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0)
-    log: bpy.props.StringProperty(name="Log", description="The scan log (last lines)")
 
     # Post-processing
     view: bpy.props.StringProperty(name="View", description="A scan view, e.g. x+000.0_y+045.0")
@@ -95,4 +92,36 @@ class SCANT_PG_settings(bpy.types.PropertyGroup):
     turntable_frames: bpy.props.IntProperty(name="Frames", min=8, max=3600, default=120)
 
 
-CLASSES = [SCANT_PG_settings]
+class SCANT_PG_runtime(bpy.types.PropertyGroup):
+    """Runtime state (``window_manager.scant_runtime``): not saved with the file, not undone."""
+
+    status: bpy.props.StringProperty(name="Status")
+    live: bpy.props.BoolProperty(name="Live", description="Refresh the live image on a timer")
+    focus_score: bpy.props.FloatProperty(name="Focus")
+    overexposed_fraction: bpy.props.FloatProperty(name="Overexposed", subtype="FACTOR", min=0.0, max=1.0)
+    pos_x: bpy.props.FloatProperty(name="X")
+    pos_y: bpy.props.FloatProperty(name="Y")
+    pos_z: bpy.props.FloatProperty(name="Z")
+    homed: bpy.props.BoolProperty(name="Homed")
+    scanning: bpy.props.BoolProperty(name="Scanning")
+    progress: bpy.props.FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0)
+    log: bpy.props.StringProperty(name="Log", description="The scan log (last lines)")
+
+
+RUNTIME = tuple(SCANT_PG_runtime.__annotations__)
+
+
+def _through_to_runtime(name: str) -> property:
+    def get(self):
+        return getattr(bpy.context.window_manager.scant_runtime, name)
+
+    def set(self, value):
+        setattr(bpy.context.window_manager.scant_runtime, name, value)
+
+    return property(get, set, doc=f"window_manager.scant_runtime.{name} (runtime state, not saved)")
+
+
+for _name in RUNTIME:
+    setattr(SCANT_PG_settings, _name, _through_to_runtime(_name))
+
+CLASSES = [SCANT_PG_runtime, SCANT_PG_settings]

@@ -73,7 +73,7 @@ out["core"] = scant_core.__file__
 pkg = sys.modules[mod]
 names = [c.__name__ for c in pkg.CLASSES]
 out["classes"] = len(names)
-out["registered"] = all(hasattr(bpy.types, n) for n in names if not n.endswith("_PG_settings"))
+out["registered"] = all(hasattr(bpy.types, n) for n in names if "_PG_" not in n)  # groups: not in bpy.types
 out["pointer"] = hasattr(bpy.context.scene, "scant")
 try:
     bpy.ops.scant.remove_pin()
@@ -116,3 +116,22 @@ def test_extension_zip_installs_enables_and_unregisters_through_blender(tmp_path
     assert str(tmp_path / "home") in out["core"]
     assert out["classes"] > 25 and out["registered"] and out["unregistered"]
     assert "no pin found" in out["error"]  # the startup cube: a clear one-line error, not a traceback
+
+
+def test_runtime_state_lives_on_the_window_manager_and_is_not_saved(addon, tmp_path):
+    """Scanning, progress, the log and the status line are runtime state: on the window manager, which a
+    saved .blend does not keep (reopening a file saved mid-scan does not say "scanning"), while the
+    user's settings are saved with the scene."""
+    s = bpy.context.scene.scant
+    wm = bpy.context.window_manager
+    s.scanning, s.progress, s.status, s.log = True, 42.0, "scanning into x", "start\ncapture"
+    s.project_dir, s.x_step = "/some/project", 15.0
+    assert (wm.scant_runtime.scanning, wm.scant_runtime.progress, wm.scant_runtime.status) == (True, 42.0,
+                                                                                               "scanning into x")
+    assert "scanning" not in s.bl_rna.properties and "project_dir" in s.bl_rna.properties
+    path = tmp_path / "mid-scan.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    s = bpy.context.scene.scant
+    assert not s.scanning and s.progress == 0.0 and s.status == "" and s.log == ""
+    assert s.project_dir == "/some/project" and s.x_step == 15.0

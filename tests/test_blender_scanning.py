@@ -136,9 +136,11 @@ def test_every_class_registers_and_unregisters():
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     blender_addon.register()
-    names = [c.__name__ for c in blender_addon.CLASSES if not c.__name__.endswith("_PG_settings")]
+    names = [c.__name__ for c in blender_addon.CLASSES if "_PG_" not in c.__name__]  # groups: not in bpy.types
     assert len(names) > 25 and all(hasattr(bpy.types, n) for n in names)
-    assert bpy.context.scene.scant.bl_rna.identifier == "SCANT_PG_settings"  # the one PointerProperty
+    assert bpy.context.scene.scant.bl_rna.identifier == "SCANT_PG_settings"  # the one PointerProperty on the scene
+    # ... and the runtime state on the window manager, which is not saved (test_blender_addon.py).
+    assert bpy.context.window_manager.scant_runtime.bl_rna.identifier == "SCANT_PG_runtime"
     assert all(n.startswith(("SCANT_", "VIEW3D_PT_scant_")) for n in names)
     blender_addon.unregister()
     assert not any(hasattr(bpy.types, n) for n in names)
