@@ -42,6 +42,18 @@ def small_scan_config(views_x=(-30.0, 30.0, 30.0), step_y=45.0, size=(512, 384),
     return ScanConfig.model_validate(cfg.model_dump())
 
 
+@pytest.fixture
+def addon():
+    """A factory-fresh Blender with the add-on registered, unregistered after the test (the Blender tests'
+    common start; test_blender_scanning.py's own also loads a preset)."""
+    import blender_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    blender_addon.register()
+    yield blender_addon
+    blender_addon.unregister()
+
+
 @pytest.fixture(scope="session")
 def quick_demo(tmp_path_factory):
     """`make demo DEMO_FLAGS=--quick`, the README's command, once for the session: the project folder

@@ -13,16 +13,6 @@ from scant_core.meshio import read_labelled_ply
 from scant_core.synthetic.specimen import make_arthropod, make_gauge_blocks
 
 
-@pytest.fixture
-def addon():
-    import blender_addon
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    blender_addon.register()
-    yield blender_addon
-    blender_addon.unregister()
-
-
 def mesh_object(name, vertices, faces):
     me = bpy.data.meshes.new(name)
     me.from_pydata(np.asarray(vertices).tolist(), [], np.asarray(faces).tolist())

@@ -12,16 +12,6 @@ import trimesh
 from scant_core.synthetic.specimen import make_arthropod
 
 
-@pytest.fixture
-def addon():
-    import blender_addon
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    blender_addon.register()
-    yield blender_addon
-    blender_addon.unregister()
-
-
 @pytest.fixture(scope="module")
 def specimen():
     sp = make_arthropod(seed=3)

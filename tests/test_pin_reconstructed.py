@@ -8,16 +8,6 @@ import pytest
 import trimesh
 
 
-@pytest.fixture
-def addon():
-    import blender_addon
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    blender_addon.register()
-    yield blender_addon
-    blender_addon.unregister()
-
-
 def _project(request, name):
     p = request.getfixturevalue(name)
     return p[0] if isinstance(p, tuple) else p
