@@ -81,23 +81,33 @@ class PoseResult:
         return {v.view: v.camera for v in self.views}
 
 
+def corrected_model(config: ScanConfig, correction: CalibrationCorrection = CalibrationCorrection()):
+    """The calibrated scanner model (``scant calibrate``) under a correction, and its pupil distance
+    (at_z0_mm, per_z_mm); None where the configuration has no calibrated model (the ideal gimbal)."""
+    geometry = config.hardware.geometry
+    if geometry.model is None:
+        return None
+    from dataclasses import replace
+
+    from .selfcal import GimbalModel
+
+    m = GimbalModel(**geometry.model.parameters)
+    m = replace(m, x_offset_deg=m.x_offset_deg + correction.x_offset_deg,
+                log_focal=m.log_focal + float(np.log(correction.focal_scale)))
+    pd, s = geometry.pupil_distance, correction.distance_scale
+    return m, (pd.at_z0_mm * s, pd.per_z_mm * s)
+
+
 def camera_for_position(config: ScanConfig, x_deg: float, y_deg: float, z_mm: float,
                         correction: CalibrationCorrection = CalibrationCorrection(),
                         size: tuple[int, int] | None = None) -> PinholeCamera:
     """The pinhole camera (specimen frame, mm) of recorded axis positions under a correction: through the
     calibrated scanner model where ``scant calibrate`` wrote one, else the ideal gimbal."""
-    geometry = config.hardware.geometry
     try:
-        if geometry.model is not None:
-            from dataclasses import replace
-
-            from .selfcal import GimbalModel
-
-            m = GimbalModel(**geometry.model.parameters)
-            m = replace(m, x_offset_deg=m.x_offset_deg + correction.x_offset_deg,
-                        log_focal=m.log_focal + float(np.log(correction.focal_scale)))
-            pd, s = geometry.pupil_distance, correction.distance_scale
-            return m.camera(config, x_deg, y_deg, z_mm, size, pupil=(pd.at_z0_mm * s, pd.per_z_mm * s))
+        calibrated = corrected_model(config, correction)
+        if calibrated is not None:
+            m, pupil = calibrated
+            return m.camera(config, x_deg, y_deg, z_mm, size, pupil=pupil)
         return gimbal_camera(config, x_deg, y_deg, z_mm, x_offset_deg=correction.x_offset_deg,
                              distance_scale=correction.distance_scale, focal_scale=correction.focal_scale, size=size)
     except ValueError as exc:

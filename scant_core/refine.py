@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import ScanConfig
 from .geometry import R_CAM_FROM_LAB, rot_x, rot_z
-from .poses import CalibrationCorrection, PoseError, PoseResult, camera_for_position, estimate_poses
+from .poses import CalibrationCorrection, PoseError, PoseResult, corrected_model, estimate_poses
 from .project import ProjectPaths, write_json
 
 
@@ -121,12 +121,14 @@ def _cameras(theta, result: PoseResult, prior: CalibrationCorrection, refine_foc
     if result.config is not None and result.config.hardware.geometry.model is not None:
         # A calibrated scanner: the cameras come from its model (axes' offsets and tilts, the camera's
         # pointing, principal point), with only the corrections varied; the ideal gimbal below would throw
-        # the calibration away.
+        # the calibration away. All views at once (this runs for every residual evaluation).
         corr = CalibrationCorrection(prior.x_offset_deg + x_off, prior.distance_scale,
                                      prior.focal_scale * float(np.exp(log_f)))
-        cams = [camera_for_position(result.config, *v.mechanics, corr, (v.camera.width, v.camera.height))
-                for v in result.views]
-        return np.stack([c.R for c in cams]), np.stack([c.t for c in cams]), cams[0].K.copy()
+        m, pupil = corrected_model(result.config, corr)
+        cam = result.views[0].camera
+        R, t, K, _ = m.arrays(result.config, np.array([v.mechanics for v in result.views], float),
+                              (cam.width, cam.height), pupil)
+        return R, t, K
     R = _rotations(result, prior.x_offset_deg + x_off)
     t = np.array([[0.0, 0.0, v.camera.t[2]] for v in result.views])  # prior distances: the gauge
     K = result.views[0].camera.K.copy()

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from mathutils import Vector
 
+from blender_addon.postprocess.rig import build_armature
 from scant_core.project import ProjectPaths
 from scant_core.synthdata.randomize import default_limits
 from scant_core.synthdata.rigkeys import rig_keypoints
@@ -26,27 +26,6 @@ class WorkerError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------- prepare
-
-def _build_armature(bones, name="scant_rig"):
-    # As blender_addon.postprocess.rig.build_armature; the worker imports scant_core only (not the
-    # add-on package, which registers UI classes on import of its operators).
-    arm = bpy.data.armatures.new(name)
-    obj = bpy.data.objects.new(name, arm)
-    bpy.context.scene.collection.objects.link(obj)
-    bpy.context.view_layer.objects.active = obj
-    bpy.ops.object.mode_set(mode="EDIT")
-    made = {}
-    for b in bones:
-        eb = arm.edit_bones.new(b.name)
-        eb.head, eb.tail = Vector(b.head), Vector(b.tail)
-        made[b.name] = eb
-    for b in bones:
-        if b.parent:
-            made[b.name].parent = made[b.parent]
-            made[b.name].use_connect = (made[b.parent].tail - made[b.name].head).length < 1e-6
-    bpy.ops.object.mode_set(mode="OBJECT")
-    return obj
-
 
 def _mesh_object(name, v, f):
     me = bpy.data.meshes.new(name)
@@ -157,7 +136,7 @@ def _from_project(root: Path, which: str):
         mesh.data.materials.append(_cuticle_material())
         for p in mesh.data.polygons:
             p.use_smooth = True
-    arm = _build_armature(bones)
+    arm = build_armature(bones, "scant_rig")
     for i, b in enumerate(bones):
         vg = mesh.vertex_groups.new(name=b.name)
         idx = np.flatnonzero(index == i).tolist()

@@ -106,8 +106,8 @@ def load_template(name_or_path: str | Path) -> Template:
 
 
 def _exit_along(mesh, origin: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
-    """Where a ray from inside the mesh leaves it (the farthest crossing on the way out of the nearest
-    stretch of inside), or None when the ray hits nothing."""
+    """Where a ray from inside the mesh leaves it (its first crossing: from inside, that is the way
+    out), or None when the ray hits nothing."""
     locs, _, _ = mesh.ray.intersects_location(origin[None], direction[None], multiple_hits=True)
     if not len(locs):
         return None
@@ -115,7 +115,7 @@ def _exit_along(mesh, origin: np.ndarray, direction: np.ndarray) -> np.ndarray |
     locs, t = locs[t > 1e-9], t[t > 1e-9]
     if not len(t):
         return None
-    return locs[np.argmin(t)]  # from inside, the first crossing is the way out
+    return locs[np.argmin(t)]
 
 
 def place_landmarks(template: Template, bones: dict, mesh) -> list[Landmark]:

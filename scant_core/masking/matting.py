@@ -35,11 +35,10 @@ class MattingOptions:
     min_contrast: float = 0.06  # |F - B| below this share of full scale: the hard mask stays
 
 
-def _local_mean(image: np.ndarray, weight: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """The weighted mean colour round every pixel (a normalised convolution) and the weight's own blur."""
-    w = cv2.GaussianBlur(weight, (0, 0), sigma)
-    num = cv2.GaussianBlur(image * weight[..., None], (0, 0), sigma)
-    return num / np.maximum(w, 1e-6)[..., None], w
+def _blurred(image: np.ndarray, weight: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The weighted colour sum and the weight, both blurred: a normalised convolution's two halves
+    (divided only where they are needed)."""
+    return cv2.GaussianBlur(image * weight[..., None], (0, 0), sigma), cv2.GaussianBlur(weight, (0, 0), sigma)
 
 
 def soft_alpha(image: np.ndarray, mask: np.ndarray, options: MattingOptions | None = None
@@ -66,15 +65,18 @@ def soft_alpha(image: np.ndarray, mask: np.ndarray, options: MattingOptions | No
     y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, m.shape[0])
     x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, m.shape[1])
     crop = rgb[y0:y1, x0:x1].astype(np.float32) / top
-    F, wf = _local_mean(crop, inner[y0:y1, x0:x1].astype(np.float32), opt.sigma_px)
-    B, wb = _local_mean(crop, (outer[y0:y1, x0:x1] == 0).astype(np.float32), opt.sigma_px)
+    nf, wf = _blurred(crop, inner[y0:y1, x0:x1].astype(np.float32), opt.sigma_px)
+    nb, wb = _blurred(crop, (outer[y0:y1, x0:x1] == 0).astype(np.float32), opt.sigma_px)
+    # The rest only at the band's pixels: at 20 MP a few hundred thousand of the crop's millions.
+    by, bx = ys - y0, xs - x0
+    wf, wb = wf[by, bx], wb[by, bx]
+    F = nf[by, bx] / np.maximum(wf, 1e-6)[:, None]
+    B = nb[by, bx] / np.maximum(wb, 1e-6)[:, None]
     d = F - B
-    dd = np.einsum("ijk,ijk->ij", d, d)
-    a = np.einsum("ijk,ijk->ij", crop - B, d) / np.maximum(dd, 1e-12)
+    dd = np.einsum("ij,ij->i", d, d)
+    a = np.einsum("ij,ij->i", crop[by, bx] - B, d) / np.maximum(dd, 1e-12)
     # Both estimates need support nearby (a few percent of the kernel's weight), and a contrast.
-    ok = band[y0:y1, x0:x1] & (wf > 0.02) & (wb > 0.02) & (dd > opt.min_contrast ** 2)
-    sub = alpha[y0:y1, x0:x1]
-    sub[ok] = np.clip(a[ok], 0.0, 1.0)
-    fsub = fg[y0:y1, x0:x1]
-    fsub[ok] = np.clip(F[ok] * top + 0.5, 0, top).astype(rgb.dtype)
+    ok = (wf > 0.02) & (wb > 0.02) & (dd > opt.min_contrast ** 2)
+    alpha[ys[ok], xs[ok]] = np.clip(a[ok], 0.0, 1.0)
+    fg[ys[ok], xs[ok]] = np.clip(F[ok] * top + 0.5, 0, top).astype(rgb.dtype)
     return alpha, fg
