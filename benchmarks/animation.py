@@ -56,8 +56,30 @@ def main() -> None:
         err = np.degrees(fit.motion.angles - angles)
         rms = np.sqrt((err ** 2).mean(axis=0))[free]
         print(f"| {name} | {n} | {dt:.2f} | {1e3 * dt / n:.1f} | per-axis RMS max {rms.max():.2f}°, "
-              f"mean {rms.mean():.2f}°, max {np.abs(err[:, free]).max():.2f}° (0.05 mm noise) |")
+              f"mean {rms.mean():.2f}°, max {np.abs(err[1:-1][:, free]).max():.2f}° without the end frames, "
+              f"{np.abs(err[:, free]).max():.2f}° with (0.05 mm noise) |")
     ik.PoseSolver.solve = original
+    # The worst single frame-axis over noise draws, with 3 % of the points lost: frame by frame alone
+    # against the sequence pass (the default), the recording's end frames apart.
+    for name, kw in (("IK frame by frame only", {"smooth_mm": 0}), ("IK with the sequence pass", {})):
+        worst, ends, rmss, spent = [], [], [], 0.0
+        for seed in range(1, 9):
+            r = np.random.default_rng(seed + 1)
+            a_true = amp * np.sin(2 * np.pi * t[:, None, None] + r.uniform(0, 6, free.shape))
+            tr = kin.joint_tracks(sk, kin.Motion(sk.names, a_true, loc, fps))
+            p = tr.points + r.normal(0, 0.05, tr.points.shape)
+            lost = r.random(p.shape[:2]) < 0.03
+            p[lost] = np.nan
+            t0 = time.perf_counter()
+            f = kin.fit_keypoints(sk, kin.Tracks(tr.parts, p, np.where(lost, 0.0, 1.0), tr.frames), fps, **kw)
+            spent += time.perf_counter() - t0
+            e = np.abs(np.degrees(f.motion.angles - a_true))[:, free]
+            worst.append(e[1:-1].max())
+            ends.append(e.max())
+            rmss.append(np.sqrt((e ** 2).mean(axis=0)).max())
+        print(f"| {name}, 8 noise draws, 3 % lost | {8 * n} | {spent:.2f} | {1e3 * spent / (8 * n):.1f} | worst "
+              f"frame-axis {max(worst):.2f}° (mean of draws {np.mean(worst):.2f}°) without the end frames, "
+              f"{max(ends):.2f}° with; per-axis RMS max {max(rmss):.2f}° |")
     for kind in ("tripod", "wave"):
         t0 = time.perf_counter()
         g = kin.walk(sk, kind, fps=fps, cycles=2.0)

@@ -174,13 +174,17 @@ def test_scant_animate_from_keypoints_writes_video_report_and_gltf(tiny_project,
     out = tmp_path / "v.mp4"
     run = scant_animate(tiny_project, "--keypoints", csv, "--rate", 48, "--rig", "ground-truth", "--size", "64x48",
                         "--samples", 1, "--threads", 2, "--keep-pin", "--out", out, "--gltf", tmp_path / "v.glb",
-                        "--json")
+                        "--frame-range", "2-4", "--json")
     assert run.returncode == 0, run.stderr
     result = json.loads(run.stdout.strip().splitlines()[-1])
     assert result["frames"] == 4 and out.exists() and (tmp_path / "v.glb").exists()
+    from blender_addon.postprocess import animate
+
+    assert result["frame_range"] == [2, 4] and animate.video_frame_count(out) == 3  # frames 2-4 of the 4
     report = (tmp_path / "v.fit.csv").read_text().splitlines()
     assert report[0].split(",")[1:] == tracks.parts and len(report) == 1 + 4
-    assert max(float(v) for row in report[1:] for v in row.split(",")[1:]) < 0.05  # noise-free: a close fit
+    # Noise-free: a close fit; what is left is the temporal smoothing's pull on a 1.5 Hz swing of up to 30°.
+    assert max(float(v) for row in report[1:] for v in row.split(",")[1:]) < 0.1
     # Without `scant rig`'s model/rig.json, the default rig is missing: said before any work.
     run = scant_animate(tiny_project, "--gait", "tripod", "--out", out)
     assert run.returncode == 2 and "scant rig" in run.stderr and "rig.json" in run.stderr
@@ -190,22 +194,52 @@ def test_scant_animate_from_keypoints_writes_video_report_and_gltf(tiny_project,
     assert run.returncode == 2 and "a.csv" in run.stderr and "'wing.x'" in run.stderr, run.stderr
 
 
-def test_animate_operator_keys_the_selected_rig_and_reports_bad_files(rigged, tmp_path):
+def test_animate_operators_poll_key_render_in_the_background_and_export(rigged, tmp_path):
+    """The panel's operators: each polls for what it needs; Animate keys the selected rig (undoable);
+    Render renders a copy of the file in another process (the scene gets no camera or lights, nothing
+    to undo) with the scene's size and range as its defaults; Export writes a glTF."""
     import blender_addon
+    from blender_addon.operators.animate import SCANT_OT_animate_motion, SCANT_OT_export_animation_gltf, \
+        SCANT_OT_render_animation
     from blender_addon.postprocess import animate
 
     mesh, arm, sk = rigged
     blender_addon.register()
     try:
         assert hasattr(bpy.types, "SCANT_OT_animate_motion") and hasattr(bpy.types, "VIEW3D_PT_scant_animate")
+        assert "UNDO" in SCANT_OT_animate_motion.bl_options
+        assert "UNDO" not in SCANT_OT_render_animation.bl_options | SCANT_OT_export_animation_gltf.bl_options
+        bpy.context.view_layer.objects.active = None
+        assert not bpy.ops.scant.animate_motion.poll() and not bpy.ops.scant.render_animation.poll()
+        with pytest.raises(RuntimeError, match="rig it first"):  # greyed out with the reason
+            bpy.ops.scant.animate_motion(source="TRIPOD")
         bpy.context.view_layer.objects.active = mesh  # the specimen selected: its armature is animated
+        assert bpy.ops.scant.animate_motion.poll() and not bpy.ops.scant.render_animation.poll()  # not keyed yet
+        with pytest.raises(RuntimeError, match="animate the rig first"):
+            bpy.ops.scant.export_animation_gltf(filepath=str(tmp_path / "none.glb"))
         bpy.context.scene.render.fps = 12
         assert bpy.ops.scant.animate_motion(source="WAVE", cycles=0.5) == {"FINISHED"}
         curves = animate.action_fcurves(arm)
         assert curves and {len(c.keyframe_points) for c in curves} == {7}
         assert "7 frames keyed at 12 fps" in bpy.context.scene.scant.status
+        assert bpy.ops.scant.render_animation.poll() and bpy.ops.scant.export_animation_gltf.poll()
         (tmp_path / "bad.csv").write_text("time,head.x\n0,zero\n")
         with pytest.raises(RuntimeError, match=r"bad\.csv: column 'head\.x', line 2"):
             bpy.ops.scant.animate_motion(source="ANGLES", filepath=str(tmp_path / "bad.csv"))
+        # Render: frames 2-4 of the scene at its size, in the background (wait: a test blocks on it).
+        scene = bpy.context.scene
+        scene.render.resolution_x, scene.render.resolution_y = 48, 32
+        objects_before = {o.name for o in bpy.data.objects}
+        mp4 = tmp_path / "walk.mp4"
+        scene.scant.render_samples = 1
+        assert bpy.ops.scant.render_animation(filepath=str(mp4), gif=True, frame_start=2, frame_end=4,
+                                              wait=True) == {"FINISHED"}, scene.scant.status
+        assert animate.video_frame_count(mp4) == 3
+        with Image.open(mp4.with_suffix(".gif")) as im:
+            assert im.n_frames == 3 and im.size == (48, 32)
+        assert {o.name for o in bpy.data.objects} == objects_before  # camera and lights only in the copy
+        assert (scene.frame_start, scene.frame_end) == (1, 7)
+        glb = tmp_path / "walk.glb"
+        assert bpy.ops.scant.export_animation_gltf(filepath=str(glb)) == {"FINISHED"} and glb.exists()
     finally:
         blender_addon.unregister()

@@ -10,6 +10,11 @@ for the armature Blender holds; and the outputs (MP4, GIF, glTF, IK report)
 with size, engine, samples, camera and look. Prints one JSON line: the files
 written, the frames and the times. Bad input exits with status 2 and one
 ``error:`` line.
+
+A job with ``blend`` instead is the add-on's *Render Animation*: a copy of the user's file with the
+rig already keyed (``armature`` names it) is opened here and rendered, so Blender's window stays
+free; the frames go to ``frames_dir`` as they are made (the operator counts them for its progress).
+Run as ``python animate_render.py JOB.json`` or ``blender -b --python animate_render.py -- JOB.json``.
 """
 
 import json
@@ -63,8 +68,42 @@ def load_rigged_specimen(project: Path, rig_source: str, drop_pin: bool = True):
     return obj, arm
 
 
+def render_blend(job: dict) -> int:
+    """Render a saved, keyed file's frame range through a camera and look made here (not in the user's file)."""
+    t0 = time.time()
+    bpy.ops.wm.open_mainfile(filepath=job["blend"])
+    sc = bpy.context.scene
+    arm = bpy.data.objects.get(job["armature"])
+    if arm is None or arm.type != "ARMATURE":
+        raise PostprocessError(f"{job['blend']}: no armature {job['armature']!r}")
+    root = next(b.name for b in arm.data.bones if b.parent is None)
+    path_xyz = []
+    for f in range(sc.frame_start, sc.frame_end + 1):
+        sc.frame_set(f)
+        path_xyz.append(np.array(arm.matrix_world @ arm.pose.bones[root].head))
+    sk = animate.skeleton_from_armature(arm)
+    pts = np.vstack([sk.heads, sk.tails])
+    extent = float(np.ptp(pts, axis=0).max())
+    w, h = job["size"]
+    sc.render.resolution_x, sc.render.resolution_y = w, h
+    cam = animate.setup_camera(np.array(path_xyz), extent, job.get("camera", "follow"), sc.frame_start)
+    if job.get("look", "studio") == "scanner":
+        animate.scanner_look(cam)
+    else:
+        animate.studio_look(float(pts[:, 2].min()), extent)
+    written = animate.render_animation(Path(job["mp4"]) if job.get("mp4") else None,
+                                       Path(job["gif"]) if job.get("gif") else None, w, h,
+                                       job.get("engine", "cycles"), int(job.get("samples", 16)),
+                                       int(job.get("threads", 0)), keep_frames=job.get("frames_dir"))
+    print(json.dumps({"frames": sc.frame_end - sc.frame_start + 1, "written": [str(p) for p in written],
+                      "total_s": round(time.time() - t0, 2)}))
+    return 0
+
+
 def main(path: str) -> int:
     job = json.loads(Path(path).read_text())
+    if job.get("blend"):
+        return render_blend(job)
     t0 = time.time()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene
@@ -76,8 +115,15 @@ def main(path: str) -> int:
     if fit is not None and job.get("report"):
         fit.write_report(job["report"])
         worst = max(fit.summary().items(), key=lambda kv: kv[1] if kv[1] == kv[1] else -1.0)
-        result.update(fit_report=job["report"], fit_worst_part=worst[0], fit_worst_mm=worst[1])
+        result.update(fit_report=job["report"], fit_worst_part=worst[0], fit_worst_mm=worst[1],
+                      fit_unobservable=fit.unobservable())
     animate.keyframe_motion(arm, motion)
+    if job.get("frame_range"):
+        first, last = job["frame_range"]
+        if last > motion.frames:
+            raise PostprocessError(f"--frame-range {first}-{last}: the motion has {motion.frames} frames")
+        sc.frame_start, sc.frame_end = first, last
+        result["frame_range"] = [first, last]
     result["rig_s"] = round(time.time() - t0, 2)
     path_xyz = animate.body_path(sk, motion)
     pts = np.vstack([sk.heads, sk.tails])
@@ -104,7 +150,7 @@ def main(path: str) -> int:
 
 if __name__ == "__main__":
     try:
-        sys.exit(main(sys.argv[1]))
+        sys.exit(main(sys.argv[-1]))  # last: Blender's own arguments come before "--" when run by Blender
     except (PostprocessError, KinematicsError) as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         sys.exit(2)

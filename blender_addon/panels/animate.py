@@ -17,6 +17,9 @@ class VIEW3D_PT_scant_animate(_ScantPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("scant.animate_motion", text="Joint angles…", icon="FILE").source = "ANGLES"
         row.operator("scant.animate_motion", text="Keypoints…", icon="FILE").source = "KEYPOINTS"
+        # A recording made on another specimen: its rig goes in the file browser's options (or F9),
+        # and the motion is retargeted by segment lengths.
+        layout.label(text="Another specimen's recording: set 'Recorded on rig'", icon="ARMATURE_DATA")
         layout.operator("scant.render_animation", icon="RENDER_ANIMATION")
         layout.operator("scant.export_animation_gltf", icon="EXPORT")
 

@@ -18,8 +18,8 @@ from pathlib import Path
 from .common import EXIT_BAD_INPUT, EXIT_PROCESSING, _emit, _err, console
 
 HELPER = Path(__file__).resolve().parents[2] / "blender_addon" / "helpers" / "animate_render.py"
-MOTION_KEYS = ("angles", "keypoints", "gait", "map", "rate", "min_score", "retarget", "fps", "frames", "cycles",
-               "frequency", "stride", "duty")
+MOTION_KEYS = ("angles", "keypoints", "gait", "map", "rate", "min_score", "retarget", "source_rig", "track", "fps",
+               "frames", "cycles", "frequency", "stride", "duty")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -30,6 +30,18 @@ def _size(text: str) -> tuple[int, int]:
     if w < 8 or h < 8:
         raise ValueError(f"--size {text!r}: at least 8 x 8 pixels")
     return w, h
+
+
+def _frame_range(text: str | None) -> tuple[int, int] | None:
+    if not text:
+        return None
+    try:
+        a, b = (int(v) for v in text.replace(":", "-").split("-"))
+    except ValueError:
+        raise ValueError(f"--frame-range {text!r}: give the first and last frame to render, e.g. 1-48") from None
+    if a < 1 or b < a:
+        raise ValueError(f"--frame-range {text!r}: frames count from 1 and the last comes after the first")
+    return a, b
 
 
 def _resolve(p):
@@ -43,10 +55,13 @@ def cmd_animate(args) -> int:
     if not project.is_dir():
         return _err(f"{project}: no such project folder")
     opts = {k: getattr(args, k) for k in MOTION_KEYS}
-    for k in ("angles", "keypoints", "map"):
+    for k in ("angles", "keypoints", "map", "source_rig"):
         opts[k] = _resolve(opts[k])
     try:
         size = _size(args.size)
+        frame_range = _frame_range(args.frame_range)
+        if opts["source_rig"] and opts["gait"]:
+            raise ValueError("--source-rig retargets a recording (--angles or --keypoints), not a gait")
         check_sources(opts)
     except ValueError as exc:
         return _err(str(exc), EXIT_BAD_INPUT)
@@ -63,8 +78,8 @@ def cmd_animate(args) -> int:
     rig = args.rig if args.rig in ("auto", "ground-truth") else _resolve(args.rig)
     job = {"project": str(project.resolve()), "rig": rig, "motion": opts,
            "mp4": _resolve(mp4), "gif": _resolve(gif), "gltf": _resolve(args.gltf), "report": _resolve(report),
-           "size": size, "engine": args.engine, "samples": args.samples, "camera": args.camera, "look": args.look,
-           "remove_pin": not args.keep_pin, "threads": args.threads}
+           "size": size, "frame_range": frame_range, "engine": args.engine, "samples": args.samples,
+           "camera": args.camera, "look": args.look, "remove_pin": not args.keep_pin, "threads": args.threads}
     with tempfile.TemporaryDirectory(prefix="scant-animate-") as tmp:
         job_path = Path(tmp) / "job.json"
         job_path.write_text(json.dumps(job))
@@ -78,6 +93,9 @@ def cmd_animate(args) -> int:
     if done.get("fit_worst_mm") is not None:
         console.print(f"IK fit: RMS misfit per keypoint up to {done['fit_worst_mm']:.3f} mm "
                       f"({done['fit_worst_part']}); per keypoint and frame in {report}", highlight=False)
+    if done.get("fit_unobservable"):
+        console.print("not pinned down by any keypoint (their angles come from smoothing and the limits): "
+                      + ", ".join(done["fit_unobservable"]), highlight=False)
     for p in done["written"]:
         console.print(f"wrote {p}", highlight=False)
     _emit(args, done)
@@ -91,13 +109,19 @@ def add_parsers(sub) -> None:
     src = a.add_mutually_exclusive_group(required=True)
     src.add_argument("--angles", help="joint-angle CSV: time (s), then <bone>.x/.y/.z (degrees) and optional "
                      "<root>.loc_x/_y/_z (mm)")
-    src.add_argument("--keypoints", help="3D keypoint CSV (DeepLabCut 3D or anipose) fitted by inverse kinematics; "
-                     "bodyparts named <bone>.head / <bone>.tail (or mapped with --map)")
+    src.add_argument("--keypoints", help="3D keypoints fitted by inverse kinematics: a DeepLabCut 3D or anipose CSV, "
+                     "or SLEAP HDF5 (a triangulated analysis file or sleap-anipose's points3d.h5); bodyparts named "
+                     "<bone>.head / <bone>.tail (or mapped with --map)")
     src.add_argument("--gait", choices=["tripod", "wave"], help="a procedural walk")
     a.add_argument("--map", help="names in the recording -> rig names: JSON object or two-column CSV")
     a.add_argument("--rate", type=float, default=None, help="the keypoint recording's frame rate (Hz)")
     a.add_argument("--retarget", action="store_true", help="the keypoints are another animal's: fit a skeleton of "
                    "its segment lengths (measured from the tracks), play the angles on this rig, scale the walk")
+    a.add_argument("--source-rig", help="the recording was made on another specimen of the same layout: its rig "
+                   "(a project folder or a bones JSON such as OTHER/model/rig.json); the motion is read on that rig and "
+                   "retargeted to this one (segment lengths, the walk scaled by leg length)")
+    a.add_argument("--track", help="SLEAP files with several animals: the track (name or index; default the one "
+                   "seen in most frames)")
     a.add_argument("--min-score", type=float, default=0.5, help="keypoints with a lower confidence are dropped")
     a.add_argument("--rig", default="auto", help="auto: the project's rig from `scant rig` (model/rig.json); "
                    "ground-truth: a synthetic project's true joints (tests, benchmarks, figures); or a bones JSON file "
@@ -111,6 +135,8 @@ def add_parsers(sub) -> None:
     a.add_argument("--duty", type=float, default=None, help="fraction of a cycle each foot is down (tripod 0.5, "
                    "wave 5/6)")
     a.add_argument("--size", default="640x480", help="video size WxH in pixels")
+    a.add_argument("--frame-range", help="render only these frames of the motion, FIRST-LAST (from 1); the glTF "
+                   "holds the same range")
     a.add_argument("--out", help="the video: .mp4 (H.264) or .gif")
     a.add_argument("--gif", help="also a GIF here")
     a.add_argument("--gltf", help="export the animated rig and mesh as glTF (.glb or .gltf)")

@@ -6,8 +6,7 @@ pose bones hold them) or ``loc_x``/``loc_y``/``loc_z`` (the root's move in mm).
 Keypoints: DeepLabCut's 3D CSV (header rows ``scorer``, ``bodyparts``,
 ``coords`` with x, y, z and optionally likelihood; first column the frame) or
 anipose's ``pose-3d`` CSV (``<part>_x``, ``<part>_y``, ``<part>_z``,
-``<part>_score``, ``fnum``). SLEAP's analysis HDF5 needs h5py, which is not
-in the lock: export SLEAP tracks to CSV instead.
+``<part>_score``, ``fnum``), or HDF5 from SLEAP (see :func:`read_sleap_h5`).
 """
 
 from __future__ import annotations
@@ -151,14 +150,14 @@ class Tracks:
         return Tracks([mapping.get(p, p) for p in self.parts], self.points, self.score, self.frames)
 
 
-def read_keypoints(path: Path) -> Tracks:
-    """3D keypoints from a DeepLabCut 3D CSV or an anipose pose-3d CSV (the layout is recognised)."""
+def read_keypoints(path: Path, track: str | int | None = None) -> Tracks:
+    """3D keypoints from a DeepLabCut 3D CSV, an anipose pose-3d CSV or a SLEAP HDF5 file (the layout is
+    recognised)."""
     path = Path(path)
     if not path.exists():
         raise KinematicsError(f"{path}: no such keypoint file")
     if path.suffix.lower() in (".h5", ".hdf5", ".slp"):
-        raise KinematicsError(f"{path}: SLEAP/HDF5 needs h5py, which scant does not ship; "
-                              "export the tracks as CSV (x, y, z, score per bodypart)")
+        return read_sleap_h5(path, track)
     rows = [r for r in csv.reader(path.read_text().splitlines()) if r]
     if len(rows) < 2:
         raise KinematicsError(f"{path}: holds no keypoints")
@@ -227,6 +226,88 @@ def _assemble(path, rows, parts, cols, frame_col, first_line, header=None):
                 score[i, j] = 0.0 if np.isnan(s) else s
     score[np.isnan(pts).any(axis=2)] = 0.0
     return Tracks(parts, pts, score, frames)
+
+
+def read_sleap_h5(path: Path, track: str | int | None = None) -> Tracks:
+    """3D keypoints from SLEAP's HDF5: an analysis file or sleap-anipose's triangulated ``points3d.h5``.
+
+    SLEAP's analysis file (``sleap-convert --format analysis``, File > Export Analysis HDF5) is written
+    for MATLAB, every array transposed: ``tracks`` is stored (tracks, coordinates, nodes, frames),
+    ``point_scores`` (tracks, nodes, frames), ``track_occupancy`` (frames, tracks); ``node_names`` and
+    ``track_names`` are byte strings. Its points are 2D (pixels in one camera), which cannot pose a
+    3D rig: that is refused with a pointer to triangulation. sleap-anipose's ``points3d.h5`` holds
+    ``tracks`` as (frames, tracks, nodes, 3), not transposed, without names or scores: its nodes are
+    named by index (``0``, ``1``...; map them with a mapping file) unless the file also carries
+    ``node_names``. ``track``: which animal (name or index); by default the one seen in most frames.
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if "tracks" not in f:
+                kind = "a SLEAP labels file (.slp)" if "metadata" in f or "frames" in f else "no 'tracks' dataset"
+                raise KinematicsError(f"{path}: {kind}, not SLEAP analysis HDF5; export the analysis file from SLEAP "
+                                      "(sleap-convert --format analysis) and triangulate it (anipose / sleap-anipose)")
+            raw = np.asarray(f["tracks"][()], float)
+            names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["node_names"][()]] \
+                if "node_names" in f else None
+            tnames = [n.decode() if isinstance(n, bytes) else str(n) for n in f["track_names"][()]] \
+                if "track_names" in f else None
+            analysis = "track_occupancy" in f or "point_scores" in f
+            scores = np.asarray(f["point_scores"][()], float) if "point_scores" in f else None
+            occupancy = np.asarray(f["track_occupancy"][()], float) if "track_occupancy" in f else None
+            span = np.asarray(f["frames"][()], int).ravel() if "frames" in f and f["frames"].ndim <= 1 else None
+    except KinematicsError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise KinematicsError(f"{path}: not a readable HDF5 file ({reason}); is it truncated? export it again "
+                              "from SLEAP") from None
+    if raw.ndim != 4:
+        raise KinematicsError(f"{path}: 'tracks' has shape {raw.shape}; SLEAP writes 4 axes")
+    if analysis:
+        pts = raw.transpose(3, 0, 2, 1)  # stored (tracks, xy(z), nodes, frames) -> (frames, tracks, nodes, xy(z))
+        if scores is not None:
+            scores = scores.transpose(2, 0, 1)  # (tracks, nodes, frames) -> (frames, tracks, nodes)
+        if occupancy is not None and occupancy.shape == (pts.shape[1], pts.shape[0]):
+            occupancy = occupancy.T  # written untransposed by older SLEAP versions
+    else:
+        pts = raw  # sleap-anipose: (frames, tracks, nodes, 3) as it is
+    dims = pts.shape[-1]
+    if dims == 2:
+        raise KinematicsError(f"{path}: SLEAP tracks in 2D (pixels in one camera) cannot pose a 3D rig; "
+                              "triangulate the views first (anipose or sleap-anipose) and give the 3D file")
+    if dims != 3:
+        raise KinematicsError(f"{path}: 'tracks' holds {dims} coordinates per point; 3D keypoints need x, y, z")
+    frames, ntracks, nodes, _ = pts.shape
+    if names is None:
+        names = [str(k) for k in range(nodes)]
+    if len(names) != nodes:
+        raise KinematicsError(f"{path}: {len(names)} node names for {nodes} nodes in 'tracks'")
+    seen = ~np.isnan(pts).any(axis=3)  # (frames, tracks, nodes)
+    if occupancy is not None and occupancy.shape == (frames, ntracks):
+        seen &= occupancy[:, :, None] > 0
+    if track is None:
+        k = int(np.argmax(seen.any(axis=2).sum(axis=0)))
+    elif isinstance(track, str) and tnames and track in tnames:
+        k = tnames.index(track)
+    else:
+        try:
+            k = int(track)
+        except ValueError:
+            raise KinematicsError(f"{path}: no track {track!r} (tracks: {', '.join(tnames or [])})") from None
+        if not 0 <= k < ntracks:
+            raise KinematicsError(f"{path}: no track {k}; the file has {ntracks}")
+    p = np.where(seen[:, k, :, None], pts[:, k], np.nan)
+    if scores is not None and scores.shape == (frames, ntracks, nodes):
+        # SLEAP leaves the score empty (NaN) for points a person placed: those are certain.
+        s = np.where(np.isnan(scores[:, k]), 1.0, scores[:, k])
+    else:
+        s = np.ones((frames, nodes))
+    s = np.where(seen[:, k], s, 0.0)
+    first = int(span[0]) if span is not None and len(span) == 2 else 0
+    return Tracks(names, p, s, np.arange(first, first + frames, dtype=float))
 
 
 def write_keypoints_dlc(path: Path, tracks: Tracks, scorer: str = "scant") -> Path:

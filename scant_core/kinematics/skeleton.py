@@ -211,21 +211,22 @@ class Motion:
 def joint_axes(skeleton: Skeleton, angles, root_location=None):
     """A pose and, for every bone, the world axes its three Euler angles turn about.
 
-    Returns (R, H, T, W): posed rotations, heads, tails and W (n, 3, 3) with W[i, k] the axis of
-    angle k of bone i, so that a point moving with bone i changes by W[i, k] x (p - H[i]) per radian.
+    Returns (R, H, T, W): posed rotations, heads, tails and W (..., n, 3, 3) with W[..., i, k] the axis
+    of angle k of bone i, so that a point moving with bone i changes by W[i, k] x (p - H[i]) per radian.
+    Leading dimensions (frames) broadcast, as in :meth:`Skeleton.pose`.
     """
     a = np.asarray(angles, float)
     R, H, T = skeleton.pose(a, root_location)
-    n = len(skeleton.names)
-    W = np.empty((n, 3, 3))
+    # The frame each bone's rotation acts in: its rest frame under the root, else the parent's posed
+    # frame times the rest offset.
+    A = np.empty(R.shape)
     for i, p in enumerate(skeleton.parents):
-        A = skeleton.rest[i] if p < 0 else R[p] @ skeleton._offset_R[i]
-        cx, sx = np.cos(a[i, 0]), np.sin(a[i, 0])
-        cy, sy = np.cos(a[i, 1]), np.sin(a[i, 1])
-        cz, sz = np.cos(a[i, 2]), np.sin(a[i, 2])
-        # L = Rz Ry Rx: x turns about Rz Ry e_x, y about Rz e_y, z about e_z (all then carried by A).
-        W[i, 0] = A @ np.array([cz * cy, sz * cy, -sy])
-        W[i, 1] = A @ np.array([-sz, cz, 0.0])
-        W[i, 2] = A[:, 2]
-    del sx, cx
+        A[..., i, :, :] = skeleton.rest[i] if p < 0 else R[..., p, :, :] @ skeleton._offset_R[i]
+    cy, sy = np.cos(a[..., 1]), np.sin(a[..., 1])
+    cz, sz = np.cos(a[..., 2]), np.sin(a[..., 2])
+    # L = Rz Ry Rx: x turns about Rz Ry e_x, y about Rz e_y, z about e_z (all then carried by A).
+    local = np.stack([np.stack([cz * cy, sz * cy, -sy], -1),
+                      np.stack([-sz, cz, np.zeros_like(cz)], -1),
+                      np.broadcast_to([0.0, 0.0, 1.0], cz.shape + (3,))], -2)  # (..., n, 3 axes, 3)
+    W = np.einsum("...ij,...kj->...ki", A, local)
     return R, H, T, W
