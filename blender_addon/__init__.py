@@ -18,6 +18,7 @@ def register():
     bpy.types.Scene.scant = bpy.props.PointerProperty(type=properties.SCANT_PG_settings)
     bpy.types.WindowManager.scant_runtime = bpy.props.PointerProperty(type=properties.SCANT_PG_runtime)
     operators.export.menu_register()  # File › Export › scant specimen
+    operators.import_project.menu_register()  # File › Import › scant project
 
 
 def unregister():
@@ -25,6 +26,7 @@ def unregister():
 
     session.shutdown()  # the scan thread, background jobs, timers and devices: nothing left running
     operators.export.menu_unregister()
+    operators.import_project.menu_unregister()
     del bpy.types.Scene.scant
     del bpy.types.WindowManager.scant_runtime
     for cls in reversed(CLASSES):

@@ -106,6 +106,7 @@ class SCANT_PG_runtime(bpy.types.PropertyGroup):
     scanning: bpy.props.BoolProperty(name="Scanning")
     progress: bpy.props.FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0)
     log: bpy.props.StringProperty(name="Log", description="The scan log (last lines)")
+    job: bpy.props.StringProperty(name="Job", description="The long operation under way (Esc cancels it)")
 
 
 RUNTIME = tuple(SCANT_PG_runtime.__annotations__)

@@ -155,6 +155,10 @@ def current_session() -> ScanSession | None:
     return _SESSION
 
 
+def devices_open() -> bool:
+    return _DEVICES is not None
+
+
 _TIMERS: list = []  # every timer the add-on registered (live view, scan progress, processing)
 _RUNNERS: list = []  # background jobs with a cancel() (the Process panel's subprocesses)
 
@@ -167,7 +171,14 @@ def add_timer(fn, first_interval: float = 0.0) -> None:
 
 
 def add_runner(runner) -> None:
+    """Remember a background job (anything with ``running`` and ``cancel()``) for :func:`shutdown`."""
+    _RUNNERS[:] = [r for r in _RUNNERS if getattr(r, "running", False)]
     _RUNNERS.append(runner)
+
+
+def job_running() -> bool:
+    """Whether a background job (a render, a pin search, processing) still runs."""
+    return any(getattr(r, "running", False) for r in _RUNNERS)
 
 
 def shutdown(timeout_s: float = 30.0) -> list[str]:

@@ -101,13 +101,14 @@ def test_no_pin_is_a_clear_error(addon):
     assert "no pin found" in bpy.context.scene.scant.status
 
 
-def test_operators_without_a_mesh_report_instead_of_crashing(addon):
-    with pytest.raises(RuntimeError, match="select a mesh"):
+def test_operators_without_a_mesh_are_greyed_out_with_the_reason(addon):
+    # poll() fails with its poll_message_set reason, which Blender shows on the greyed-out button.
+    with pytest.raises(RuntimeError, match="select the specimen's mesh"):
         bpy.ops.scant.smooth()
-    with pytest.raises(RuntimeError, match="select a mesh"):
+    with pytest.raises(RuntimeError, match="select the specimen's mesh"):
         bpy.ops.scant.measure()
     bpy.context.scene.scant.view = "x+000.0_y+000.0"
-    with pytest.raises(RuntimeError, match="no scan cameras"):
+    with pytest.raises(RuntimeError, match="import the scan's cameras first"):
         bpy.ops.scant.scanner_lighting()
 
 

@@ -8,7 +8,7 @@ import bpy
 
 from ..postprocess import landmarks
 from ..postprocess.mesh import PostprocessError
-from .base import ScantOperator
+from .base import ScantOperator, disabled, poll_mesh
 
 
 def _templates(self, context):
@@ -36,8 +36,10 @@ class SCANT_OT_place_landmarks(ScantOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        return obj is not None and obj.type == "MESH" and landmarks.armature_of(obj) is not None
+        if not poll_mesh(cls, context):
+            return False
+        return landmarks.armature_of(context.active_object) is not None or disabled(
+            cls, "rig the specimen first (Auto Rig): each landmark is carried by a bone")
 
     def run(self, context, s):
         source = Path(bpy.path.abspath(self.filepath)) if self.template == "FILE" else self.template.lower()
@@ -62,8 +64,10 @@ class SCANT_OT_export_landmarks(ScantOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        return obj is not None and obj.type == "MESH" and bool(landmarks.landmark_objects(obj))
+        if not poll_mesh(cls, context):
+            return False
+        return bool(landmarks.landmark_objects(context.active_object)) or disabled(
+            cls, "the specimen has no landmarks: Place Landmarks first")
 
     def invoke(self, context, event):
         s = context.scene.scant
@@ -91,6 +95,10 @@ class SCANT_OT_add_scale_bar(ScantOperator, bpy.types.Operator):
     bl_label = "Add Scale Bar"
 
     length_mm: bpy.props.FloatProperty(name="Length (mm)", default=5.0, min=0.01, soft_max=100.0)
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "OBJECT" or disabled(cls, "switch to Object Mode")
 
     def run(self, context, s):
         obj = context.active_object

@@ -1,13 +1,58 @@
-"""Post-processing operators: each reads the settings, calls one plain function, reports."""
+"""Post-processing operators: each calls one plain function and reports.
 
+Per-invocation parameters (pin radius, hole filling, smoothing, render size and samples, gauge options)
+are operator properties, starting from the Model panel's scene settings (``scene_defaults``), so F9
+adjusts the last clean-up step. Remove Pin and Render Inspection run off the main thread when pressed
+(a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
+"""
+
+import time
 from pathlib import Path
 
 import bpy
 
 from scant_core.project import ProjectPaths
 
+from .. import jobs
 from ..postprocess import lighting, measure, mesh, rig, scene, wing
-from .base import ScantOperator
+from ..properties import SCANT_PG_settings
+from .base import (BackgroundOperator, ScantOperator, disabled, poll_mesh, poll_no_job, poll_project)
+
+# Operator properties as module constants (pyflakes reads the strings inside annotations as names); the
+# scene's own definitions where an operator property starts from a scene setting, so both stay alike.
+_SETTING = SCANT_PG_settings.__annotations__
+_PIN_RADIUS = _SETTING["pin_max_radius"]
+_FILL = _SETTING["fill_mode"]
+_FILL_PIN = bpy.props.EnumProperty(name="Close the cut", items=[
+    ("centre", "Collapse to centre", "Fan each cut to its centre, flush with the body"),
+    ("fill", "Fill", "One face per cut, triangulated"),
+    ("none", "Leave open", "Do not close the cut (Fill Holes later)")], default="fill")
+_MAX_SIDES = bpy.props.IntProperty(name="Largest hole (edges)", default=0, min=0,
+                                   description="Leave holes with more edges than this open (0: fill all)")
+_SMOOTH_METHOD = _SETTING["smooth_method"]
+_SMOOTH_ITERATIONS = _SETTING["smooth_iterations"]
+_SMOOTH_FACTOR = _SETTING["smooth_factor"]
+_SMOOTH_SELECTED = _SETTING["smooth_selected"]
+_BONE = _SETTING["bone"]
+_GAUGE_NOMINAL = _SETTING["gauge_nominal"]
+_GROUND_TRUTH = _SETTING["use_ground_truth"]
+_SAMPLES = _SETTING["render_samples"]
+_RENDER_PATH = _SETTING["render_path"]
+_PERCENT = bpy.props.IntProperty(name="Size (%)", default=100, min=1, max=100, subtype="PERCENTAGE",
+                                 description="Of the scan images' size (smaller renders much faster)")
+_FRAMES = _SETTING["turntable_frames"]
+_DISTANCE_NAME = bpy.props.StringProperty(
+    name="Distance name", default="distance",
+    description="What the distance between the two selected vertices measures (e.g. pronotum_width)")
+
+
+def _poll_view_camera(cls, context) -> bool:
+    s = context.scene.scant
+    if not any("scant_view" in o for o in bpy.data.objects):
+        return disabled(cls, "import the scan's cameras first (Import Scan)")
+    if not s.view or bpy.data.objects.get(f"cam {s.view}") is None:
+        return disabled(cls, "choose the view (a scan camera's name after 'cam ')")
+    return True
 
 
 def _project(settings) -> Path:
@@ -30,6 +75,10 @@ class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.import_scan"
     bl_label = "Import Scan"
 
+    @classmethod
+    def poll(cls, context):
+        return poll_project(cls, context) and (context.mode == "OBJECT" or disabled(cls, "switch to Object Mode"))
+
     def run(self, context, s):
         project = _project(s)
         obj = scene.import_model(project)
@@ -43,24 +92,48 @@ class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
         return f"imported {obj.name} ({len(obj.data.vertices)} vertices) and {len(cams)} cameras"
 
 
-class SCANT_OT_remove_pin(ScantOperator, bpy.types.Operator):
-    """Find the mounting pin along the yaw axis, cut it where it enters the body, delete it, close the cut"""
+def pin_removal_job(obj, max_radius_mm: float, fill: str) -> jobs.ThreadJob:
+    """Remove Pin as a job: the mesh read here, the pin found on a worker thread (``find_pin``: numpy
+    only), the cut made when the job finishes, on the main thread. Cancelled, the mesh is untouched."""
+    from scant_core.postprocess.pin import PinOptions, find_pin
+
+    obj = mesh.require_mesh(obj)
+    v, f = mesh.mesh_arrays(obj)
+    name, n_verts = obj.name, len(v)
+
+    def apply(pin):
+        target = bpy.data.objects.get(name)
+        if target is None or target.type != "MESH" or len(target.data.vertices) != n_verts:
+            raise mesh.PostprocessError(f"{name} changed while its pin was being found: run Remove Pin again")
+        res = mesh.cut_pin(mesh.require_mesh(target), pin, fill=None if fill == "none" else fill)
+        _log_step(target, "remove_pin")
+        msg = (f"pin (radius {res.pin.radius_mm:.3f} mm) cut flush with the body at {len(res.pin.cuts)} "
+               f"place(s): {res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed; "
+               f"watertight: {'yes' if res.watertight else 'no'}")
+        if res.holes_left:
+            msg += "; left open: " + "; ".join(res.holes_left[:2])
+        return msg
+
+    return jobs.ThreadJob("finding the pin", lambda: find_pin(v, f, PinOptions(max_radius_mm=max_radius_mm)),
+                          apply)
+
+
+class SCANT_OT_remove_pin(BackgroundOperator, bpy.types.Operator):
+    """Find the mounting pin along the yaw axis, cut it where it enters the body, delete it, close the cut (Esc cancels)"""
 
     bl_idname = "scant.remove_pin"
     bl_label = "Remove Pin"
 
-    def run(self, context, s):
-        from scant_core.postprocess.pin import PinOptions
+    max_radius: _PIN_RADIUS
+    fill: _FILL_PIN
+    scene_defaults = {"max_radius": "pin_max_radius"}
 
-        res = mesh.remove_pin(mesh.require_mesh(context.active_object),
-                              PinOptions(max_radius_mm=s.pin_max_radius), fill=s.fill_mode)
-        msg = (f"pin (radius {res.pin.radius_mm:.3f} mm) cut flush with the body at {len(res.pin.cuts)} place(s): "
-               f"{res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed; "
-               f"watertight: {'yes' if res.watertight else 'no'}")
-        if res.holes_left:
-            msg += "; left open: " + "; ".join(res.holes_left[:2])
-        _log_step(context.active_object, "remove_pin")
-        return msg
+    @classmethod
+    def poll(cls, context):
+        return poll_mesh(cls, context) and poll_no_job(cls, context)
+
+    def start_job(self, context, s):
+        return pin_removal_job(context.active_object, self.max_radius, self.fill)
 
 
 class SCANT_OT_fill_holes(ScantOperator, bpy.types.Operator):
@@ -69,9 +142,17 @@ class SCANT_OT_fill_holes(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.fill_holes"
     bl_label = "Fill Holes"
 
+    mode: _FILL
+    max_sides: _MAX_SIDES
+    scene_defaults = {"mode": "fill_mode"}
+
+    @classmethod
+    def poll(cls, context):
+        return poll_mesh(cls, context) and poll_no_job(cls, context)
+
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
-        res = mesh.fill_holes_report(obj, s.fill_mode)
+        res = mesh.fill_holes_report(obj, self.mode, self.max_sides)
         _log_step(obj, "fill_holes")
         return res.summary()
 
@@ -82,11 +163,22 @@ class SCANT_OT_smooth(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.smooth"
     bl_label = "Smooth"
 
+    method: _SMOOTH_METHOD
+    iterations: _SMOOTH_ITERATIONS
+    factor: _SMOOTH_FACTOR
+    selected_only: _SMOOTH_SELECTED
+    scene_defaults = {"method": "smooth_method", "iterations": "smooth_iterations", "factor": "smooth_factor",
+                      "selected_only": "smooth_selected"}
+
+    @classmethod
+    def poll(cls, context):
+        return poll_mesh(cls, context, edit_mode=True) and poll_no_job(cls, context)
+
     def run(self, context, s):
-        n = mesh.smooth(mesh.require_mesh(context.active_object), s.smooth_method, s.smooth_iterations,
-                        s.smooth_factor, s.smooth_selected)
-        _log_step(context.active_object, f"smooth_{s.smooth_method}_{s.smooth_iterations}")
-        return f"{s.smooth_method} smoothing: {n} vertices, {s.smooth_iterations} iterations"
+        n = mesh.smooth(mesh.require_mesh(context.active_object), self.method, self.iterations, self.factor,
+                        self.selected_only)
+        _log_step(context.active_object, f"smooth_{self.method}_{self.iterations}")
+        return f"{self.method} smoothing: {n} vertices, {self.iterations} iterations"
 
 
 class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
@@ -94,6 +186,12 @@ class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
 
     bl_idname = "scant.wing_plane"
     bl_label = "Wing Plane"
+
+    @classmethod
+    def poll(cls, context):
+        return (poll_project(cls, context) and (bool(context.scene.scant.view) or disabled(
+            cls, "choose the view the wing is seen best in")) and (
+            context.mode == "OBJECT" or disabled(cls, "switch to Object Mode")))
 
     def run(self, context, s):
         if not s.view:
@@ -112,13 +210,25 @@ class SCANT_OT_rig_specimen(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.rig_specimen"
     bl_label = "Rig Specimen"
 
+    use_ground_truth: _GROUND_TRUTH
+    scene_defaults = {"use_ground_truth": "use_ground_truth"}
+
+    @classmethod
+    def poll(cls, context):
+        if not poll_mesh(cls, context):
+            return False
+        if any(o.type == "ARMATURE" for o in context.selected_objects):
+            return True
+        return bool(context.scene.scant.project_dir) or disabled(
+            cls, "select an armature with the mesh, or open the synthetic project (its joints)")
+
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
         arm = next((o for o in context.selected_objects if o.type == "ARMATURE"), None)
         if arm is not None:
             counts = rig.bind_to_armature(obj, arm)
         else:
-            arm, counts = rig.rig_specimen(obj, project=_project(s), use_ground_truth=s.use_ground_truth)
+            arm, counts = rig.rig_specimen(obj, project=_project(s), use_ground_truth=self.use_ground_truth)
         return f"{arm.name}: {len(counts)} bones, every vertex bound to one"
 
 
@@ -128,11 +238,22 @@ class SCANT_OT_straighten(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.straighten"
     bl_label = "Straighten Segment"
 
+    bone: _BONE
+    scene_defaults = {"bone": "bone"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        arm = obj if obj and obj.type == "ARMATURE" else (obj.parent if obj else None)
+        if arm is None or arm.type != "ARMATURE":
+            return disabled(cls, "select the rigged specimen or its armature (rig it first)")
+        return True
+
     def run(self, context, s):
         obj = context.active_object
         arm = obj if obj and obj.type == "ARMATURE" else (obj.parent if obj else None)
-        rig.straighten(arm, s.bone)
-        return f"{s.bone} posed straight"
+        rig.straighten(arm, self.bone)
+        return f"{self.bone} posed straight"
 
 
 class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
@@ -140,10 +261,13 @@ class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
 
     bl_idname = "scant.measure"
     bl_label = "Measure"
+    bl_options = {"REGISTER"}  # writes measurements.csv; a redo must not write it again
 
-    distance_name: bpy.props.StringProperty(
-        name="Distance name", default="distance",
-        description="What the distance between the two selected vertices measures (e.g. pronotum_width)")
+    distance_name: _DISTANCE_NAME
+
+    @classmethod
+    def poll(cls, context):
+        return poll_mesh(cls, context, edit_mode=True) and poll_no_job(cls, context)
 
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
@@ -167,12 +291,25 @@ class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
 
     bl_idname = "scant.gauge_table"
     bl_label = "Gauge Steps"
+    bl_options = {"REGISTER"}  # writes a table and measurements.csv; nothing to undo
+
+    nominal: _GAUGE_NOMINAL
+    use_ground_truth: _GROUND_TRUTH
+    scene_defaults = {"nominal": "gauge_nominal", "use_ground_truth": "use_ground_truth"}
+
+    @classmethod
+    def poll(cls, context):
+        return poll_mesh(cls, context) and poll_no_job(cls, context)
 
     def run(self, context, s):
         obj = mesh.require_mesh(context.active_object)
-        nominal = [float(x) for x in s.gauge_nominal.replace(";", ",").split(",") if x.strip()] or None
+        try:
+            nominal = [float(x) for x in self.nominal.replace(";", ",").split(",") if x.strip()] or None
+        except ValueError:
+            raise mesh.PostprocessError(f"nominal steps {self.nominal!r}: give millimetres separated by commas") \
+                from None
         project = _project(s) if s.project_dir else None
-        rows, table = measure.gauge_table(obj, project, nominal, use_ground_truth=s.use_ground_truth)
+        rows, table = measure.gauge_table(obj, project, nominal, use_ground_truth=self.use_ground_truth)
         print(table)
         text = bpy.data.texts.get("scant gauge steps") or bpy.data.texts.new("scant gauge steps")
         text.from_string(table + "\n")
@@ -190,6 +327,10 @@ class SCANT_OT_scanner_lighting(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.scanner_lighting"
     bl_label = "Scanner Lighting"
 
+    @classmethod
+    def poll(cls, context):
+        return _poll_view_camera(cls, context)
+
     def run(self, context, s):
         cam = scene.scan_camera(s.view)
         made = lighting.build_scanner_lighting(cam)
@@ -197,17 +338,56 @@ class SCANT_OT_scanner_lighting(ScantOperator, bpy.types.Operator):
         return f"scanner lighting: {len(made)} objects around {cam.name}"
 
 
-class SCANT_OT_render_inspection(ScantOperator, bpy.types.Operator):
-    """Render the chosen view with Cycles under the recreated scanner lighting"""
+def _show_render(path: Path) -> None:
+    """The written render as an image in the file (reloaded when it was there), to look at in an Image Editor."""
+    img = bpy.data.images.load(str(path), check_existing=True)
+    img.reload()
+
+
+def inspection_render_job(view: str, path: Path, samples: int, percentage: int) -> jobs.ChildRenderJob:
+    """Render Inspection as a job: a child Blender renders a saved copy of the scene; this one stays
+    responsive and only loads the image when it is written."""
+    cam = scene.scan_camera(view)
+    if not bpy.data.collections.get(lighting.COLLECTION):
+        lighting.build_scanner_lighting(cam)
+    path = Path(bpy.path.abspath(str(path)))
+    started = time.monotonic()
+
+    def apply(outputs):
+        if not outputs or not outputs[0].exists():
+            raise mesh.PostprocessError(f"{path}: the render was not written (disk full or read-only?)")
+        _show_render(outputs[0])
+        return f"rendered {view} to {outputs[0]} in {time.monotonic() - started:.0f} s"
+
+    return jobs.ChildRenderJob(f"rendering {view}", {"kind": "still", "camera": cam.name, "path": str(path),
+                                                     "samples": samples, "percentage": percentage}, apply)
+
+
+class SCANT_OT_render_inspection(BackgroundOperator, bpy.types.Operator):
+    """Render the chosen view with Cycles under the recreated scanner lighting (in the background; Esc cancels)"""
 
     bl_idname = "scant.render_inspection"
     bl_label = "Render Inspection"
+    bl_options = {"REGISTER"}  # writes an image file; a redo must not render again
 
-    def run(self, context, s):
+    samples: _SAMPLES
+    filepath: _RENDER_PATH
+    percentage: _PERCENT
+    scene_defaults = {"samples": "render_samples", "filepath": "render_path"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_view_camera(cls, context) and poll_no_job(cls, context)
+
+    def start_job(self, context, s):
+        return inspection_render_job(s.view, Path(self.filepath), self.samples, self.percentage)
+
+    def run(self, context, s):  # a script's call: rendered here and waited for
         cam = scene.scan_camera(s.view)
         if not bpy.data.collections.get(lighting.COLLECTION):
             lighting.build_scanner_lighting(cam)
-        path = lighting.render_inspection(cam, s.render_path, samples=s.render_samples)
+        path = lighting.render_inspection(cam, self.filepath, samples=self.samples,
+                                          resolution_percentage=self.percentage)
         return f"rendered {s.view} to {path}"
 
 
@@ -217,10 +397,20 @@ class SCANT_OT_turntable(ScantOperator, bpy.types.Operator):
     bl_idname = "scant.turntable"
     bl_label = "Turntable"
 
+    frames: _FRAMES
+    scene_defaults = {"frames": "turntable_frames"}
+
+    @classmethod
+    def poll(cls, context):
+        if context.mode != "OBJECT":
+            return disabled(cls, "switch to Object Mode")
+        return any(o.type == "MESH" and not o.get("scant_lighting") for o in context.selected_objects) or disabled(
+            cls, "select the specimen's mesh")
+
     def run(self, context, s):
         objs = [o for o in context.selected_objects if o.type == "MESH" and not o.get("scant_lighting")]
-        empty = lighting.setup_turntable(objs, s.turntable_frames)
-        return f"{empty.name}: {len(objs)} object(s), one turn in {s.turntable_frames} frames"
+        empty = lighting.setup_turntable(objs, self.frames)
+        return f"{empty.name}: {len(objs)} object(s), one turn in {self.frames} frames"
 
 
 CLASSES = [SCANT_OT_import_scan, SCANT_OT_remove_pin, SCANT_OT_fill_holes, SCANT_OT_smooth, SCANT_OT_wing_plane,

@@ -32,7 +32,9 @@ class SCANT_OT_process_project(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return bool(context.scene.scant.project_dir)
+        from .base import poll_no_job, poll_no_scan, poll_project
+
+        return poll_project(cls, context) and poll_no_scan(cls, context) and poll_no_job(cls, context)
 
     def execute(self, context):
         s = context.scene.scant
@@ -50,6 +52,7 @@ class SCANT_OT_process_project(bpy.types.Operator):
         self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
         context.window_manager.progress_begin(0, 100)
         context.window_manager.modal_handler_add(self)
+        context.window_manager.scant_runtime.job = f"processing {root.name}"  # other long operations wait
         s.status = f"processing {root.name}: " + ", ".join(c[0] for c in commands)
         return {"RUNNING_MODAL"}
 
@@ -83,6 +86,7 @@ class SCANT_OT_process_project(bpy.types.Operator):
     def _end(self, context):
         context.window_manager.event_timer_remove(self._timer)
         context.window_manager.progress_end()
+        context.window_manager.scant_runtime.job = ""
 
     def _finish(self, context, root, message):
         if self.import_model:

@@ -29,6 +29,12 @@ class SCANT_OT_open_project(bpy.types.Operator):
 
     directory: bpy.props.StringProperty(subtype="DIR_PATH")
 
+    @classmethod
+    def poll(cls, context):
+        from .base import poll_no_scan
+
+        return poll_no_scan(cls, context)
+
     def execute(self, context):
         settings = context.scene.scant
         folder = self.directory or settings.project_dir

@@ -1,10 +1,16 @@
-"""Automatic rigging of the active specimen from its own shape, and rebinding after a joint is moved."""
+"""Automatic rigging of the active specimen from its own shape, and rebinding after a joint is moved.
+
+Pressed in the panel, Auto Rig segments the mesh on a worker thread (``scant_core``'s ``auto_rig`` on
+numpy arrays, no Blender data) with a progress bar and Esc; the armature is built and bound when it
+is done, on the main thread. Cancelled, the specimen stays as it was.
+"""
 
 import bpy
 import numpy as np
 
+from .. import jobs
 from ..postprocess import mesh, rig
-from .base import ScantOperator
+from .base import BackgroundOperator, ScantOperator, disabled, poll_mesh, poll_no_job
 
 
 def _armature_of(context):
@@ -23,8 +29,56 @@ def _specimen_of(context, arm):
     return next((o for o in arm.children if o.type == "MESH"), None) if arm is not None else None
 
 
-class SCANT_OT_auto_rig(ScantOperator, bpy.types.Operator):
-    """Rig the active specimen from its shape: body bones along its axis, three per leg, two per antenna, every vertex bound to one"""
+def auto_rig_job(obj, pitch_mm: float = 0.0) -> jobs.ThreadJob:
+    """Auto Rig as a job: the world-space mesh read here, ``auto_rig`` on a worker thread, the armature
+    built and bound on the main thread when the job finishes."""
+    from scant_core.postprocess.autorig import AutoRigError, auto_rig
+
+    obj = mesh.require_mesh(obj)
+    v, f = mesh.mesh_arrays(obj)
+    M = np.array(obj.matrix_world)
+    world = v @ M[:3, :3].T + M[:3, 3]
+    name, n_verts = obj.name, len(v)
+
+    def work():
+        try:
+            return auto_rig(world, f, pitch_mm=pitch_mm or None)
+        except AutoRigError as exc:
+            raise mesh.PostprocessError(f"{name}: {exc}") from None
+
+    def apply(result):
+        target = bpy.data.objects.get(name)
+        if target is None or target.type != "MESH" or len(target.data.vertices) != n_verts:
+            raise mesh.PostprocessError(f"{name} changed while it was being rigged: run Auto Rig again")
+        return apply_auto_rig(mesh.require_mesh(target), result, len(f))
+
+    return jobs.ThreadJob(f"rigging {name}", work, apply)
+
+
+def apply_auto_rig(obj, result, n_triangles: int) -> str:
+    """Replace an earlier automatic rig, build the armature and bind ``obj`` to it rigidly."""
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent.name.startswith("specimen rig"):
+        old, mw = obj.parent, obj.matrix_world.copy()
+        obj.parent = None
+        obj.matrix_world = mw
+        bpy.data.objects.remove(old)  # re-rigging replaces the earlier automatic rig
+    arm = rig.build_armature(result.bones)
+    rig.bind_rigid(obj, arm, result.bones, result.vertex_bone)
+    # Each triangle's part as a face attribute (only for all-triangle meshes, where faces are the triangles).
+    if len(obj.data.polygons) == n_triangles:
+        attr = obj.data.attributes.get("scant_part") or obj.data.attributes.new("scant_part", "INT", "FACE")
+        attr.data.foreach_set("value", result.face_part.astype(np.int32))
+        obj["scant_parts"] = result.part_names
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    obj.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+    return (f"{arm.name}: {result.legs} of 6 legs, {result.antennae} of 2 antennae, {len(result.bones)} bones; "
+            "move a joint in Edit Mode, then Rebind")
+
+
+class SCANT_OT_auto_rig(BackgroundOperator, bpy.types.Operator):
+    """Rig the active specimen from its shape: body bones along its axis, three per leg, two per antenna, every vertex bound to one (Esc cancels)"""
 
     bl_idname = "scant.auto_rig"
     bl_label = "Auto Rig"
@@ -37,38 +91,10 @@ class SCANT_OT_auto_rig(ScantOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        return obj is not None and obj.type == "MESH" and context.mode == "OBJECT"
+        return poll_mesh(cls, context) and poll_no_job(cls, context)
 
-    def run(self, context, s):
-        from scant_core.postprocess.autorig import AutoRigError, auto_rig
-
-        obj = mesh.require_mesh(context.active_object)
-        v, f = mesh.mesh_arrays(obj)
-        M = np.array(obj.matrix_world)
-        world = v @ M[:3, :3].T + M[:3, 3]
-        try:
-            result = auto_rig(world, f, pitch_mm=self.pitch_mm or None)
-        except AutoRigError as exc:
-            raise mesh.PostprocessError(f"{obj.name}: {exc}") from None
-        if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent.name.startswith("specimen rig"):
-            old, mw = obj.parent, obj.matrix_world.copy()
-            obj.parent = None
-            obj.matrix_world = mw
-            bpy.data.objects.remove(old)  # re-rigging replaces the earlier automatic rig
-        arm = rig.build_armature(result.bones)
-        rig.bind_rigid(obj, arm, result.bones, result.vertex_bone)
-        # Each triangle's part as a face attribute (only for all-triangle meshes, where faces are the triangles).
-        if len(obj.data.polygons) == len(f):
-            attr = obj.data.attributes.get("scant_part") or obj.data.attributes.new("scant_part", "INT", "FACE")
-            attr.data.foreach_set("value", result.face_part.astype(np.int32))
-            obj["scant_parts"] = result.part_names
-        for o in context.view_layer.objects:
-            o.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
-        return (f"{arm.name}: {result.legs} of 6 legs, {result.antennae} of 2 antennae, {len(result.bones)} bones; "
-                "move a joint in Edit Mode, then Rebind")
+    def start_job(self, context, s):
+        return auto_rig_job(context.active_object, self.pitch_mm)
 
 
 class SCANT_OT_rebind_rig(ScantOperator, bpy.types.Operator):
@@ -79,8 +105,12 @@ class SCANT_OT_rebind_rig(ScantOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        if context.mode != "OBJECT":
+            return disabled(cls, "switch to Object Mode (after moving the joints in Edit Mode)")
         arm = _armature_of(context)
-        return arm is not None and _specimen_of(context, arm) is not None and context.mode == "OBJECT"
+        if arm is None:
+            return disabled(cls, "select the rigged specimen or its armature (Auto Rig first)")
+        return _specimen_of(context, arm) is not None or disabled(cls, f"{arm.name} carries no mesh to bind")
 
     def run(self, context, s):
         arm = _armature_of(context)

@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 
 from .. import session
-from .base import ScantOperator, scant_errors
+from .base import ScantOperator, disabled, poll_no_scan, poll_project, scan_running, scant_errors
 
 LIVE_IMAGE = "scant live view"
 HISTOGRAM_IMAGE = "scant histogram"
@@ -14,6 +14,10 @@ HISTOGRAM_IMAGE = "scant histogram"
 
 class _HardwareOperator(ScantOperator):
     bl_options = {"REGISTER"}  # moving motors and taking pictures cannot be undone
+
+    @classmethod
+    def poll(cls, context):  # the scan has the devices to itself while it runs
+        return poll_no_scan(cls, context)
 
 
 def _redraw() -> None:
@@ -97,6 +101,10 @@ class SCANT_OT_disconnect(_HardwareOperator, bpy.types.Operator):
 
     bl_idname = "scant.disconnect"
     bl_label = "Disconnect"
+
+    @classmethod
+    def poll(cls, context):
+        return poll_no_scan(cls, context) and (session.devices_open() or disabled(cls, "nothing is connected"))
 
     def run(self, context, s):
         session.close_devices()
@@ -228,6 +236,13 @@ class SCANT_OT_load_preset(_HardwareOperator, bpy.types.Operator):
     bl_idname = "scant.load_preset"
     bl_label = "Load Preset"
 
+    @classmethod
+    def poll(cls, context):
+        path = context.scene.scant.preset_path
+        if not path or not Path(bpy.path.abspath(path)).is_file():
+            return disabled(cls, "choose an existing preset file (a scan.yaml)")
+        return poll_no_scan(cls, context)
+
     def run(self, context, s):
         from scant_core.config import load_config
 
@@ -241,6 +256,10 @@ class SCANT_OT_save_preset(_HardwareOperator, bpy.types.Operator):
 
     bl_idname = "scant.save_preset"
     bl_label = "Save Preset"
+
+    @classmethod
+    def poll(cls, context):
+        return bool(context.scene.scant.preset_path) or disabled(cls, "choose a preset file to save to")
 
     def run(self, context, s):
         from scant_core.config import save_config
@@ -256,6 +275,10 @@ class SCANT_OT_start_scan(_HardwareOperator, bpy.types.Operator):
 
     bl_idname = "scant.start_scan"
     bl_label = "Start Scan"
+
+    @classmethod
+    def poll(cls, context):
+        return poll_project(cls, context) and poll_no_scan(cls, context)
 
     def run(self, context, s):
         sess = session.start_scan(s)
@@ -275,6 +298,10 @@ class SCANT_OT_abort_scan(_HardwareOperator, bpy.types.Operator):
 
     bl_idname = "scant.abort_scan"
     bl_label = "Abort Scan"
+
+    @classmethod
+    def poll(cls, context):
+        return scan_running() or disabled(cls, "no scan is running")
 
     def run(self, context, s):
         sess = session.current_session()

@@ -1,3 +1,5 @@
+"""The project panel: the folder, what it holds, and the progress of a long operation under way."""
+
 import bpy
 
 
@@ -18,6 +20,10 @@ class VIEW3D_PT_scant_project(bpy.types.Panel):
             col.label(text=settings.project_name)
             col.label(text=f"{settings.views} views x {settings.slices} slices")
             col.label(text=settings.status)
+        runtime = context.window_manager.scant_runtime
+        if runtime.job:  # a long operation under way (a render, a pin search, rigging, processing)
+            layout.progress(factor=runtime.progress / 100.0, type="BAR", text=runtime.job)
+            layout.label(text="Esc cancels", icon="INFO")
 
 
 CLASSES = [VIEW3D_PT_scant_project]

@@ -81,9 +81,13 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     from scant_core.postprocess.pin import PinOptions, find_pin
 
     require_mesh(obj)
-    o = options or PinOptions()
     v, f = mesh_arrays(obj)
-    pin = find_pin(v, f, o)
+    return cut_pin(obj, find_pin(v, f, options or PinOptions()), fill)
+
+
+def cut_pin(obj, pin, fill: str | None = "centre") -> PinRemoval:
+    """The bmesh half of :func:`remove_pin`: cut ``pin`` (``find_pin``'s model, found from this mesh's
+    :func:`mesh_arrays`, perhaps on a worker thread) off the mesh and close the cut."""
     bm = bmesh.new()
     bm.from_mesh(obj.data)
     for cut in pin.cuts:
@@ -183,7 +187,12 @@ def _split_at_radius(bm, pin, cut) -> int:
     split = 0
     for f, new in touched.items():
         if len(new) == 2 and f.is_valid:
-            bmesh.ops.connect_verts(bm, verts=new)
+            # face_split, not bmesh.ops.connect_verts: an operator call sets up flags on the whole
+            # mesh (60 ms each on 10k vertices, 9 of Remove Pin's 15 s there), a split touches one face.
+            try:
+                bmesh.utils.face_split(f, new[0], new[1])
+            except ValueError:  # already joined by an edge: nothing to split, as connect_verts skips it
+                continue
             split += 1
     return split
 

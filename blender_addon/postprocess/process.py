@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 STAGES = ("process", "poses", "reconstruct")
+# A child's line ``scant-progress DONE TOTAL`` says how far its stage is (a render's frames or samples);
+# it moves the progress bar and is not logged.
+PROGRESS = "scant-progress "
 
 
 def missing_stages(project: Path, refine: str = "refine") -> list[list[str]]:
@@ -44,10 +47,16 @@ def missing_stages(project: Path, refine: str = "refine") -> list[list[str]]:
 
 @dataclass
 class ProcessRunner:
-    """Runs ``scant`` commands one after another in a child process; :meth:`poll` from a timer."""
+    """Runs ``scant`` commands one after another in a child process; :meth:`poll` from a timer.
+
+    ``program``: what each command's arguments follow (default ``python -m scant_core.cli``; a child
+    Blender for a render); ``label`` names it in the log and the status line."""
 
     commands: list[list[str]]
     python: str = sys.executable
+    program: list[str] | None = None
+    label: str = "scant"
+    stage_fraction: float = 0.0  # how far the stage under way is, from its scant-progress lines
     log: deque = field(default_factory=lambda: deque(maxlen=200))
     index: int = 0
     returncode: int | None = None
@@ -63,8 +72,10 @@ class ProcessRunner:
     def _next(self) -> None:
         import tempfile
 
-        cmd = [self.python, "-m", "scant_core.cli", *self.commands[self.index]]
-        self.log.append("$ scant " + " ".join(self.commands[self.index]))
+        program = self.program if self.program is not None else [self.python, "-m", "scant_core.cli"]
+        cmd = [*program, *self.commands[self.index]]
+        self.log.append(f"$ {self.label} " + " ".join(self.commands[self.index]))
+        self.stage_fraction = 0.0
         # Output to a file, not a pipe: a chatty stage can never block on a full pipe while nobody reads.
         self._out = tempfile.TemporaryFile(mode="w+", encoding="utf-8", errors="replace")
         self._pos = 0
@@ -80,10 +91,11 @@ class ProcessRunner:
 
     @property
     def fraction(self) -> float:
-        """Stages done of all (the stage under way counts half)."""
+        """Stages done of all (the stage under way counts half, or as far as its progress lines say)."""
         if not self.commands:
             return 1.0
-        return min(1.0, (self.index + (0.5 if self.running else 0.0)) / len(self.commands))
+        under_way = (self.stage_fraction or 0.5) if self.running else 0.0
+        return min(1.0, (self.index + under_way) / len(self.commands))
 
     def _drain(self) -> None:
         if self._out is None:
@@ -92,7 +104,10 @@ class ProcessRunner:
         text = self._out.read()
         self._pos = self._out.tell()
         for line in text.replace("\r", "\n").splitlines():
-            if line.strip():
+            if line.startswith(PROGRESS):
+                done, total = (float(x) for x in line[len(PROGRESS):].split()[:2])
+                self.stage_fraction = min(1.0, done / total) if total > 0 else 0.0
+            elif line.strip():
                 self.log.append(line.rstrip())
 
     def poll(self) -> bool:
@@ -108,7 +123,7 @@ class ProcessRunner:
         self._out = None
         if rc != 0:
             self.returncode = rc
-            self.log.append(f"scant {self.stage} failed (exit {rc})")
+            self.log.append(f"{self.label} {self.stage} failed (exit {rc})")
             return False
         self.index += 1
         if self.index == len(self.commands):
@@ -131,8 +146,13 @@ class ProcessRunner:
         if self._out is not None:
             self._out.close()
             self._out = None
-        self.log.append(f"stopped during scant {self.stage}; run again to resume")
+        self.log.append(f"stopped during {self.label} {self.stage}; run again to resume")
+
+    def wait(self, interval_s: float = 0.1) -> None:
+        """Poll until every command has ended (scripts and tests: no timer runs there)."""
+        while self.poll():
+            time.sleep(interval_s)
 
     def message(self) -> str:
         last = next((ln for ln in reversed(self.log) if not ln.startswith("$ ")), "")
-        return f"scant {self.stage} ({self.index + 1}/{len(self.commands)}): {last[:120]}"
+        return f"{self.label} {self.stage} ({self.index + 1}/{len(self.commands)}): {last[:120]}"

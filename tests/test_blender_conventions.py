@@ -1,0 +1,241 @@
+"""Blender conventions (issue 20, item 6), on real bpy: every operator polls and says why it is greyed
+out; per-invocation parameters are operator properties; file writers have no undo; the long operations
+(Remove Pin, Render Inspection) run off the main thread, Esc cancels them leaving the scene as it was,
+and they complete when left alone. Tiny meshes and 64 x 48 px renders keep it fast."""
+
+import threading
+import time
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+
+def _mesh_object(name, vertices, faces):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(vertices, float).tolist(), [], np.asarray(faces, int).tolist())
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    return obj
+
+
+def _pinned_ball():
+    """A ball of radius 3 mm with a 0.25 mm pin through it along Z (the scan frame's yaw axis)."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=3.0)
+    pin = trimesh.creation.cylinder(radius=0.25, height=16.0, sections=16)
+    pin.apply_translation((0.0, 0.0, 2.0))
+    solid = trimesh.boolean.union([ball, pin])
+    return _mesh_object("specimen", solid.vertices, solid.faces)
+
+
+def _co(obj):
+    v = np.empty(len(obj.data.vertices) * 3)
+    obj.data.vertices.foreach_get("co", v)
+    return v.reshape(-1, 3)
+
+
+def _drive(op_class, job, events="TIMER", timeout_s=120.0):
+    """Feed the operator's own modal method timer events (or one Esc) as Blender's event loop would."""
+    reports = []
+    fake = SimpleNamespace(_job=job.start(), _timer=None, report=lambda kind, text: reports.append(text))
+    if events == "ESC":
+        return op_class.modal(fake, bpy.context, SimpleNamespace(type="ESC")), reports
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        got = op_class.modal(fake, bpy.context, SimpleNamespace(type="TIMER"))
+        if got != {"RUNNING_MODAL"}:
+            return got, reports
+        time.sleep(0.05)
+    raise AssertionError(f"{job.label} still running after {timeout_s} s")
+
+
+def _scan_camera(view="v1"):
+    cam = bpy.data.objects.new(f"cam {view}", bpy.data.cameras.new(f"cam {view}"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.0, -40.0, 0.0)
+    cam.rotation_euler = (np.pi / 2, 0.0, 0.0)  # looking along +Y at the origin
+    cam["scant_view"] = view
+    scene = bpy.context.scene
+    scene.scant.view = view
+    scene.render.resolution_x, scene.render.resolution_y = 640, 480
+    return cam
+
+
+def test_every_registered_operator_defines_poll(addon):
+    ops = [c for c in addon.CLASSES if c.__name__.startswith("SCANT_OT_")]
+    assert len(ops) > 30
+    assert [c.__name__ for c in ops if not callable(getattr(c, "poll", None))] == []
+
+
+def test_poll_greys_out_with_the_reason(addon):
+    s = bpy.context.scene.scant
+    for op, reason in [(bpy.ops.scant.remove_pin, "select the specimen's mesh"),
+                       (bpy.ops.scant.start_scan, "open a scan project first"),
+                       (bpy.ops.scant.abort_scan, "no scan is running"),
+                       (bpy.ops.scant.render_inspection, "import the scan's cameras first"),
+                       (bpy.ops.scant.disconnect, "nothing is connected"),
+                       (bpy.ops.scant.straighten, "rig it first")]:
+        assert not op.poll()
+        with pytest.raises(RuntimeError, match=reason):
+            op()
+    obj = _mesh_object("ball", *(lambda m: (m.vertices, m.faces))(trimesh.creation.icosphere(2, 2.0)))
+    assert bpy.ops.scant.remove_pin.poll() and bpy.ops.scant.smooth.poll()
+    bpy.ops.object.mode_set(mode="EDIT")
+    with pytest.raises(RuntimeError, match="switch to Object Mode"):
+        bpy.ops.scant.remove_pin()
+    assert bpy.ops.scant.smooth.poll()  # smoothing the selected vertices works in Edit Mode
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert obj.mode == "OBJECT"
+    # A running scan has the devices: hardware operators wait, and Abort Scan becomes available.
+    from blender_addon import session
+
+    abort = threading.Event()
+    s.project_dir = "/tmp"
+    session._SESSION = session.ScanSession(None, threading.Thread(target=abort.wait, daemon=True), abort)
+    session._SESSION.thread.start()
+    for op in (bpy.ops.scant.connect, bpy.ops.scant.move_axis, bpy.ops.scant.start_scan, bpy.ops.scant.open_project):
+        with pytest.raises(RuntimeError, match="a scan is running"):
+            op()
+    assert bpy.ops.scant.abort_scan.poll()
+    assert "scan" in session.shutdown(timeout_s=5)
+    assert not bpy.ops.scant.abort_scan.poll()
+
+
+def test_parameters_are_operator_properties_starting_from_the_scene(addon):
+    s = bpy.context.scene.scant
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=3.0)
+    noisy = sphere.vertices + np.random.default_rng(0).normal(0, 0.05, sphere.vertices.shape)
+    obj = _mesh_object("ball", noisy, sphere.faces)
+    before = _co(obj)
+    assert bpy.ops.scant.smooth(method="laplacian", iterations=3, factor=0.2) == {"FINISHED"}
+    assert s.status.startswith("laplacian smoothing") and "3 iterations" in s.status
+    assert (s.smooth_method, s.smooth_iterations) == ("taubin", 10)  # the scene's settings untouched
+    moved = np.linalg.norm(_co(obj) - before, axis=1)
+    assert moved.max() > 1e-3
+    assert bpy.ops.scant.smooth() == {"FINISHED"}  # no arguments: the panel's (scene's) settings
+    assert s.status.startswith("taubin smoothing") and "10 iterations" in s.status
+    # Fill Holes' largest hole: a 5-sided hole stays open under a limit of 4 edges, closes without one.
+    me = obj.data
+    import bmesh
+
+    bm = bmesh.new()
+    bm.from_mesh(me)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=[bm.verts[0]], context="VERTS")  # an icosahedron corner: a 5-sided hole
+    bm.to_mesh(me)
+    bm.free()
+    assert bpy.ops.scant.fill_holes(max_sides=4) == {"FINISHED"}
+    assert "0 hole(s) filled" in s.status and "more sides than the limit 4" in s.status
+    assert bpy.ops.scant.fill_holes(mode="centre") == {"FINISHED"}
+    assert "1 hole(s) filled; watertight: yes" in s.status
+
+
+def test_render_inspection_takes_samples_size_and_path(addon, tmp_path):
+    _mesh_object("ball", *(lambda m: (m.vertices, m.faces))(trimesh.creation.icosphere(2, 3.0)))
+    _scan_camera()
+    out = tmp_path / "inspect.png"
+    assert bpy.ops.scant.render_inspection(samples=2, percentage=10, filepath=str(out)) == {"FINISHED"}
+    with Image.open(out) as im:
+        assert im.size == (64, 48)
+    assert bpy.context.scene.scant.render_path == "//inspection.png"  # the operator's, not the scene's
+
+
+def test_file_writers_and_hardware_have_no_undo_and_data_changers_do(addon):
+    ops = bpy.types
+    for name in ("SCANT_OT_measure", "SCANT_OT_gauge_table", "SCANT_OT_render_inspection",
+                 "SCANT_OT_export_landmarks", "SCANT_OT_start_scan", "SCANT_OT_move_axis", "SCANT_OT_open_project"):
+        assert "UNDO" not in getattr(ops, name).bl_options, name
+    for name in ("SCANT_OT_remove_pin", "SCANT_OT_fill_holes", "SCANT_OT_smooth", "SCANT_OT_auto_rig",
+                 "SCANT_OT_import_scan", "SCANT_OT_render_turntable"):
+        assert "UNDO" in getattr(ops, name).bl_options, name
+
+
+def test_remove_pin_modal_esc_leaves_the_mesh_and_otherwise_removes_the_pin(addon):
+    from blender_addon.operators.postprocess import SCANT_OT_remove_pin, pin_removal_job
+    from blender_addon.postprocess import mesh as pm
+
+    obj = _pinned_ball()
+    before = _co(obj)
+    assert before[:, 2].max() > 9.0  # the pin stands 7 mm above the ball
+    job = pin_removal_job(obj, 0.75, "fill")
+    got, reports = _drive(SCANT_OT_remove_pin, job, "ESC")
+    assert got == {"CANCELLED"} and "cancelled; nothing was changed" in reports[0]
+    job.wait()  # the worker ends on its own; its result is dropped
+    assert job.result is not None  # it did find the pin, and the mesh still has it
+    assert np.array_equal(_co(obj), before)
+    assert bpy.context.window_manager.scant_runtime.job == ""
+
+    got, reports = _drive(SCANT_OT_remove_pin, pin_removal_job(obj, 0.75, "fill"))
+    assert got == {"FINISHED"}, reports
+    after = _co(obj)
+    assert after[:, 2].max() < 3.05 and after[:, 2].min() > -3.05  # no pin left above or below the ball
+    assert pm.is_watertight(obj)
+    assert "watertight: yes" in bpy.context.scene.scant.status
+    assert obj.get("scant_steps") is not None and "remove_pin" in str(obj["scant_steps"])
+
+
+def test_remove_pin_finds_no_pin_thinner_than_the_radius_it_is_given(addon):
+    obj = _pinned_ball()
+    before = _co(obj)
+    with pytest.raises(RuntimeError, match="no pin found"):
+        bpy.ops.scant.remove_pin(max_radius=0.1)  # the pin is 0.25 mm: thicker than allowed
+    assert np.array_equal(_co(obj), before)
+    assert bpy.ops.scant.remove_pin(max_radius=0.75) == {"FINISHED"}
+    assert _co(obj)[:, 2].max() < 3.05
+
+
+def test_render_inspection_in_a_child_blender_completes_or_cancels(addon, tmp_path):
+    from blender_addon import session
+    from blender_addon.operators.postprocess import SCANT_OT_render_inspection, inspection_render_job
+
+    obj = _mesh_object("ball", *(lambda m: (m.vertices, m.faces))(trimesh.creation.icosphere(2, 3.0)))
+    before = _co(obj)
+    _scan_camera()
+    out = tmp_path / "child.png"
+    got, reports = _drive(SCANT_OT_render_inspection, inspection_render_job("v1", out, 2, 10))
+    assert got == {"FINISHED"}, reports
+    with Image.open(out) as im:
+        assert im.size == (64, 48)
+        assert np.asarray(im)[..., :3].max() > 0  # something lit is in view
+    assert bpy.data.images.get("child.png") is not None  # loaded to look at
+
+    out.unlink()
+    job = inspection_render_job("v1", out, 64, 100)  # 640 x 480 at 64 samples: long enough to cancel
+    got, reports = _drive(SCANT_OT_render_inspection, job, "ESC")
+    assert got == {"CANCELLED"} and "nothing was written" in reports[0]
+    assert job.runner._proc.poll() is not None  # the child is gone
+    assert not out.exists() and np.array_equal(_co(obj), before)
+
+    # unregister() (session.shutdown) stops a render that is still running.
+    job = inspection_render_job("v1", out, 64, 100).start()
+    session.add_runner(job)
+    assert "job" in session.shutdown()
+    assert job.runner._proc.poll() is not None and not out.exists()
+
+
+def test_turntable_render_in_a_child_blender_writes_every_frame(addon, tmp_path):
+    from blender_addon.operators.turntable import SCANT_OT_render_turntable, turntable_render_job
+
+    obj = _mesh_object("ball", *(lambda m: (m.vertices, m.faces))(trimesh.creation.box((4.0, 2.0, 1.0))))
+    world = bpy.data.worlds.new("grey")  # the factory-empty scene has no light: a grey sky lights the box
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.5, 0.5, 0.5, 1.0)
+    bpy.context.scene.world = world
+    assert bpy.ops.scant.render_turntable(frames=3, width=64, height=48, render=False) == {"FINISHED"}
+    before = _co(obj)
+    gif = tmp_path / "turn.gif"
+    got, reports = _drive(SCANT_OT_render_turntable, turntable_render_job("1 object(s) turning", None, gif, 64, 48,
+                                                                          1))
+    assert got == {"FINISHED"}, reports
+    with Image.open(gif) as im:
+        assert im.size == (64, 48) and im.n_frames == 3
+        frames = []
+        for i in range(3):
+            im.seek(i)
+            frames.append(np.asarray(im.convert("L"), float))
+    assert np.abs(frames[1] - frames[0]).mean() > 1.0  # the box turned between frames
+    assert np.array_equal(_co(obj), before)
