@@ -104,9 +104,10 @@ def test_scant_calibrate_recovers_the_scanner_and_poses_use_it(board_scan, tmp_p
         assert geo.calibrated and geo.model is not None and geo.model.sigma["log_focal"] > 0
     ev = evaluate_project(board_scan)["calibration"]
     assert abs(ev["focal_error_pct"]) < 0.5, ev
-    # 5 px at 640 px wide: the 2 px is not met (docs/calibration.md: the principal point trades
-    # with the camera's tilt at a narrow field; 4.3 px on the 1024 px, 60-view board scan).
-    assert ev["principal_point_error_px"] < 5.0, ev
+    # 3 px at 640 px wide: the 2 px is not met on every scan (docs/calibration.md: the principal
+    # point trades with the camera's tilt at a narrow field; 2.2 px here with captures weighted by their
+    # own scatter, 4.2 px with equal weights; 3.0 px on the 1024 px, 60-view board scan).
+    assert ev["principal_point_error_px"] < 3.0, ev
     assert ev["x_axis_error_deg"] < 0.1 and ev["y_axis_error_deg"] < 0.1, ev
     assert ev["distortion_error_px_max"] < 1.0, ev
     # Poses now come from the calibrated model, and are far nearer the truth than the ideal gimbal's.
