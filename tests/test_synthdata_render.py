@@ -46,8 +46,14 @@ OCCLUSION = {"individuals": [{"position": [0.0, 0.0], "yaw_deg": 90.0, "scale": 
              "clutter": []}
 
 
-# Camera shake on the second sample, so that the same-bytes check covers motion blur too.
-BLUR = {"motion_blur": {"shift_mm": 0.4, "angle_deg": 30.0}}
+# Motion blur on the second sample, so that the same-bytes check covers it too: camera shake, and the
+# first of two individuals walking while the shutter is open (the second stands still).
+MOVE = {"shift_mm": 0.5, "heading_deg": 30.0}
+BLUR = {"motion_blur": {"shift_mm": 0.4, "angle_deg": 30.0},
+        "individuals": [{"position": [0.0, 0.0], "yaw_deg": 30.0, "scale": 1.0, "motion": MOVE},
+                        {"position": [1.5 * L, 0.6 * L], "yaw_deg": 200.0, "scale": 1.0, "motion": None}],
+        "camera": {"azimuth_deg": 60.0, "elevation_deg": 45.0, "roll_deg": 0.0, "lens_mm": 50.0,
+                   "distance_mm": 5 * L, "target": [0.75 * L, 0.3 * L, 3.0], "dof_fstop": None}}
 
 
 def _options(out: Path, **kw) -> SynthOptions:
@@ -62,7 +68,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("synth")
     model = _project(tmp)
     out = tmp / "data"
-    result = generate([model], _options(out, overrides={"s000001": BLUR, "s000002": OCCLUSION}, keep_blend=("s000000",),
+    result = generate([model], _options(out, overrides={"s000001": BLUR, "s000002": OCCLUSION}, keep_blend=("s000000", "s000001"),
                                         passes=("depth", "normal")))
     assert not result.failed, result.failed
     return model, out, result
@@ -95,16 +101,22 @@ print(json.dumps(out))
 """
 
 
-def test_keypoints_are_the_posed_bones_projected_by_blenders_camera(run):
-    """Every labelled keypoint within 0.5 px of its bone's head (or leaf tail) in the posed rig read
-    back from the saved scene and projected by Blender's own camera; the 3D keypoint is that point."""
-    model, out, _ = run
-    rec = _records(out)["s000000"]
+def _readback(out: Path, name: str, script: str = READBACK) -> dict:
     meta = next((out / "models").glob("*-*[0-9a-f].json"))
-    read = subprocess.run([sys.executable, "-c", READBACK, str(out / "samples" / "s000000.blend"), str(meta)],
+    read = subprocess.run([sys.executable, "-c", script, str(out / "samples" / f"{name}.blend"), str(meta)],
                           capture_output=True, text=True, timeout=120)
     assert read.returncode == 0, read.stderr[-2000:]
-    blender = json.loads(read.stdout.strip().splitlines()[-1])
+    return json.loads(read.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("name", ["s000000", "s000001"])
+def test_keypoints_are_the_posed_bones_projected_by_blenders_camera(run, name):
+    """Every labelled keypoint within 0.5 px of its bone's head (or leaf tail) in the posed rig read
+    back from the saved scene and projected by Blender's own camera; the 3D keypoint is that point.
+    s000001 is motion-blurred (camera and an individual moving): its labels are the shutter's middle."""
+    model, out, _ = run
+    rec = _records(out)[name]
+    blender = _readback(out, name)
     assert len(blender) == len(rec["instances"]) >= 1
     labelled = 0
     for inst in rec["instances"]:
@@ -115,6 +127,41 @@ def test_keypoints_are_the_posed_bones_projected_by_blenders_camera(run):
         assert err.max() < 0.5, err.max()
         labelled += len(err)
     assert labelled > 20
+
+
+MOTION = r"""
+import json, sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+sc = bpy.context.scene
+out = {"blur": sc.render.use_motion_blur, "shutter": sc.render.motion_blur_shutter, "frame": sc.frame_current,
+       "bodies": {}}
+for sub in (0.5, 1.0, 1.5):  # the shutter opens half a frame before the labelled frame and closes half after
+    sc.frame_set(int(sub), subframe=sub - int(sub))
+    for o in bpy.data.objects:
+        if o.name.startswith("scant_individual_"):
+            out["bodies"].setdefault(o.name, []).append(list(o.matrix_world.translation))
+print(json.dumps(out))
+"""
+
+
+def test_moving_individual_is_blurred_across_the_shutter(run):
+    """The walking individual's body moves MOVE's shift along its heading while the shutter is open
+    (frames 0.5 to 1.5, motion blur on) and is where its labels put it at the middle; the other stands
+    still; both motions are recorded with the sample."""
+    _, out, _ = run
+    rec = _records(out)["s000001"]
+    moving, still = rec["params"]["individuals"]
+    assert moving["motion"] == MOVE and still["motion"] is None
+    got = _readback(out, "s000001", MOTION)
+    assert got["blur"] and got["shutter"] == 1.0 and got["frame"] == 1
+    h = np.radians(MOVE["heading_deg"])
+    first, second = (np.array(got["bodies"][f"scant_individual_{k}"]) for k in (1, 2))
+    np.testing.assert_allclose(first[2] - first[0], MOVE["shift_mm"] * np.array([np.cos(h), np.sin(h), 0.0]),
+                               atol=1e-5)
+    np.testing.assert_allclose(first[1], 0.5 * (first[0] + first[2]), atol=1e-5)  # the middle: the labels' pose
+    np.testing.assert_allclose(first[1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(second, 0.0, atol=1e-6)
 
 
 RAYCAST = r"""
@@ -189,19 +236,26 @@ def test_id_render_is_what_rays_through_the_pixel_centres_hit(run, tmp_path):
 
 
 def test_keypoint_hidden_behind_another_individual_is_occluded(run):
+    """In the constructed scene every keypoint of the individual behind that falls well inside the
+    front one's pixels in the ID render (its 3 x 3 neighbourhood all the front one's) is marked
+    hidden, and there are at least three; the front one's keypoints are seen on its own pixels. (Which
+    keypoints these are depends on the drawn poses, which the scene leaves as drawn.)"""
     _, out, _ = run
     rec = _records(out)["s000002"]
     assert rec["params"]["camera"]["azimuth_deg"] == 0.0  # the constructed scene was used
     import cv2
 
     ids = cv2.imread(str(out / "samples" / rec["ids"]), cv2.IMREAD_UNCHANGED)
-    names = rec["keypoint_names"]
     behind, front = rec["instances"][0], rec["instances"][1]
-    k = names.index("thorax")
-    x, y = behind["keypoints"][k]
-    assert behind["visibility"][k] == 1  # in the frame, hidden
-    assert ids[int(y), int(x)] == front["id"]  # and the renderer shows the front individual there
-    assert front["visibility"][k] == 2
+
+    def inside(x, y, who):
+        r, c = int(y), int(x)
+        return 1 <= r < H - 1 and 1 <= c < W - 1 and bool((ids[r - 1:r + 2, c - 1:c + 2] == who).all())
+
+    under = [v for (x, y), v in zip(behind["keypoints"], behind["visibility"]) if v and inside(x, y, front["id"])]
+    assert len(under) >= 3 and all(v == 1 for v in under), under  # in the frame, hidden
+    seen_front = [v for (x, y), v in zip(front["keypoints"], front["visibility"]) if inside(x, y, front["id"])]
+    assert seen_front.count(2) >= 5
 
 
 def test_coco_masks_boxes_and_areas_match_the_id_render(run):
@@ -287,7 +341,7 @@ def test_poses_stay_within_the_limits_and_mirror():
     bones = [{"name": b.name, "parent": b.parent, "head": b.head, "tail": b.tail, "limits": default_limits(b.name)}
              for b in skeleton_from_joints(joints)]
     rng = np.random.default_rng(0)
-    for mode in ("random", "symmetric", "gait"):
+    for mode in ("random", "symmetric"):
         for _ in range(20):
             pose = draw_pose(rng, bones, mode)
             for b in bones:
@@ -300,12 +354,147 @@ def test_poses_stay_within_the_limits_and_mirror():
     assert asym["leg_hind_right_tibia"] != asym["leg_hind_left_tibia"]
     # The limits are asymmetric where the joint is (a femur lifts further than it drops).
     assert default_limits("leg_front_left_femur")[3] != -default_limits("leg_front_left_femur")[2]
-    rig = {"length_mm": L, "bones": bones}
+    rig = {"length_mm": L, "bones": bones, "gaits": {"tripod": None, "wave": None}}  # (gaits: their own test)
     assert draw_sample(5, rig) == draw_sample(5, rig) != draw_sample(6, rig)
     kp = rig_keypoints(bones)
     names = [k["name"] for k in kp["keypoints"]]
     assert "abdomen" not in names and "thorax" in names  # the abdomen starts at the thorax's head
     assert "leg_front_left_tarsus_tip" in names and len(names) == len(set(names))
+
+
+def test_gait_pose_is_a_tripod_walk_within_the_joint_limits():
+    """The gait mode's poses are moments of scant_core.kinematics' tripod walk: at every phase three
+    feet (front and hind of one side, middle of the other) stand on the ground and the other three are
+    lifted or landing; every joint's angles lie within the rig's limits; the rotations the worker
+    applies are those angles; a sample drawn in gait mode records its gait and phase."""
+    from scant_core.kinematics.gait import find_legs
+    from scant_core.kinematics.skeleton import axis_angle, euler_xyz
+    from scant_core.postprocess.rig import skeleton_from_joints
+    from scant_core.synthdata.randomize import GAIT_FRAMES, gait_cycle, solve_gaits
+    from scant_core.synthetic.specimen import make_arthropod
+
+    joints = make_arthropod(L, seed=0, wings=False).info["joints"]
+    bones = [{"name": b.name, "parent": b.parent, "head": list(b.head), "tail": list(b.tail),
+              "limits": default_limits(b.name)} for b in skeleton_from_joints(joints)]
+    cycle = gait_cycle(bones, "tripod")
+    sk = cycle.skeleton
+    legs, _, _ = find_legs(sk)
+    feet = [leg.bones[-1] for leg in legs]
+    ground = sk.pose(np.zeros((len(sk.names), 3)))[2][feet, 2].min()
+    leg_length = np.mean([sk.lengths[leg.bones].sum() for leg in legs])
+    lifted_any = 0
+    for phase in np.arange(GAIT_FRAMES) / GAIT_FRAMES:
+        e = cycle.euler_deg(phase)
+        for i, b in enumerate(bones):
+            f0, f1, u0, u1 = b["limits"]
+            assert u0 - 1e-9 <= e[i, 0] <= u1 + 1e-9 and f0 - 1e-9 <= e[i, 2] <= f1 + 1e-9
+            assert abs(e[i, 1]) < 1e-9  # no twist
+        height = (sk.pose(np.radians(e))[2][feet, 2] - ground) / leg_length
+        down = np.abs(height) < 0.01
+        assert down.sum() >= 3, (phase, height)
+        tripods = {(leg.rank + leg.side) % 2 for leg, d in zip(legs, down) if not d}
+        assert len(tripods) <= 1  # what is off the ground is one tripod
+        lifted_any += int(height.max() > 0.05)
+        # The worker's rotation vectors are the same turns, seen in the rest orientation.
+        for i, (name, rv) in enumerate(cycle.pose(phase).items()):
+            angle = np.linalg.norm(rv)
+            W = axis_angle(np.asarray(rv) / angle, np.radians(angle)) if angle > 1e-9 else np.eye(3)
+            # (2e-4: the kinematics' rest frames, made as Blender makes them, are orthonormal to 6e-5.)
+            np.testing.assert_allclose(W, sk.rest[i] @ euler_xyz(np.radians(e[i])) @ sk.rest[i].T, atol=2e-4)
+    assert lifted_any >= GAIT_FRAMES // 2  # the swing legs leave the ground through most of the cycle
+    rig = {"length_mm": L, "bones": bones, "gaits": {"tripod": np.asarray(cycle.angles).tolist(), "wave": None}}
+    assert solve_gaits(bones)["tripod"] == np.round(cycle.angles, 6).tolist()  # (cached: no second solve)
+    drawn = draw_sample(3, rig, {"pose_mode": "gait"})
+    for ind in drawn["individuals"]:
+        # The wave gait is marked unavailable in this rig description: those fall back to a random pose.
+        if ind["pose_mode"] == "gait":
+            assert ind["gait"]["kind"] == "tripod" and 0.0 <= ind["gait"]["phase"] < 1.0
+            assert ind["pose"] == cycle.pose(ind["gait"]["phase"])
+        else:
+            assert ind["pose_mode"] == "random" and ind["gait"] is None
+
+
+PLACE_LANDMARKS = r"""
+import sys
+sys.path.insert(0, sys.argv[3])
+import bpy
+from blender_addon.postprocess.landmarks import place_landmarks
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+placed = place_landmarks(bpy.data.objects["scant_specimen"], "insect")
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
+print(len(placed))
+"""
+
+EMPTIES = r"""
+import json, sys
+import bpy
+from bpy_extras.object_utils import world_to_camera_view
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+sc = bpy.context.scene
+W, H = sc.render.resolution_x, sc.render.resolution_y
+out = {}
+for e in bpy.data.objects:
+    if e.type == "EMPTY" and "scant_landmark" in e and "scant_individual" in e:
+        u = world_to_camera_view(sc, sc.camera, e.matrix_world.translation)
+        out.setdefault(str(e["scant_individual"]), {})[e["scant_landmark"]] = [u.x * W, (1 - u.y) * H]
+print(json.dumps(out))
+"""
+
+
+def test_named_landmarks_are_keypoints_in_every_format(run, tmp_path):
+    """A specimen .blend with the add-on's landmarks (Place Landmarks: empties on the bones) gives
+    every landmark as a keypoint: within 0.5 px of the empty Blender carried into the pose, projected
+    by Blender's camera; seen ones on their individual's pixels, those on the far side marked hidden;
+    in COCO's category, YOLO's pose shape and DeepLabCut's bodyparts."""
+    import cv2
+
+    _, out, _ = run
+    prepared = next((out / "models").glob("*-*[0-9a-f].blend"))
+    blend = tmp_path / "landmarked.blend"
+    placed = subprocess.run([sys.executable, "-c", PLACE_LANDMARKS, str(prepared), str(blend),
+                             str(Path(__file__).resolve().parents[1])], capture_output=True, text=True, timeout=180)
+    assert placed.returncode == 0, placed.stderr[-2000:]
+    n_landmarks = int(placed.stdout.strip().splitlines()[-1])
+    assert n_landmarks >= 20
+    view = {"individuals": [{"position": [0.0, 0.0], "yaw_deg": 20.0, "scale": 1.0, "motion": None}],
+            "camera": {"azimuth_deg": 120.0, "elevation_deg": 55.0, "roll_deg": 0.0, "lens_mm": 50.0,
+                       "distance_mm": 3 * L, "target": [0.0, 0.0, 2.0], "dof_fstop": None},
+            "clutter": [], "motion_blur": None}
+    lm = tmp_path / "lm"
+    res = generate([blend], _options(lm, n=1, samples=2, keep_blend=("s000000",), overrides={"s000000": view}))
+    assert not res.failed, res.failed
+    rec = _records(lm)["s000000"]
+    names = rec["keypoint_names"]
+    rig_joints = _records(out)["s000000"]["keypoint_names"]
+    assert names[:len(rig_joints)] == rig_joints and len(names) == len(rig_joints) + n_landmarks
+    empties = _readback(lm, "s000000", EMPTIES)["1"]
+    assert len(empties) == n_landmarks
+    inst = rec["instances"][0]
+    ids = cv2.imread(str(lm / "samples" / rec["ids"]), cv2.IMREAD_UNCHANGED)
+    seen = hidden = on_pixels = 0
+    for name, (x, y), v in zip(names, inst["keypoints"], inst["visibility"]):
+        if name not in empties:
+            continue
+        if v:
+            assert np.hypot(x - empties[name][0], y - empties[name][1]) < 0.5, name
+        if v == 2:
+            seen += 1
+            near = ids[max(0, int(y) - 2):int(y) + 3, max(0, int(x) - 2):int(x) + 3]
+            on_pixels += (near == inst["id"]).any()
+        hidden += v == 1
+    assert seen >= 10 and hidden >= 1, (seen, hidden)
+    # Seen landmarks lie on their individual's pixels (within 2 px: a leg's tip is thinner than a pixel
+    # here, and the ID pass samples pixel centres).
+    assert on_pixels >= 0.85 * seen, (on_pixels, seen)
+    from pycocotools.coco import COCO
+
+    cat = COCO(str(lm / "coco" / "annotations" / "instances_train.json")).loadCats(1)[0]
+    assert cat["keypoints"] == names and "head_apex" in names
+    import yaml
+
+    assert yaml.safe_load((lm / "yolo" / "pose" / "data.yaml").read_text())["kpt_shape"] == [len(names), 3]
+    csv = next((lm / "dlc").rglob("CollectedData_*.csv")).read_text().splitlines()
+    assert "head_apex" in csv[2].split(",")
 
 
 def test_bad_input_is_one_line(tmp_path):
@@ -326,6 +515,9 @@ def test_addon_operator_renders_the_rig_in_this_file(tmp_path):
     try:
         assert hasattr(bpy.types, "SCANT_OT_synth_data") and hasattr(bpy.types, "VIEW3D_PT_scant_synthdata")
         sc = bpy.context.scene
+        # Nothing rigged yet: the operator is unavailable (greyed out), not an error on click.
+        assert not any(o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers) for o in sc.objects)
+        assert not bpy.ops.scant.synth_data.poll()
         arm = bpy.data.objects.new("toy rig", bpy.data.armatures.new("toy rig"))
         sc.collection.objects.link(arm)
         made.append(arm)
@@ -350,9 +542,13 @@ def test_addon_operator_renders_the_rig_in_this_file(tmp_path):
         obj.parent = arm
         bpy.context.view_layer.objects.active = obj
         out = tmp_path / "from_blender"
-        assert bpy.ops.scant.synth_data(out=str(out), n=1, size=64, samples=1, wait=True) == {"FINISHED"}
+        assert bpy.ops.scant.synth_data.poll()
+        assert bpy.ops.scant.synth_data(out=str(out), n=1, size=64, samples=1, pose="symmetric", max_individuals=1,
+                                        wait=True) == {"FINISHED"}
         rec = json.loads((out / "samples" / "s000000.json").read_text())
         assert rec["keypoint_names"] == ["thorax", "leg_left_femur", "leg_left_femur_tip"]
+        # The dialog's choices reach the run.
+        assert [i["pose_mode"] for i in rec["params"]["individuals"]] == ["symmetric"]
         assert (out / "coco" / "annotations").is_dir() and (out / "report" / "contact_sheet.jpg").is_file()
     finally:
         for o in made:

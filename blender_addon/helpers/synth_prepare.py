@@ -3,8 +3,9 @@
 A project folder (its ground-truth joints rig the reconstructed model, or the ground-truth mesh) or a
 .blend with a mesh bound to an armature becomes one armature ``scant_rig`` (every pose bone with its
 ``scant_limits_deg``) and one mesh ``scant_specimen`` bound to it, with a face attribute ``scant_bone``
-and colour-jitter nodes on its materials; the description lists the bones, keypoints, skeleton and
-body length. Run through ``synth_render.py prepare JOB.json``.
+and colour-jitter nodes on its materials, and the specimen's landmark empties (``scant_landmark_<i>``,
+on their bones) where the add-on placed any; the description lists the bones, keypoints (joints,
+then named landmarks), skeleton, body length and one solved cycle of each walking gait. Run through ``synth_render.py prepare JOB.json``.
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import numpy as np
 
 from blender_addon.postprocess.rig import build_armature
 from scant_core.project import ProjectPaths
-from scant_core.synthdata.randomize import default_limits
-from scant_core.synthdata.rigkeys import rig_keypoints
+from scant_core.synthdata.randomize import default_limits, solve_gaits
+from scant_core.synthdata.rigkeys import rig_keypoints, with_landmarks
 
 
 class WorkerError(RuntimeError):
@@ -187,14 +188,30 @@ def _from_blend(path: Path):
         raise WorkerError(f"{path}: no mesh bound to an armature (rig the specimen in the add-on, then save)")
     mesh = next((o for o in meshes if o.get("scant_synth_source")), meshes[0])
     _drop_pin(mesh)
+    landmarks = _landmarks(arm, mesh)
     for o in list(bpy.data.objects):
-        if o not in (arm, mesh):
+        if o not in (arm, mesh) and o not in landmarks:
             bpy.data.objects.remove(o)
     if mesh.parent != arm:  # the copies move with their armature: parent it, keeping where it is
         world = mesh.matrix_world.copy()
         mesh.parent = arm
         mesh.matrix_world = world
     return arm, mesh, path.stem, None
+
+
+def _landmarks(arm, mesh) -> list:
+    """The landmarks the add-on's landmark tool placed on this specimen: empties named by their
+    ``scant_landmark`` property and parented to a bone of ``arm`` (in their placing order). They stay
+    in the prepared file, renamed ``scant_landmark_<i>``: the worker copies them onto every individual,
+    so that Blender's own bone parenting carries them into each pose."""
+    found = [o for o in bpy.data.objects if o.type == "EMPTY" and "scant_landmark" in o and o.parent == arm
+             and o.parent_type == "BONE" and o.parent_bone in arm.data.bones
+             and o.get("scant_specimen") in (None, mesh.name)]
+    found.sort(key=lambda o: (int(o.get("scant_order", 0)), o.name))
+    for i, o in enumerate(found):
+        o.name = f"scant_landmark_{i}"
+        o.hide_render = True
+    return found
 
 
 def _face_bones(mesh, bone_names: list[str]) -> np.ndarray:
@@ -225,6 +242,9 @@ def prepare(job: dict) -> None:
         arm, mesh, name, length = _from_blend(src)
     else:
         raise WorkerError(f"{src}: not a project folder or a .blend file")
+    landmarks = [{"name": str(o["scant_landmark"]), "bone": o.parent_bone, "object": o.name}
+                 for o in sorted((o for o in bpy.data.objects if o.name.startswith("scant_landmark_")
+                                  and o.parent == arm), key=lambda o: int(o.name.rsplit("_", 1)[1]))]
     arm.name, mesh.name = "scant_rig", "scant_specimen"
     M = arm.matrix_world
     bones = []
@@ -247,6 +267,8 @@ def prepare(job: dict) -> None:
     v = v @ Mm[:3, :3].T + Mm[:3, 3]
     extent = v.max(0) - v.min(0)
     meta = {"name": name, "length_mm": length or float(max(extent[:2])), "bones": bones,
-            "rest_centre": [float(x) for x in (v.max(0) + v.min(0)) / 2], **rig_keypoints(bones)}
+            "rest_centre": [float(x) for x in (v.max(0) + v.min(0)) / 2],
+            **with_landmarks(rig_keypoints(bones), landmarks),
+            "gaits": solve_gaits(bones)}  # the walks for the gait poses, solved once per model
     bpy.ops.wm.save_as_mainfile(filepath=str(job["blend"]), compress=True)
     Path(job["meta"]).write_text(json.dumps(meta, indent=1))

@@ -65,8 +65,37 @@ def _direction(el_deg, az_deg):
     return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
 
+def _linear_keys(obj) -> None:
+    """Make ``obj``'s keys linear (Python's keyframe_insert makes Bezier keys whatever the preference):
+    a steady motion, so the middle of the shutter is the middle of the motion."""
+    from bpy_extras import anim_utils
+
+    ad = obj.animation_data
+    for fc in anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot).fcurves:
+        for key in fc.keyframe_points:
+            key.interpolation = "LINEAR"
+
+
 def _to_matrix(a) -> Matrix:
     return Matrix([list(map(float, row)) for row in np.asarray(a)])
+
+
+def _eevee_settings(sc, samples: int) -> None:
+    """EEVEE for training pictures on a CPU (Mesa's software GL, llvmpipe, is what headless Blender gets
+    without a GPU): each temporal sample costs ~8 CPU seconds at 1024 x 1024 there, so one by default
+    (the sensor noise hides the aliasing it leaves); no ray tracing and no horizon-scan GI (a matte
+    scene: the light probes' reflections suffice), and coarser, untraced soft shadows (about 3 of those
+    8 seconds are the sun's virtual shadow map)."""
+    e = sc.eevee
+    e.taa_render_samples = max(1, samples)
+    e.use_raytracing = False
+    e.use_fast_gi = False
+    e.use_shadows = True
+    e.shadow_resolution_scale = 0.5
+    e.shadow_ray_count = 1
+    e.shadow_step_count = 2
+    e.shadow_pool_size = "64"
+    e.use_volumetric_shadows = False
 
 
 class Renderer:
@@ -110,8 +139,9 @@ class Renderer:
         sc.cycles.use_light_tree = False  # two or three lights: the tree costs more than it saves
         sc.cycles.transmission_bounces = sc.cycles.volume_bounces = sc.cycles.transparent_max_bounces = 0
         sc.cycles.caustics_reflective = sc.cycles.caustics_refractive = False
-        if hasattr(sc, "eevee"):
-            sc.eevee.taa_render_samples = int(job.get("samples", 16))
+        _eevee_settings(sc, int(job.get("samples", 1)))
+        r.use_compositing = r.use_sequencer = False  # nothing to composite: the picture is the render
+        r.image_settings.compression = 0  # the colour render is a temporary file, read back at once
         cam_data = bpy.data.cameras.new("scant_camera")
         cam_data.sensor_fit = "HORIZONTAL"
         self.camera = bpy.data.objects.new("scant_camera", cam_data)
@@ -120,6 +150,11 @@ class Renderer:
         self.world = bpy.data.worlds.new("scant_world")
         sc.world = self.world
         self.black = bpy.data.worlds.new("scant_black")
+        for w in (self.world, self.black):
+            # EEVEE re-bakes the world's reflection probe whenever the world changes (every sample):
+            # at the default 1024 that costs 3 CPU seconds a 1024-px frame on software GL, at 128 nothing
+            # visible (a matte ground and a sky of one colour or a blurred HDRI).
+            w.probe_resolution = "128"
         self.black.node_tree.nodes["Background"].inputs["Color"].default_value = (0, 0, 0, 1)
         # The flat ID material: emission = object pass index / 255 * ID_STEP, read back exactly.
         idm = bpy.data.materials.new("scant_ids")
@@ -180,9 +215,20 @@ class Renderer:
         for m in mesh.modifiers:
             if m.type == "ARMATURE":
                 m.object = arm
+        to_arm = self.rig.matrix_world.to_3x3().normalized().inverted()
         for b in self.meta["bones"]:
             pb = arm.pose.bones[b["name"]]
-            fwd, up = ind["pose"].get(b["name"], (0.0, 0.0))
+            turn = ind["pose"].get(b["name"], (0.0, 0.0))
+            rest = arm.data.bones[b["name"]].matrix_local.to_3x3()
+            pb.rotation_mode = "QUATERNION"
+            if len(turn) == 3:
+                # A gait's turn: a rotation vector (degrees) in the rest orientation of the world.
+                axis = Vector(turn)
+                angle = axis.length
+                q_arm = Quaternion(to_arm @ axis.normalized(), math.radians(angle)) if angle > 1e-9 else Quaternion()
+                pb.rotation_quaternion = (rest.inverted() @ q_arm.to_matrix() @ rest).to_quaternion()
+                continue
+            fwd, up = turn
             d = np.asarray(b["tail"]) - np.asarray(b["head"])
             d /= np.linalg.norm(d)
             # Anatomical axes in the rest frame: "forward" about the vertical (sign by side, so the
@@ -191,11 +237,8 @@ class Renderer:
             across = np.cross(d, [0, 0, 1.0])
             up_axis = Vector(across / np.linalg.norm(across)) if np.linalg.norm(across) > 1e-6 else Vector((1, 0, 0))
             # The axes are in world coordinates (the meta's bones are); the pose works in the armature's.
-            to_arm = self.rig.matrix_world.to_3x3().normalized().inverted()
             fwd_axis, up_axis = to_arm @ fwd_axis, to_arm @ up_axis
             q_arm = Quaternion(up_axis, math.radians(up)) @ Quaternion(fwd_axis, math.radians(fwd))
-            rest = arm.data.bones[b["name"]].matrix_local.to_3x3()
-            pb.rotation_mode = "QUATERNION"
             pb.rotation_quaternion = (rest.inverted() @ q_arm.to_matrix() @ rest).to_quaternion()
         # Place: scale and yaw about the rest centre, then down onto the ground (z = 0).
         rc = np.asarray(self.meta["rest_centre"])
@@ -208,6 +251,14 @@ class Renderer:
         bpy.context.view_layer.update()
         v = self._posed(mesh)
         arm.matrix_world = Matrix.Translation((0, 0, -float(v[:, 2].min()))) @ arm.matrix_world
+        # The named landmarks: copies of the prepared file's empties on this individual's bones.
+        arm["scant_landmarks"] = {}
+        for kp in self.meta["keypoints"]:
+            if kp["end"] == "landmark":
+                e = self._new(bpy.data.objects[kp["object"]].copy())
+                e.parent = arm  # (bone parenting and the parent inverse come with the copy)
+                e["scant_individual"] = k
+                arm["scant_landmarks"][kp["name"]] = e.name
         bpy.context.view_layer.update()
         # What is rendered is the posed mesh baked into world coordinates: exactly the geometry the
         # labels' ray casts see, and nothing left for a renderer to re-evaluate between the passes.
@@ -215,6 +266,16 @@ class Renderer:
         body.data.vertices.foreach_set("co", self._posed(mesh).ravel())
         body.data.update()
         body.pass_index = k
+        motion = ind.get("motion")
+        if motion:
+            # Walking across the shutter (open from frame 0.5 to 1.5): at the labels' place on frame 1,
+            # shift_mm further along the heading by the time it closes (linear keys: steady speed).
+            h = math.radians(motion["heading_deg"])
+            step = Vector((math.cos(h), math.sin(h), 0.0)) * float(motion["shift_mm"])
+            for frame, f in ((0, -1.0), (2, 1.0), (1, 0.0)):
+                body.location = f * step
+                body.keyframe_insert("location", frame=frame)
+            _linear_keys(body)
         c = ind["colour"]
         body["scant_hue"], body["scant_saturation"] = 0.5 + c["hue"], c["saturation"]
         body["scant_value"], body["scant_contrast"] = c["value"], c["contrast"]
@@ -408,7 +469,7 @@ class Renderer:
             sc.render.use_motion_blur = blur
 
     def sample(self, item: dict, out: Path) -> dict:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         self.made = []
         params = merge_override(draw_sample(item["seed"], self.meta, self.job.get("options")), item.get("override"))
         L = float(self.meta["length_mm"])
@@ -428,6 +489,7 @@ class Renderer:
             cd.dof.aperture_fstop = c["dof_fstop"]
             cd.dof.focus_distance = float(np.linalg.norm(np.asarray(c["target"]) - C))
         shake = params.get("motion_blur")
+        moving = any(ind.get("motion") for ind in params["individuals"])
         self.scene.render.use_motion_blur = False
         if shake:
             # Keyframes at frames 0, 1, 2 with the camera at the labels' pose on frame 1: the shutter
@@ -437,6 +499,8 @@ class Renderer:
             for frame, k in ((0, -1.0), (2, 1.0), (1, 0.0)):
                 self.camera.location = Vector(C + k * step)
                 self.camera.keyframe_insert("location", frame=frame)
+            _linear_keys(self.camera)
+        if shake or moving:
             self.scene.frame_set(1)
             self.scene.render.use_motion_blur = True
             self.scene.render.motion_blur_shutter = 1.0
@@ -486,6 +550,7 @@ class Renderer:
                   "camera": {"K": K.tolist(), "R": R.tolist(), "t": t.tolist()}, "instances": instances,
                   "params": params, "engine": self.job.get("engine", "cycles"),
                   "seconds": round(time.perf_counter() - t0, 3),
+                  "cpu_seconds": round(time.process_time() - cpu0, 3),  # all of this process's threads (GL's too)
                   "timing": {k: round(v, 3) for k, v in timing.items()}}
         self.camera.animation_data_clear()
         for obj in self.made:
@@ -509,9 +574,12 @@ class Renderer:
             scale = float(np.cbrt(abs(np.linalg.det(M[:3, :3]))))
             pts, flags = [], []
             for kp in self.meta["keypoints"]:
-                pb = arm.pose.bones[kp["bone"]]
-                local = pb.head if kp["end"] == "head" else pb.tail
-                p = M[:3, :3] @ np.array(local) + M[:3, 3]
+                if kp["end"] == "landmark":  # where Blender's bone parenting carried the empty
+                    p = np.array(bpy.data.objects[arm["scant_landmarks"][kp["name"]]].matrix_world.translation)
+                else:
+                    pb = arm.pose.bones[kp["bone"]]
+                    local = pb.head if kp["end"] == "head" else pb.tail
+                    p = M[:3, :3] @ np.array(local) + M[:3, 3]
                 pts.append(p)
                 pc = R @ p + t
                 uv = (K @ pc)[:2] / pc[2] if pc[2] > 0 else np.array([np.nan, np.nan])
@@ -526,10 +594,15 @@ class Renderer:
                     if loc is not None and (hit is None or h < hit[0]):
                         hit = (h, who, face)
                 joint = {bone_index[b] for b in self.meta["joint_bones"][kp["name"]]}
-                # Seen: nothing in front, or the first surface is this individual's at a bone meeting
-                # there, within a tenth of a body length (the cuticle over the joint).
-                seen = hit is None or (hit[1] == k and int(self.face_bone[hit[2]]) in joint
-                                       and dist - hit[0] <= 0.1 * L * scale)
+                if kp["end"] == "landmark":
+                    # On the surface: seen where the first surface is this individual's, at the landmark
+                    # (within 2 % of a body length: the skinned surface near a joint bends a little off it).
+                    seen = hit is None or (hit[1] == k and dist - hit[0] <= 0.02 * L * scale)
+                else:
+                    # Seen: nothing in front, or the first surface is this individual's at a bone meeting
+                    # there, within a tenth of a body length (the cuticle over the joint).
+                    seen = hit is None or (hit[1] == k and int(self.face_bone[hit[2]]) in joint
+                                           and dist - hit[0] <= 0.1 * L * scale)
                 flags.append(2 if seen else 1)
             pts = np.array(pts)
             pc = pts @ R.T + t

@@ -36,14 +36,33 @@ class SCANT_OT_synth_data(ScantOperator, bpy.types.Operator):
         "seed": bpy.props.IntProperty(name="Seed", default=0, min=0),
         "engine": bpy.props.EnumProperty(name="Engine", items=[("cycles", "Cycles", "CPU path tracing"),
                                                               ("eevee", "EEVEE", "rasteriser (slow without a GPU)")]),
-        "samples": bpy.props.IntProperty(name="Render samples", default=8, min=1),
+        "samples": bpy.props.IntProperty(name="Render samples", default=0, min=0,
+                                         description="0: the engine's default (Cycles 8, EEVEE 1)"),
+        "pose": bpy.props.EnumProperty(name="Poses", items=[
+            ("mixed", "Mixed", "one of the others per individual"),
+            ("random", "Random", "every joint on its own, within its limits"),
+            ("symmetric", "Symmetric", "right joints mirror the left"),
+            ("gait", "Walking", "a moment of a tripod or wave gait")]),
+        "max_individuals": bpy.props.IntProperty(name="Individuals (max)", default=3, min=1, max=15),
+        "camera_shake": bpy.props.FloatProperty(name="Camera shake", default=0.2, min=0.0, max=1.0,
+                                                subtype="FACTOR", description="share of samples with camera shake"),
+        "animal_motion": bpy.props.FloatProperty(name="Animal motion", default=0.15, min=0.0, max=1.0,
+                                                 subtype="FACTOR",
+                                                 description="share of individuals moving while the shutter is open"),
         "wait": bpy.props.BoolProperty(name="Wait", default=False, options={"HIDDEN"},
                                        description="block until done (scripts and tests)"),
     }
 
     @classmethod
     def poll(cls, context):
-        return context.mode == "OBJECT" and _bound_mesh(context) is not None
+        # Greyed out with the reason (poll_message_set) rather than failing on click.
+        if context.mode != "OBJECT":
+            cls.poll_message_set("switch to Object Mode")
+            return False
+        if _bound_mesh(context) is None:
+            cls.poll_message_set("no mesh bound to an armature: rig the specimen first (Rig panel)")
+            return False
+        return True
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self)
@@ -64,7 +83,9 @@ class SCANT_OT_synth_data(ScantOperator, bpy.types.Operator):
             del chosen["scant_synth_source"]
         cmd = [sys.executable, "-m", "scant_core.cli", "synth-data", str(source), "--n", str(self.n),
                "--out", str(out), "--size", f"{self.size}x{self.size}", "--seed", str(self.seed),
-               "--engine", self.engine, "--samples", str(self.samples)]
+               "--engine", self.engine, "--samples", str(self.samples), "--pose", self.pose,
+               "--max-individuals", str(self.max_individuals), "--camera-shake", str(self.camera_shake),
+               "--animal-motion", str(self.animal_motion)]
         log = open(out / "synth-data.log", "w")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=str(out))
         RUNNING[str(out)] = proc

@@ -21,6 +21,7 @@ def cmd_synth_data(args) -> int:
                             workers=args.workers, scheduler=args.scheduler, per_task=args.per_task,
                             threads=args.threads, image_format=args.image_format,
                             max_individuals=args.max_individuals, pose_mode=args.pose, mesh=args.mesh,
+                            camera_shake=args.camera_shake, animal_motion=args.animal_motion,
                             passes=tuple(x.strip() for x in args.passes.split(",") if x.strip()))
         opts.check()  # bad options and models fail in one line before the progress bar starts
         for m in args.models:
@@ -60,7 +61,8 @@ def add_parsers(sub) -> None:
     sd.add_argument("--seed", type=int, default=0, help="data-set seed: the same seed gives the same samples")
     sd.add_argument("--engine", choices=("eevee", "cycles"), default="cycles",
                     help="renderer for the pictures (the masks always come from a flat Cycles pass)")
-    sd.add_argument("--samples", type=int, default=8, help="render samples per pixel (default 8)")
+    sd.add_argument("--samples", type=int, default=None, help="render samples per pixel (default: 8 with "
+                    "Cycles, 1 with EEVEE)")
     sd.add_argument("--backgrounds", type=Path, help="folder of ground images (.jpg, .png) and HDRIs (.hdr, .exr) "
                     "drawn from for three samples in four")
     sd.add_argument("--workers", type=int, default=1, help="worker processes of the local cluster (default 1: "
@@ -72,6 +74,10 @@ def add_parsers(sub) -> None:
     sd.add_argument("--max-individuals", type=int, default=3, help="individuals per image, 1 to this (default 3)")
     sd.add_argument("--pose", choices=("mixed", "random", "symmetric", "gait"), default="mixed",
                     help="pose mode (default mixed: one of the others per individual)")
+    sd.add_argument("--camera-shake", type=float, default=0.2, help="probability of camera shake (motion "
+                    "blur) in a sample (default 0.2)")
+    sd.add_argument("--animal-motion", type=float, default=0.15, help="probability that an individual moves "
+                    "while the shutter is open (motion blur; labels at the shutter's middle; default 0.15)")
     sd.add_argument("--mesh", choices=("model", "truth"), default="model", help="for project folders: the "
                     "reconstructed model/specimen.obj where there is one (default), or the ground-truth mesh")
     sd.add_argument("--passes", default="", help="extra exact passes, comma-separated: depth (camera-frame z, mm), "

@@ -58,7 +58,7 @@ class SynthOptions:
     height: int = 1024
     seed: int = 0
     engine: str = "cycles"
-    samples: int = 8  # render samples per pixel (Cycles) / temporal samples (EEVEE)
+    samples: int | None = None  # render samples per pixel (Cycles) / temporal samples (EEVEE); None: the engine's
     backgrounds: Path | None = None
     workers: int = 1
     scheduler: str | None = None
@@ -68,6 +68,8 @@ class SynthOptions:
     jpeg_quality: int = 90
     max_individuals: int = 3
     pose_mode: str = "mixed"
+    camera_shake: float = 0.2  # probability of camera shake (motion blur) in a sample
+    animal_motion: float = 0.15  # probability that an individual moves while the shutter is open
     mesh: str = "model"  # project folders: the reconstructed model, or "truth"
     val_every: int = 10  # every val_every-th sample goes to the val split (0: none)
     sheet: int = 16  # samples on the contact sheet
@@ -83,10 +85,15 @@ class SynthOptions:
             raise SynthError(f"--formats: {', '.join(bad)} unknown; choose from {', '.join(FORMATS)}")
         if self.engine not in ENGINES:
             raise SynthError(f"--engine {self.engine}: choose eevee or cycles")
+        if self.samples is not None and self.samples < 0:
+            raise SynthError(f"--samples {self.samples}: at least 1 (or 0 for the engine's default)")
         if self.width < 16 or self.height < 16:
             raise SynthError(f"--size {self.width}x{self.height}: at least 16x16")
         if self.pose_mode not in POSE_MODES:
             raise SynthError(f"--pose {self.pose_mode}: choose from {', '.join(POSE_MODES)}")
+        for flag, p in (("--camera-shake", self.camera_shake), ("--animal-motion", self.animal_motion)):
+            if not 0.0 <= p <= 1.0:
+                raise SynthError(f"{flag} {p}: a probability, between 0 and 1")
         bad = [p for p in self.passes if p not in ("depth", "normal")]
         if bad:
             raise SynthError(f"--passes: {', '.join(bad)} unknown; choose from depth, normal")
@@ -116,6 +123,16 @@ class SynthResult:
         return d
 
 
+# Render samples when none are asked for: Cycles' noise needs a few; EEVEE's one temporal sample is a
+# whole frame on software GL (~8 CPU s at 1024 x 1024) and looks like more (benchmarks/synth_data.py).
+DEFAULT_SAMPLES = {"cycles": 8, "eevee": 1}
+
+
+def render_samples(engine: str, samples: int | None) -> int:
+    """The render samples a run uses: ``samples``, or the engine's default where it is None or 0."""
+    return int(samples) if samples else DEFAULT_SAMPLES[engine]
+
+
 def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -134,7 +151,9 @@ def _file_digest(h, path: Path) -> None:
 def _code_digest() -> str:
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
-    for p in (WORKER, here / "randomize.py", here / "rigkeys.py"):
+    kin = here.parent / "kinematics"  # the gait poses are solved by its walk
+    for p in (WORKER, WORKER.parent / "synth_prepare.py", here / "randomize.py", here / "rigkeys.py",
+              kin / "gait.py", kin / "ik.py", kin / "skeleton.py"):
         _file_digest(h, p)
     return h.hexdigest()[:16]
 
@@ -320,10 +339,12 @@ def generate(models: list[Path], options: SynthOptions, progress=None) -> SynthR
             else "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in m.name)
         plan.append({"model": str(m), "digest": digest, "blend": str(models_dir / f"{stem}-{digest}.blend"),
                      "meta": str(models_dir / f"{stem}-{digest}.json")})
-    render_opts = {"width": o.width, "height": o.height, "engine": o.engine, "samples": o.samples,
+    render_opts = {"width": o.width, "height": o.height, "engine": o.engine,
+                   "samples": render_samples(o.engine, o.samples),
                    "image_format": o.image_format, "jpeg_quality": o.jpeg_quality, "passes": list(o.passes),
                    "options": {"max_individuals": o.max_individuals, "pose_mode": o.pose_mode,
-                               "backgrounds": backgrounds}}
+                               "backgrounds": backgrounds, "motion_blur": o.camera_shake,
+                               "animal_motion": o.animal_motion}}
     bg_stamp = [(b, os.path.getsize(b)) for b in backgrounds]
     names = [f"s{i:06d}" for i in range(o.n)]
     items: dict[int, list[dict]] = {}

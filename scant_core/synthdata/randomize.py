@@ -11,8 +11,13 @@ tail moving up), each within ``[min, max]`` (asymmetric where the joint is: a fe
 than it drops). The limits live on the rig (the pose bone's custom property ``scant_limits_deg``,
 ``[forward_min, forward_max, up_min, up_max]``, editable in Blender); :func:`default_limits` fills
 in bones that have none. Poses: ``random`` (every bone independently, so left and right differ),
-``symmetric`` (a right bone copies its left mirror), ``gait`` (an alternating-tripod walking step
-at a random phase) or ``mixed`` (one of the three per individual).
+``symmetric`` (a right bone copies its left mirror), ``gait`` (one moment of a walk: a tripod or
+wave gait from ``scant_core.kinematics.gait`` at a random phase, its legs' joints solved by inverse
+kinematics so that the stance feet stand on the ground) or ``mixed`` (one of the three per individual).
+
+A pose maps each bone to ``[forward, up]`` degrees, or, for a gait, to a rotation vector ``[x, y, z]``
+(degrees, about axes in the rig's rest orientation: the bone's turn relative to its parent, as the
+walk solved it).
 """
 
 from __future__ import annotations
@@ -40,10 +45,6 @@ LIMITS_DEG: tuple[tuple[str, tuple[float, float, float, float]], ...] = (
     (r"", (-10.0, 10.0, -10.0, 10.0)),  # any other bone: a little play
 )
 
-# The alternating tripod of a walking insect: these legs swing together, the other three in antiphase.
-_TRIPOD_A = ("front_left", "middle_right", "hind_left")
-
-
 def default_limits(bone: str) -> list[float]:
     """``[forward_min, forward_max, up_min, up_max]`` (degrees) for a bone without limits on the rig."""
     for pattern, lim in LIMITS_DEG:
@@ -61,14 +62,99 @@ def _clip(value: float, lim) -> float:
     return float(min(max(value, lim[0]), lim[1]))
 
 
+GAIT_KINDS = ("tripod", "wave")
+GAIT_FRAMES = 12  # solved frames per gait cycle: the phases a gait pose is drawn from
+_GAITS: dict = {}  # (bones, kind) -> GaitCycle: one walk solved per rig and gait per process
+
+
+class GaitCycle:
+    """One cycle of a walk of a rig (``bones``: dicts with name, parent, head, tail, limits; parents first).
+
+    The joint limits the walk is solved within (``limits_deg``: bones x (X, Y, Z) x (min, max), Euler
+    XYZ in each bone's rest frame, roll 0) come from the rig's: a bone's X turn (about its across axis)
+    within the smaller of its ``up`` bounds, its Z turn (about its other axis, near the vertical for a
+    leg's sideways bones) within the smaller of its ``forward`` bounds, no twist; symmetric because the
+    axes' signs differ by side."""
+
+    def __init__(self, bones: list[dict], kind: str, angles=None):
+        from ..kinematics.gait import walk
+        from ..kinematics.skeleton import Skeleton
+
+        index = {b["name"]: i for i, b in enumerate(bones)}
+        self.skeleton = Skeleton([b["name"] for b in bones], [index[b["parent"]] if b.get("parent") else -1
+                                                              for b in bones],
+                                 [b["head"] for b in bones], [b["tail"] for b in bones])
+        lim = np.zeros((len(bones), 3, 2))
+        for i, b in enumerate(bones):
+            f0, f1, u0, u1 = b["limits"]
+            up, fwd = min(abs(u0), abs(u1)), min(abs(f0), abs(f1))
+            lim[i] = [[-up, up], [0.0, 0.0], [-fwd, fwd]]
+        self.limits_deg = lim
+        self.kind = kind
+        if angles is None:  # one cycle at 1 Hz sampled GAIT_FRAMES times, plus its closing frame
+            g = walk(self.skeleton, kind, fps=GAIT_FRAMES, frames=GAIT_FRAMES + 1, frequency=1.0, limits=lim)
+            angles = g.motion.angles
+        self.angles = np.asarray(angles, float)  # (frames, bones, 3) radians, Euler XYZ in each bone's rest frame
+
+    def euler_deg(self, phase: float) -> np.ndarray:
+        """(bones, 3) Euler XYZ degrees at the solved frame nearest ``phase`` (0..1) of the cycle. (Not
+        interpolated: angles between two solutions can put a stance foot a few percent of a leg below
+        the ground.)"""
+        k = int(round((float(phase) % 1.0) * GAIT_FRAMES)) % GAIT_FRAMES
+        return np.degrees(self.angles[k])
+
+    def pose(self, phase: float) -> dict[str, list[float]]:
+        """Per bone the rotation vector (degrees, rest orientation) of its turn at ``phase``."""
+        from ..kinematics.skeleton import euler_xyz
+
+        out = {}
+        for i, (name, e) in enumerate(zip(self.skeleton.names, np.radians(self.euler_deg(phase)))):
+            rest = self.skeleton.rest[i]
+            W = rest @ euler_xyz(e) @ rest.T  # the local turn seen in the rest orientation
+            # The rotation vector: sin(angle) times the axis from the skew part, the cosine from the trace
+            # (atan2 of both: exact for the small turns a walk has, where arccos of the trace is not).
+            v = 0.5 * np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
+            sin = float(np.linalg.norm(v))
+            if sin < 1e-12:
+                out[name] = [0.0, 0.0, 0.0]
+                continue
+            angle = float(np.arctan2(sin, 0.5 * (np.trace(W) - 1.0)))
+            out[name] = [float(x) for x in np.degrees(angle) * v / sin]
+        return out
+
+
+def gait_cycle(bones: list[dict], kind: str, solved: dict | None = None) -> GaitCycle | None:
+    """The cached walk of this rig (None where the rig has no legs to walk on). ``solved``: kind ->
+    the cycle's angles as :func:`solve_gaits` stored them with the prepared rig (solving a walk takes
+    seconds: once per model, not once per process)."""
+    if solved and kind in solved:
+        return GaitCycle(bones, kind, solved[kind]) if solved[kind] is not None else None
+    key = (kind, tuple((b["name"], b.get("parent"), tuple(np.round(b["head"], 6)), tuple(np.round(b["tail"], 6)),
+                        tuple(b["limits"])) for b in bones))
+    if key not in _GAITS:
+        try:
+            _GAITS[key] = GaitCycle(bones, kind)
+        except ValueError:  # no legs (bones below the root named ...leg...)
+            _GAITS[key] = None
+    return _GAITS[key]
+
+
+def solve_gaits(bones: list[dict]) -> dict:
+    """Kind -> one cycle's joint angles (JSON-ready lists; None for a rig without legs), for the rig's description."""
+    out = {}
+    for kind in GAIT_KINDS:
+        cycle = gait_cycle(bones, kind)
+        out[kind] = None if cycle is None else np.round(cycle.angles, 6).tolist()
+    return out
+
+
 def draw_pose(rng: np.random.Generator, bones: list[dict], mode: str) -> dict[str, list[float]]:
     """Per bone ``[forward, up]`` degrees within its limits (``bones``: dicts with name and limits)."""
-    if mode not in POSE_MODES or mode == "mixed":
-        raise ValueError(f"pose mode {mode!r} is not one of random, symmetric, gait")
+    if mode not in ("random", "symmetric"):
+        raise ValueError(f"pose mode {mode!r} is not one of random, symmetric (a gait: draw_gait)")
     names = {b["name"] for b in bones}
     lims = {b["name"]: b["limits"] for b in bones}
     pose: dict[str, list[float]] = {}
-    phase = float(rng.uniform(0, 2 * np.pi))
     for b in bones:
         name, (f0, f1, u0, u1) = b["name"], lims[b["name"]]
         if mode == "symmetric":
@@ -77,17 +163,18 @@ def draw_pose(rng: np.random.Generator, bones: list[dict], mode: str) -> dict[st
                 pose[name] = list(pose[mirror])  # angles are anatomical: the same numbers mirror the motion
                 continue
         fwd, up = float(rng.uniform(f0, f1)), float(rng.uniform(u0, u1))
-        leg = re.match(r"leg_(\w+?)_(femur|tibia|tarsus)$", name)
-        if mode == "gait" and leg:
-            psi = phase + (0.0 if leg.group(1) in _TRIPOD_A else np.pi)
-            if leg.group(2) == "femur":
-                # Stance sweeps the femur back; swing (sin > 0) brings it forward lifted.
-                fwd = 0.5 * (f0 + f1) + 0.8 * 0.5 * (f1 - f0) * np.cos(psi)
-                up = u0 * 0.2 + max(0.0, np.sin(psi)) * 0.8 * u1
-            else:
-                fwd, up = 0.3 * fwd, 0.3 * up
         pose[name] = [_clip(fwd, (f0, f1)), _clip(up, (u0, u1))]
     return pose
+
+
+def draw_gait(rng: np.random.Generator, bones: list[dict], solved: dict | None = None) -> tuple[dict, dict] | None:
+    """A moment of a walk: ``({kind, phase}, pose)``, or None where the rig cannot walk."""
+    kind = str(rng.choice(GAIT_KINDS))
+    phase = int(rng.integers(GAIT_FRAMES)) / GAIT_FRAMES  # a solved frame of the cycle
+    cycle = gait_cycle(bones, kind, solved)
+    if cycle is None:
+        return None
+    return {"kind": kind, "phase": phase}, cycle.pose(phase)
 
 
 def _draw_colour_jitter(rng) -> dict:
@@ -117,7 +204,9 @@ def draw_sample(seed: int, rig: dict, options: dict | None = None) -> dict:
     ``rig``: ``length_mm`` (the specimen's length) and ``bones`` (name, limits). ``options``:
     ``max_individuals`` (default 3), ``pose_mode`` (default ``mixed``), ``backgrounds`` (image or
     HDRI paths, sorted), ``dof`` (probability of depth of field, default 0.3), ``motion_blur``
-    (probability of camera shake, default 0.2).
+    (probability of camera shake, default 0.2), ``animal_motion`` (probability that an individual
+    moves while the shutter is open, default 0.15) and ``animal_motion_max`` (the farthest it moves
+    then, in body lengths, default 0.03).
     """
     o = {"max_individuals": 3, "pose_mode": "mixed", "backgrounds": [], "dof": 0.3, **(options or {})}
     if o["pose_mode"] not in POSE_MODES:
@@ -129,9 +218,13 @@ def draw_sample(seed: int, rig: dict, options: dict | None = None) -> dict:
     individuals = []
     for p in spots:
         mode = o["pose_mode"] if o["pose_mode"] != "mixed" else str(rng.choice(["random", "symmetric", "gait"]))
-        individuals.append({"position": [float(p[0]), float(p[1])], "yaw_deg": float(rng.uniform(0, 360)),
-                            "scale": float(rng.uniform(0.85, 1.15)), "pose_mode": mode,
-                            "pose": draw_pose(rng, rig["bones"], mode), "colour": _draw_colour_jitter(rng)})
+        position, yaw, scale = [float(p[0]), float(p[1])], float(rng.uniform(0, 360)), float(rng.uniform(0.85, 1.15))
+        gait = draw_gait(rng, rig["bones"], rig.get("gaits")) if mode == "gait" else None
+        if mode == "gait" and gait is None:
+            mode = "random"  # a rig without legs (bones below the root named ...leg...) cannot walk
+        pose = gait[1] if gait else draw_pose(rng, rig["bones"], mode)
+        individuals.append({"position": position, "yaw_deg": yaw, "scale": scale, "pose_mode": mode,
+                            "gait": gait[0] if gait else None, "pose": pose, "colour": _draw_colour_jitter(rng)})
     centre = np.mean(spots, axis=0)
     extent = 2 * max(np.linalg.norm(p - centre) for p in spots) + 1.4 * L
     lens = float(rng.uniform(35, 105))
@@ -181,6 +274,15 @@ def draw_sample(seed: int, rig: dict, options: dict | None = None) -> dict:
         a = float(rng.uniform(0, 2 * np.pi))
         shake = {"shift_mm": float(rng.uniform(0.001, 0.004) * camera["distance_mm"]),
                  "angle_deg": float(np.degrees(a))}
+    # Animal motion: an individual walking forward (its heading, a little off) while the shutter is
+    # open, a few hundredths of a body length (an insect at 3 lengths/s under a 1/100 s shutter). Drawn
+    # from its own stream, so that turning it on or off leaves every other parameter of the sample as it is.
+    moving = np.random.default_rng([int(seed), 2])
+    for ind in individuals:
+        ind["motion"] = None
+        if moving.random() < float(o.get("animal_motion", 0.15)):
+            ind["motion"] = {"shift_mm": float(moving.uniform(0.1, 1.0) * float(o.get("animal_motion_max", 0.03)) * L),
+                             "heading_deg": float(ind["yaw_deg"] + moving.normal(0.0, 15.0))}
     return {"seed": int(seed), "individuals": individuals, "camera": camera, "lights": lights,
             "background": background, "clutter": clutter, "noise_sigma": noise, "motion_blur": shake}
 

@@ -64,6 +64,27 @@ def rig_keypoints(bones: list[dict], eps: float = 1e-4) -> dict:
             "joint_bones": {k: sorted(set(v)) for k, v in joint.items()}}
 
 
+def with_landmarks(rig: dict, landmarks: list[dict]) -> dict:
+    """``rig`` (from :func:`rig_keypoints`) with named landmarks added as keypoints after the joints.
+
+    ``landmarks``: dicts with name, bone (the bone carrying it) and object (the empty in the prepared
+    .blend). A landmark is seen where the first surface on the ray from the camera is its own
+    individual's, at the landmark (it lies on the surface; the bone of the face there does not
+    matter: a landmark at a joint sits on either segment). A name that a joint already has gets a
+    ``landmark_`` prefix; the skeleton does not join landmarks."""
+    out = {"keypoints": list(rig["keypoints"]), "skeleton": list(rig["skeleton"]),
+           "joint_bones": dict(rig["joint_bones"])}
+    taken = {k["name"] for k in out["keypoints"]}
+    for lm in landmarks:
+        name = lm["name"] if lm["name"] not in taken else f"landmark_{lm['name']}"
+        if name in taken:
+            raise ValueError(f"landmark {lm['name']!r} is placed twice on the specimen (remove one and save)")
+        taken.add(name)
+        out["keypoints"].append({"name": name, "bone": lm["bone"], "end": "landmark", "object": lm["object"]})
+        out["joint_bones"][name] = [lm["bone"]]
+    return out
+
+
 def category_for(name: str, rig: dict) -> Category:
     """The ``Category`` of a rig described by :func:`rig_keypoints`. Left/right keypoints swap with
     their mirror by name; a sided one without a mirror (a one-sided rig) maps to itself."""
