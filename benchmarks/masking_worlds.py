@@ -13,7 +13,10 @@ than 1 px from the specimen: the share that stays background); outline bias (pre
 true area per unit of outline length, px: positive = too wide) and mean outline distance (px,
 symmetric, pixel outlines), both counting only predicted pixels within 8 px of the true
 specimen (what lies farther, dark corners or dust, is counted by IoU and by "far px", the
-predicted pixels farther than that per image); seconds per image.
+predicted pixels farther than that per image); membrane recall (the share of the bare wing
+membrane's pixels, truth ``wing`` >= 0.5, in the mask) and membrane IoU (of scant's membrane label,
+``masks/<view>.membrane.png``, against that truth; independent world only: the project world's
+wings are opaque); seconds per image.
 
     .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--chroma-views 4] [--project-views 6] [--size 1280x960]
 """
@@ -66,7 +69,7 @@ def outline_distance(pred: np.ndarray, truth: np.ndarray) -> float:
 NEAR_PX = 8  # outline metrics count only pixels this close to the true outline
 
 
-def scores(pred, truth, thin, truth_area, length) -> dict:
+def scores(pred, truth, thin, truth_area, length, wing=None, membrane=None, has_label=False) -> dict:
     pred = pred > 0
     enc = enclosed_background(truth)
     # Errors farther than NEAR_PX from the specimen (dark corners, dust) are not outline errors:
@@ -77,11 +80,17 @@ def scores(pred, truth, thin, truth_area, length) -> dict:
             "thin_recall": recall(pred, thin & truth),
             "enclosed_recall": float((~pred[enc]).mean()) if enc.any() else 1.0,
             "bias_px": outline_bias(pn, truth_area, length), "outline_px": outline_distance(pn, truth),
-            "far_px": int(np.count_nonzero(pred & ~near))}
+            "far_px": int(np.count_nonzero(pred & ~near)),
+            "membrane_recall": float(pred[wing].mean()) if wing is not None and wing.any() else float("nan"),
+            # Only scant writes a membrane label; a view where it found none scores 0.
+            "membrane_iou": (iou(membrane > 0, wing) if membrane is not None else 0.0)
+            if wing is not None and wing.any() and has_label else float("nan")}
 
 
 METHODS = {
-    "scant": lambda img: mask_image(img).mask,
+    "scant": mask_image,  # the MaskResult: its mask and its membrane label
+    # The same without the membrane step (issue 19: membranes kept whole and labelled apart).
+    "scant without the membrane step": lambda img: mask_image(img, MaskOptions(membrane=None)).mask,
     # What mask_image did before issue 19's masking fixes: a quarter of the local contrast, and
     # holes under min_hole_fraction filled whatever their colour.
     "scant before (edge_fraction 0.25, holes by size)":
@@ -99,7 +108,8 @@ def independent_world(n: int, size, variant: str | None = None):
     out = []
     for i in range(n):
         v = make_view(1000 + i, size, variant)
-        out.append((v.image, v.truth, thin_mask(v.labels, v.label_names), float(v.coverage.sum()), v.variant))
+        out.append((v.image, v.truth, thin_mask(v.labels, v.label_names), float(v.coverage.sum()), v.variant,
+                    v.wing >= 0.5))
     return out
 
 
@@ -111,7 +121,7 @@ def project_world(n: int, size):
     for i in range(n):
         img, mask, labels, names, _ = random_view(rng, i, BENCH_SEED, size)
         truth = mask > 0
-        out.append((img, truth, thin_mask(labels, names), float(truth.sum()), "project"))
+        out.append((img, truth, thin_mask(labels, names), float(truth.sum()), "project", None))
     return out
 
 
@@ -119,11 +129,13 @@ def run(views, methods):
     rows = {}
     for name, fn in methods.items():
         per, times = [], []
-        for img, truth, thin, area, _ in views:
+        for img, truth, thin, area, _, wing in views:
             t0 = time.perf_counter()
             m = fn(img)
             times.append(time.perf_counter() - t0)
-            per.append(scores(m, truth, thin, area, outline_length(truth)))
+            label = hasattr(m, "mask")  # a MaskResult, with the membrane label
+            m, membrane = (m.mask, m.membrane) if label else (m, None)
+            per.append(scores(m, truth, thin, area, outline_length(truth), wing, membrane, label))
         rows[name] = {k: float(np.mean([s[k] for s in per])) for k in per[0]}
         rows[name]["min_iou"] = float(np.min([s["iou"] for s in per]))
         rows[name]["seconds"] = float(np.median(times))
@@ -134,13 +146,15 @@ def run(views, methods):
 COLS = (("IoU", "iou", "{:.4f}"), ("min IoU", "min_iou", "{:.4f}"), ("boundary F (1 px)", "boundary_f1", "{:.4f}"),
         ("thin recall", "thin_recall", "{:.4f}"), ("enclosed bg recall", "enclosed_recall", "{:.4f}"),
         ("outline bias px", "bias_px", "{:+.2f}"), ("outline dist px", "outline_px", "{:.2f}"),
-        ("far px", "far_px", "{:.0f}"), ("s / image", "seconds", "{:.2f}"))
+        ("far px", "far_px", "{:.0f}"), ("membrane recall", "membrane_recall", "{:.4f}"),
+        ("membrane IoU", "membrane_iou", "{:.3f}"), ("s / image", "seconds", "{:.2f}"))
 
 
 def markdown(title: str, rows: dict) -> str:
     lines = [title, "", "| method | " + " | ".join(c[0] for c in COLS) + " |", "|---" * (len(COLS) + 1) + "|"]
     for name, r in rows.items():
-        lines.append(f"| {name} | " + " | ".join(fmt.format(r[k]) for _, k, fmt in COLS) + " |")
+        lines.append(f"| {name} | " + " | ".join("–" if np.isnan(r[k]) else fmt.format(r[k]) for _, k, fmt in COLS)
+                     + " |")
     return "\n".join(lines)
 
 

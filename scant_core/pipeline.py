@@ -78,8 +78,17 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
     image = read_image(src)
     result = mask_image(image, MaskOptions.from_config(config.masking))
     write_image(paths.mask(view), result.mask)
+    # The transparent membrane's own label (the wing-plane tool's proposal), only where one was found;
+    # a stale one from an earlier run goes.
+    membrane = paths.masks_dir / f"{view}.membrane.png"
+    if result.membrane is not None:
+        write_image(membrane, result.membrane)
+    else:
+        membrane.unlink(missing_ok=True)
     write_cutouts(image, result.mask, paths.cutout_png(view), paths.cutout_jpg(view), config.masking.jpeg_quality)
     rec = {"view": view, "source": paths.relative(src), **result.record()}
+    if result.membrane is not None:
+        rec["membrane"] = paths.relative(membrane)
     # The record goes last: a view counts as masked only once its files are complete.
     write_json(paths.mask_record(view), rec)
     return rec

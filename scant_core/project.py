@@ -126,8 +126,8 @@ class ProjectPaths:
         return self.masks_dir / f"{view}.json"
 
     def masks(self) -> list[Path]:
-        """Every mask image there is, sorted."""
-        return sorted(self.masks_dir.glob("*.png"))
+        """Every view's mask there is, sorted (not the membranes' own labels, ``<view>.membrane.png``)."""
+        return sorted(p for p in self.masks_dir.glob("*.png") if not p.name.endswith(".membrane.png"))
 
     @property
     def cutouts_dir(self) -> Path:

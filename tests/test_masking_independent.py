@@ -115,3 +115,75 @@ def test_on_a_green_screen_cast_shadows_stay_background():
     assert auto.mode == "chroma" and auto.record()["background"] == "chroma"
     assert iou(auto.mask) > 0.95 and iou(dome.mask) < 0.8, (iou(auto.mask), iou(dome.mask))
     assert mask_image(make_view(2000, (400, 300)).image).mode == "dome"
+
+
+def test_membranes_are_kept_whole_and_labelled_apart(views):
+    """The semi-transparent wing: the main mask holds at least as much of it as without the membrane
+    step (the faint one of seed 2001: 0.757 -> 0.782 measured), and the membrane label covers the bare
+    membrane (IoU measured 0.60, 0.40, 0.67 on the three views; precision 0.998-1.0: neither the
+    pale body of the pale-on-pale view nor the outline's partial pixels are taken for membrane). Otsu
+    on the distance (the benchmark's baseline) keeps less of the membrane (0.64 against 0.998 on the
+    benchmark's views)."""
+    from masking import otsu_mask
+
+    from scant_core.masking import MaskOptions
+
+    gains, ious, otsu, ours = [], [], [], []
+    for v in views:
+        wing = v.wing >= 0.5
+        before = mask_image(v.image, MaskOptions(membrane=None)).mask > 0
+        res = mask_image(v.image)
+        after = res.mask > 0
+        assert res.membrane is not None, (v.seed, v.variant)
+        mem = res.membrane > 0
+        assert not (mem & ~after).any()  # the membrane is specimen too
+        assert after[wing].mean() >= before[wing].mean(), (v.seed, before[wing].mean(), after[wing].mean())
+        gains.append(after[wing].mean() - before[wing].mean())
+        ours.append(after[wing].mean())
+        otsu.append((otsu_mask(v.image) > 0)[wing].mean())
+        assert (mem & wing).sum() / mem.sum() > 0.97, (v.seed, v.variant)
+        ious.append((mem & wing).sum() / (mem | wing).sum())
+    assert max(gains) > 0.01, gains
+    assert min(ious) > 0.3 and np.mean(ious) > 0.5, ious
+    assert np.mean(ours) > np.mean(otsu) + 0.05, (ours, otsu)
+
+
+def test_no_membrane_is_reported_on_an_opaque_specimen():
+    """The leg-and-pinhole scene has no membrane: no label, the record says 0 px."""
+    img, _, _ = _legs_and_pinhole()
+    res = mask_image(img)
+    assert res.membrane is None and res.record()["membrane_px"] == 0
+
+
+def test_scant_mask_writes_the_membrane_label_beside_the_mask(tmp_path):
+    from scant_core.cli import main as scant
+
+    v = make_view(2000, (400, 300))
+    src = tmp_path / "view.png"
+    cv2.imwrite(str(src), cv2.cvtColor(v.image, cv2.COLOR_RGB2BGR))
+    assert scant(["mask", str(src), "-o", str(tmp_path / "m.png")]) == 0
+    mem = cv2.imread(str(tmp_path / "m.membrane.png"), cv2.IMREAD_GRAYSCALE)
+    mask = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_GRAYSCALE)
+    assert mem is not None and mem.shape == mask.shape and (mem > 0).sum() > 200
+    assert ((mem > 0) & (v.wing >= 0.5)).sum() / (mem > 0).sum() > 0.95 and not ((mem > 0) & (mask == 0)).any()
+
+
+def test_the_masking_stage_writes_the_membrane_label_only_where_one_is_found(tmp_path):
+    """`pipeline.mask_view`: masks/<view>.membrane.png beside the mask, named in the record; a view
+    without membrane gets none, and a stale one from an earlier run goes."""
+    from scant_core.config import ScanConfig
+    from scant_core.pipeline import mask_view
+    from scant_core.project import ProjectPaths, write_image
+
+    paths, cfg = ProjectPaths(tmp_path), ScanConfig()
+    paths.edof_dir.mkdir(parents=True)
+    write_image(paths.edof_image("winged"), make_view(2000, (400, 300)).image)
+    write_image(paths.edof_image("opaque"), _legs_and_pinhole(300, 400)[0])
+    rec = mask_view(tmp_path, cfg, "winged")
+    label = paths.masks_dir / "winged.membrane.png"
+    assert rec["membrane"] == "masks/winged.membrane.png" and rec["membrane_px"] > 200
+    assert (cv2.imread(str(label), cv2.IMREAD_GRAYSCALE) > 0).sum() == rec["membrane_px"]
+    stale = paths.masks_dir / "opaque.membrane.png"
+    stale.write_bytes(label.read_bytes())
+    rec = mask_view(tmp_path, cfg, "opaque")
+    assert "membrane" not in rec and rec["membrane_px"] == 0 and not stale.exists()

@@ -84,3 +84,74 @@ def test_the_plane_from_clicks_rides_on_the_thorax_of_the_rig(small_model):
         assert "thorax" in s.status
     finally:
         blender_addon.unregister()
+
+
+def test_the_membrane_region_is_the_largest_or_the_one_nearest_a_click():
+    from scant_core.postprocess.wing import membrane_region
+
+    m = np.zeros((60, 100), np.uint8)
+    m[10:40, 5:35] = 255  # the larger wing
+    m[10:30, 60:90] = 255  # the smaller one
+    m[20:22, 5:35] = 0  # a vein across the larger: joined again, not two regions
+    big = membrane_region(m)
+    assert big[15, 10] and big[21, 10] and not big[15, 70]
+    assert membrane_region(m, near=(80, 50))[15, 70] and not membrane_region(m, near=(80, 50))[15, 10]
+    with pytest.raises(ValueError, match="membrane mask is empty"):
+        membrane_region(np.zeros((10, 10), np.uint8))
+
+
+def test_the_plane_from_the_membrane_mask_rides_on_the_thorax_with_its_alpha(small_model, tmp_path):
+    """`scant.wing_from_membrane` on a copy of the scan with a membrane mask in masks/ (here the true wing's
+    pixels of the wingiest view: masking's own membrane label is scored in test_masking_independent.py):
+    a plane parented to the thorax bone, its material's alpha from a texture whose opaque texels are the
+    region's, read back from the PNG it wrote."""
+    import shutil
+
+    import bpy
+
+    import blender_addon
+    from blender_addon.postprocess import rig, scene
+
+    project = tmp_path / "p"
+    shutil.copytree(small_model, project, ignore=shutil.ignore_patterns("raw"))
+    paths = ProjectPaths(project)
+    _, view, truth, _, _ = wing_views(project, 1)[0]
+    spec = cv2.imread(str(paths.mask(view)), cv2.IMREAD_GRAYSCALE) > 0
+    wing_px = truth & spec
+    cv2.imwrite(str(paths.masks_dir / f"{view}.membrane.png"), wing_px.astype(np.uint8) * 255)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    blender_addon.register()
+    try:
+        s = bpy.context.scene.scant
+        assert not bpy.ops.scant.wing_from_membrane.poll()  # no project yet
+        s.project_dir = str(project)
+        assert bpy.ops.scant.wing_from_membrane.poll()
+        obj = scene.import_model(project)
+        arm, _ = rig.rig_specimen(obj, project=project, use_ground_truth=True)
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.scant.wing_from_membrane(view=view, orient="view") == {"FINISHED"}
+        plane = next(o for o in bpy.data.objects if o.get("scant_view") == view and o.type == "MESH" and o != obj)
+        assert plane.parent == arm and plane.parent_type == "BONE" and plane.parent_bone == "thorax"
+        links = plane.active_material.node_tree.links
+        tex = next(n for n in plane.active_material.node_tree.nodes if n.type == "TEX_IMAGE")
+        assert any(lk.from_node == tex and lk.from_socket.name == "Alpha" and lk.to_socket.name == "Alpha"
+                   for lk in links)
+        rgba = cv2.imread(bpy.path.abspath(tex.image.filepath), cv2.IMREAD_UNCHANGED)
+        assert rgba.shape[2] == 4
+        # The texture's opaque texels are the membrane region (the largest of the true wing's pixels).
+        from scant_core.postprocess.wing import membrane_region
+
+        region = membrane_region(wing_px.astype(np.uint8) * 255)
+        rows, cols = np.nonzero(region)
+        y0, x0 = max(rows.min() - 2, 0), max(cols.min() - 2, 0)
+        opaque = rgba[:, :, 3] > 0
+        crop = region[y0:y0 + opaque.shape[0], x0:x0 + opaque.shape[1]]
+        assert opaque.sum() > 100 and (opaque & crop).sum() / (opaque | crop).sum() > 0.95
+        assert "thorax" in s.status
+        # A view without a membrane mask is named.
+        other = next(v.stem for v in paths.masks() if ".membrane" not in v.name and v.stem != view)
+        assert bpy.ops.scant.wing_from_membrane.poll()
+        with pytest.raises(TypeError):  # not in the list: Blender refuses the enum value itself
+            bpy.ops.scant.wing_from_membrane(view=other)
+    finally:
+        blender_addon.unregister()

@@ -4,6 +4,8 @@ specimen). The plane rides on the nearest body bone when the specimen is rigged.
 
 ``scant.mark_wing`` is the interactive one (modal: click, Shift-click, Enter, Esc); it ends by
 calling ``scant.wing_from_clicks`` with the points, which scripts and tests call directly.
+``scant.wing_from_membrane`` takes masking's proposal instead, where masking found a transparent
+membrane in a view (``masks/<view>.membrane.png``): no clicks, or one to pick a wing.
 """
 
 from pathlib import Path
@@ -13,7 +15,7 @@ import bpy
 from ..postprocess import wing
 from ..postprocess.landmarks import armature_of
 from ..postprocess.mesh import PostprocessError
-from .base import ScantOperator
+from .base import ScantOperator, disabled, poll_project
 
 
 def _project(context) -> Path:
@@ -33,6 +35,31 @@ def _views(self, context):
     folder = ProjectPaths(Path(bpy.path.abspath(s.project_dir))).cutouts_dir
     views = sorted(p.stem for p in folder.glob("*.png")) if folder.is_dir() else []
     return [(v, v, f"view {v}") for v in views] or [("NONE", "(no cut-outs: process the scan)", "")]
+
+
+def _membrane_views(self, context):
+    """The views masking found a transparent membrane in (``masks/<view>.membrane.png``), for the list."""
+    from scant_core.project import ProjectPaths
+
+    s = context.scene.scant
+    if not s.project_dir:
+        return [("NONE", "(set the project folder)", "")]
+    folder = ProjectPaths(Path(bpy.path.abspath(s.project_dir))).masks_dir
+    views = sorted(p.name[:-len(".membrane.png")] for p in folder.glob("*.membrane.png")) if folder.is_dir() else []
+    return [(v, v, f"view {v}") for v in views] or [("NONE", "(no membrane masks: masking found no transparent wing)", "")]
+
+
+def _make_plane(self, context, project: Path, mask) -> str:
+    """The wing plane from the wing's pixels in ``self.view``, riding on the nearest body bone when the
+    selected specimen is rigged; the status line."""
+    target = context.active_object if context.active_object and context.active_object.type == "MESH" else None
+    res = wing.create_wing_plane(project, self.view, wing_mask=mask, mesh_obj=target,
+                                 remove_vertices=self.remove_vertices,
+                                 orient=self.orient if target is not None else "view")
+    arm = armature_of(target)
+    bone = wing.parent_to_nearest_bone(res.obj, arm) if arm is not None else None
+    return (f"{res.obj.name}: {int(mask.sum())} wing pixels at {res.depth_mm:.1f} mm"
+            + (f", riding on bone {bone}" if bone else ""))
 
 
 def _points(text: str) -> list[tuple[float, float]]:
@@ -63,21 +90,47 @@ class SCANT_OT_wing_from_clicks(ScantOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return bool(context.scene.scant.project_dir)
+        return poll_project(cls, context) and (context.mode == "OBJECT" or disabled(cls, "switch to Object Mode"))
 
     def run(self, context, s):
         if self.view in ("", "NONE"):
             raise PostprocessError("choose the view the wing is seen best in (process the scan first)")
         project = _project(context)
         mask = wing.wing_from_clicks(project, self.view, _points(self.wing_points), _points(self.body_points))
-        target = context.active_object if context.active_object and context.active_object.type == "MESH" else None
-        res = wing.create_wing_plane(project, self.view, wing_mask=mask, mesh_obj=target,
-                                     remove_vertices=self.remove_vertices,
-                                     orient=self.orient if target is not None else "view")
-        arm = armature_of(target)
-        bone = wing.parent_to_nearest_bone(res.obj, arm) if arm is not None else None
-        return (f"{res.obj.name}: {int(mask.sum())} wing pixels at {res.depth_mm:.1f} mm"
-                + (f", riding on bone {bone}" if bone else ""))
+        return _make_plane(self, context, project, mask)
+
+
+class SCANT_OT_wing_from_membrane(ScantOperator, bpy.types.Operator):
+    """Make a wing plane from masking's membrane mask of a view (its largest region, or the one nearest a point)"""
+
+    bl_idname = "scant.wing_from_membrane"
+    bl_label = "Wing from Membrane Mask"
+
+    view: bpy.props.EnumProperty(name="View", items=_membrane_views,
+                                 description="a view masking found a transparent membrane in")
+    near: bpy.props.StringProperty(name="Near", description="optional pixel x,y: the membrane region nearest it "
+                                   "(a view showing both wings); empty: the largest")
+    orient: bpy.props.EnumProperty(name="Orientation", items=[
+        ("fit", "Fit to the wing", "the plane of the reconstructed membrane: right from every view"),
+        ("view", "Face the view", "perpendicular to the source view: needs no reconstructed wing")], default="fit")
+    remove_vertices: bpy.props.BoolProperty(name="Remove wing fragments", default=False)
+
+    @classmethod
+    def poll(cls, context):
+        if not (poll_project(cls, context) and (context.mode == "OBJECT" or disabled(cls, "switch to Object Mode"))):
+            return False
+        return _membrane_views(cls, context)[0][0] != "NONE" or disabled(
+            cls, "masking found no transparent membrane in any view (no masks/<view>.membrane.png): mark the wing "
+            "by clicks instead")
+
+    def run(self, context, s):
+        if self.view in ("", "NONE"):
+            raise PostprocessError("no view with a membrane mask: masking found no transparent wing (mark it by "
+                                   "clicks instead)")
+        project = _project(context)
+        near = _points(self.near)
+        mask = wing.wing_from_membrane(project, self.view, near[0] if near else None)
+        return _make_plane(self, context, project, mask)
 
 
 class SCANT_OT_mark_wing(bpy.types.Operator):
@@ -90,7 +143,7 @@ class SCANT_OT_mark_wing(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return bool(context.scene.scant.project_dir)
+        return poll_project(cls, context) and (context.mode == "OBJECT" or disabled(cls, "switch to Object Mode"))
 
     def invoke(self, context, event):
         from scant_core.project import ProjectPaths
@@ -149,4 +202,4 @@ class SCANT_OT_mark_wing(bpy.types.Operator):
         return {"PASS_THROUGH"}
 
 
-CLASSES = [SCANT_OT_wing_from_clicks, SCANT_OT_mark_wing]
+CLASSES = [SCANT_OT_wing_from_clicks, SCANT_OT_mark_wing, SCANT_OT_wing_from_membrane]

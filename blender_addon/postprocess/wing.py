@@ -217,3 +217,24 @@ def wing_from_clicks(project: Path, view: str, wing_points, body_points=(), lass
         return geom.wing_from_clicks(image, rgba[:, :, 3] > 0, wing_points, body_points, lasso)
     except ValueError as exc:
         raise PostprocessError(f"view {view}: {exc}") from None
+
+
+def membrane_mask_path(project: Path, view: str) -> Path:
+    """Masking's membrane label for a view (written only where it found a transparent membrane)."""
+    return ProjectPaths(Path(bpy.path.abspath(str(project)))).masks_dir / f"{view}.membrane.png"
+
+
+def wing_from_membrane(project: Path, view: str, near=None) -> np.ndarray:
+    """The wing's pixels in ``view`` proposed by masking's membrane label: its largest region, or the one
+    nearest ``near`` (x, y) (``scant_core.postprocess.wing.membrane_region``)."""
+    import cv2
+
+    path = membrane_mask_path(project, view)
+    membrane = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if membrane is None:
+        raise PostprocessError(f"{path}: no membrane mask for view {view} (masking writes one only where it "
+                               "finds a transparent wing); mark the wing by clicks instead")
+    try:
+        return geom.membrane_region(membrane, near)
+    except ValueError as exc:
+        raise PostprocessError(f"{path}: {exc}") from None

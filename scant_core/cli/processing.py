@@ -60,6 +60,8 @@ def cmd_mask(args) -> int:
     except (ValueError, FileNotFoundError) as exc:
         return _err(f"{args.image}: {exc}")
     write_image(Path(args.output), result.mask)
+    if result.membrane is not None:  # the transparent membrane's own label, beside the mask
+        write_image(Path(args.output).with_suffix(".membrane.png"), result.membrane)
     if args.cutout:
         cut = Path(args.cutout)
         write_cutouts(image, result.mask, cut, cut.with_suffix(".jpg") if args.jpeg else None)

@@ -28,6 +28,7 @@ import numpy as np
 from .background import (CHROMA_SATURATION, Background, background_saturation, chroma_distance, chroma_noise,
                          fit_background, relative_distance)
 from .edges import EdgeForest, edge_features, structured_edges
+from .membrane import MembraneOptions, membrane_cells, membrane_full
 
 _FOREST: dict[str, EdgeForest] = {}
 # Downscaled by 2 or more, the working resolution cannot see slits of dome a few pixels wide.
@@ -61,6 +62,9 @@ class MaskOptions:
     # difference), "chroma" (a green or blue screen: shadows keep its colour and stay background), or
     # "auto" (chroma when the fitted background is saturated, else dome).
     background: str = "auto"
+    # Transparent membranes (wings, membrane.py): kept whole in the mask and returned as their own
+    # label; None turns the step off (the mask as before it).
+    membrane: MembraneOptions | None = field(default_factory=MembraneOptions)
 
     @classmethod
     def from_config(cls, masking) -> "MaskOptions":
@@ -80,6 +84,8 @@ class MaskResult:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     mode: str = "dome"  # the background model used: dome or chroma
+    # (H, W) uint8, 255 = transparent membrane (also in ``mask``); None when none was found.
+    membrane: np.ndarray | None = None
 
     @property
     def coverage(self) -> float:
@@ -89,6 +95,7 @@ class MaskResult:
         return {"threshold": round(self.threshold, 5), "background": self.mode,
                 "dome_noise": round(self.background.noise, 5),
                 "dome_fraction": round(self.background.fraction, 4), "coverage": round(self.coverage, 5),
+                "membrane_px": 0 if self.membrane is None else int(np.count_nonzero(self.membrane)),
                 "warnings": self.warnings, "timings_s": {k: round(v, 4) for k, v in self.timings.items()}}
 
 
@@ -232,10 +239,25 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
             wide[0] = 0
             m &= 1 - wide[labels]
     timings["refine"] = time.perf_counter() - t3
+
+    # ---------------------------------------------------------------- transparent membranes
+    membrane = None
+    if opts.membrane is not None:
+        t4 = time.perf_counter()
+        # The mask as decided at full resolution, at the working one (core_w reaches a pixel past it).
+        mask_w = mask if scale == 1.0 else cv2.resize(mask, (rgb_w.shape[1], rgb_w.shape[0]),
+                                                         interpolation=cv2.INTER_NEAREST)
+        cells, level = membrane_cells(rgb_w, bg_w, dist_w, mask_w, thr, opts.membrane)
+        if cells.any():
+            found = membrane_full(cells, level, rgb, bg.image, dist, opts.membrane)
+            if found.any():
+                mask |= found  # the whole membrane is specimen, faint cells too
+                membrane = found * 255
+        timings["membrane"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0
     if bg.fraction < 0.3:
         warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
-    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode)
+    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode, membrane)
 
 
 def _keep_large_parts(binary: np.ndarray, min_px: int) -> np.ndarray:

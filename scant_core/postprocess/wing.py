@@ -181,3 +181,36 @@ def wing_from_clicks(image: np.ndarray, specimen: np.ndarray, wing_points, body_
     n, lab = cv2.connectedComponents(wing.astype(np.uint8), connectivity=8)
     keep = {int(lab[int(y), int(x)]) for x, y in pts} - {0}
     return np.isin(lab, list(keep)) if keep else wing & (fg > 0)
+
+
+def membrane_region(membrane: np.ndarray, near=None, min_px: int = 20) -> np.ndarray:
+    """The wing's pixels (bool) from masking's membrane label (``masks/<view>.membrane.png``): its
+    largest region, or the one nearest ``near`` (an (x, y) click), so a view that shows both wings
+    gives one plane per wing. Regions are the label's pixels joined across the veins (a 5 x 5
+    closing: the veins are not membrane, but they are the wing's), holes filled."""
+    import cv2
+
+    m = (np.asarray(membrane) > 0).astype(np.uint8)
+    if m.ndim != 2 or not m.any():
+        raise ValueError("the membrane mask is empty: masking found no transparent membrane in this view")
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    candidates = [i + 1 for i in np.flatnonzero(areas >= min_px)] or [1 + int(np.argmax(areas))]
+    if near is None:
+        pick = max(candidates, key=lambda i: stats[i, cv2.CC_STAT_AREA])
+    else:
+        x, y = float(near[0]), float(near[1])
+        H, W = m.shape
+        if not (0 <= x < W and 0 <= y < H):
+            raise ValueError(f"click ({x}, {y}) lies outside the {W} x {H} image")
+        dist = {}
+        for i in candidates:
+            ys, xs = np.nonzero(lab == i)
+            dist[i] = float(np.min((xs - x) ** 2 + (ys - y) ** 2))
+        pick = min(dist, key=dist.get)
+    region = (lab == pick).astype(np.uint8)
+    # Holes (a vein crossing, a leg over the wing) filled: everything the region's outline encloses.
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(region, cnts, -1, 1, -1)
+    return region > 0
