@@ -381,7 +381,7 @@ def make_independent(folder: Path, width: int, height: int, slices: int, reuse: 
 
 
 def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, compare: str | None = None) -> list[dict]:
-    """scant (``scant stack``, default and ``--motion lens``) and the plain baseline on the
+    """scant (``scant stack``: default ``--motion auto``, ``rail`` and ``lens``) and the plain baseline on the
     independent stack, in one run, scored against its truth in slice 0's frame. ``compare``: a
     folder holding another version's ``scant_core`` (e.g. ``git archive HEAD scant_core | tar -x
     -C DIR``), run the same way for before/after rows."""
@@ -396,7 +396,8 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
     rows.append(_decode_floor(files))
     _say(rows[-1])
     py = sys.executable
-    runs = [("scant stack (default: --motion rail)", [], None),
+    runs = [("scant stack (default: --motion auto)", [], None),
+            ("scant stack --motion rail", ["--motion", "rail"], None),
             ("scant stack --motion lens", ["--motion", "lens"], None)]
     if compare:
         runs += [(f"{Path(compare).name}: {t}", e, compare) for t, e, _ in runs]
@@ -405,7 +406,10 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
         out, rec = folder / f"scant{tag}.tif", folder / f"scant{tag}.json"
         wall, rss = run_measured([py, "-m", "scant_core.cli", "stack", *files, "-o", str(out), "--reference", "0",
                                   "--record", str(rec), *extra], cwd=where)
-        tr = [s["transform"] for s in json.loads(rec.read_text())["slices"]]
+        record = json.loads(rec.read_text())
+        tr = [s["transform"] for s in record["slices"]]
+        if (record.get("motion") or {}).get("chosen_by") == "auto":  # older versions record no choice
+            label += f" -> {record['motion']['model']}"
         rows.append({"tool": label, "wall": wall, "rss": rss, "out": out, "transforms": tr, "cpu": run_measured.cpu})
         _say(rows[-1])
     base, bw, bt = folder / "baseline.tif", folder / "baseline_warps.json", folder / "baseline_time.json"

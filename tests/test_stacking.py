@@ -187,7 +187,11 @@ def test_stack_cli_writes_edof_depth_and_record(stack, tmp_path):
     assert f"not used: {extras[0]}" in " ".join(run.stderr.split())
     assert psnr(cv2.imread(str(out))[:, :, ::-1], gt) > 30
     assert cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED).shape == gt.shape[:2]
-    assert len(json.loads((tmp_path / "r.json").read_text())["slices"]) == len(files) + 1
+    record = json.loads((tmp_path / "r.json").read_text())
+    assert len(record["slices"]) == len(files) + 1
+    # The motion model the default chose, and why, in the record and on the console.
+    assert record["motion"]["chosen_by"] == "auto" and record["motion"]["model"] == "rail", record["motion"]
+    assert f"motion: {record['motion']['reason']}" in " ".join(run.stderr.split())
     bad = subprocess.run([sys.executable, "-m", "scant_core.cli", "stack", str(tmp_path / "none.tif"), "-o",
                           str(tmp_path / "x.tif")], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])

@@ -36,6 +36,8 @@ def cmd_stack(args) -> int:
     for s in result.slices:
         if not s.kept:
             console.print(f"[yellow]not used:[/] {s.source}: {s.reason}", highlight=False)
+    if result.motion and result.motion.get("chosen_by") == "auto":
+        console.print(f"motion: {result.motion['reason']}", highlight=False)
     note = " (passed through: fewer than two usable slices)" if result.passed_through else ""
     console.print(f"wrote {args.output}: {len(result.kept)} of {len(result.slices)} slices fused in "
                   f"{result.timings['total']:.1f} s{note}", highlight=False)
@@ -118,9 +120,10 @@ def add_parsers(sub) -> None:
     st.add_argument("--keep-all", action="store_true", help="do not drop blurred slices")
     st.add_argument("--no-align", action="store_true")
     st.add_argument("--reference", type=int, help="index of the slice whose frame the output is in")
-    st.add_argument("--motion", choices=("rail", "lens"), default="rail",
+    st.add_argument("--motion", choices=("auto", "rail", "lens"), default="auto",
                     help="how focus moved between slices: rail = camera or specimen moved along the axis "
-                         "(this scanner's slider, macro rails; default), lens = the focus ring turned")
+                         "(this scanner's slider, macro rails), lens = the focus ring turned; auto (default) = "
+                         "chosen from the stack (the record's 'motion' says which and why)")
     st.add_argument("--json", action="store_true", help="print the result as one JSON line")
     st.set_defaults(func=cmd_stack)
     mk = sub.add_parser("mask", help="remove the background of one image: a mask, optionally an RGBA cut-out")

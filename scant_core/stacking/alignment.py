@@ -317,6 +317,48 @@ def rail_compose(to_parent: np.ndarray, step: np.ndarray, parent_sum: float, sha
     return C @ T @ Ci, total
 
 
+def _curvature_px(to_ref: dict, ref: int, shape) -> float:
+    """How far a chain's scales towards the reference are from changing by equal steps: u = 1/s - 1
+    fitted as a k + b k^2 over the slices' index offsets k from the reference; b k_max^2, in
+    pixels at the frame's corner."""
+    ks = np.array([k - ref for k in to_ref if k != ref], float)
+    us = np.array([1.0 / np.sqrt(abs(np.linalg.det(to_ref[k][:2, :2]))) - 1.0 for k in to_ref if k != ref])
+    coef = np.linalg.lstsq(np.stack([ks, ks * ks], 1), us, rcond=None)[0]
+    return float(coef[1] * np.abs(ks).max() ** 2 * np.hypot(shape[1] / 2.0, shape[0] / 2.0))
+
+
+def choose_motion(rail: dict, lens: dict, ref: int, shape, agree_px: float = 0.3) -> tuple[str, dict]:
+    """``motion="auto"``: the composition that fits the stack, from the two chains of the same steps
+    (slice index -> 3x3 transform to the reference, composed as ``rail_compose`` and as products).
+
+    Both models make the scale towards the reference change by equal steps for equally spaced
+    slices (a rail moved by equal steps: 1/s - 1 grows by the same amount each slice; a lens
+    whose magnification changes linearly with the slice: the same for the product's 1/s), and the
+    wrong one bends that line by about the models' difference. So the chain that stays straighter
+    is the stack's motion. Where the two chains agree within ``agree_px`` at the corners, either
+    fits: rail. Returns the model and a record of why."""
+    c = np.array([[0, shape[1] - 1, 0, shape[1] - 1], [0, 0, shape[0] - 1, shape[0] - 1], [1, 1, 1, 1]], float)
+    apart = max((float(np.linalg.norm((rail[k] - lens[k])[:2] @ c, axis=0).max()) for k in rail), default=0.0)
+    why = {"chains_apart_px": round(apart, 3)}
+    if len(rail) < 4 or apart < agree_px:
+        why["reason"] = (f"the rail and lens chains agree within {agree_px} px at the corners "
+                         f"({apart:.2f}): either fits, rail kept")
+        return "rail", why
+    bend = {"rail": _curvature_px(rail, ref, shape), "lens": _curvature_px(lens, ref, shape)}
+    model = min(bend, key=lambda m: abs(bend[m]))
+    other = "lens" if model == "rail" else "rail"
+    why["bend_px"] = {m: round(v, 3) for m, v in bend.items()}
+    # The right chain bends by its steps' errors only (measured on the scanner's rail stack: 1.4 px
+    # against 2.8 for lens, whose true bend there is 3.9); a winner bending more than half as much
+    # as the other is not a clear verdict (unequally spaced slices, or neither motion): said so.
+    why["clear"] = bool(abs(bend[model]) < 0.5 * abs(bend[other]))
+    why["reason"] = (f"{model}: its chain is the straighter (bend {abs(bend[model]):.2f} px at the corners against "
+                     f"{abs(bend[other]):.2f} for {other}; the chains are {apart:.2f} px apart)")
+    if not why["clear"]:
+        why["reason"] += "; not clearly (unequally spaced slices?): --motion rail|lens to be sure"
+    return model, why
+
+
 def magnifications_for_stack(focus_distance_mm: float, pupil_distances_mm: Sequence[float], reference: int) -> list[float]:
     """Scale from each slice's in-focus plane to the reference slice's image.
 

@@ -36,7 +36,9 @@ class StackOptions:
     #   neighbour steps add up in 1/s - 1, not in s. Multiplying them (what a plain chain does)
     #   is off by (n * step / u_f)^2, which at a 10 % magnification change is several pixels.
     # "lens": the focus ring moved (focus breathing): a plain chain of products.
-    motion: str = "rail"
+    # "auto": chosen per stack from the chain itself (alignment.choose_motion): the model under
+    #   which the per-slice magnification changes by equal steps; rail where the two agree.
+    motion: str = "auto"
     # Alignment runs on the images minus their Gaussian blur at this sigma (alignment-scale px): the
     # in-focus detail then drives each step, not the defocused content at other depths, whose
     # scale differs (2 MP x 30: mean per-step scale error 5.6 % -> 2.2 %, worst 37 % -> 8 %). 0: raw.
@@ -60,9 +62,9 @@ class StackOptions:
             raise StackingError(f"stacking energy_scale {self.energy_scale}: use a value from 0.1 to 1 (or none)")
         if self.align_model not in ("similarity", "affine"):
             raise StackingError(f"stacking align_model {self.align_model!r}: use 'similarity' or 'affine'")
-        if self.motion not in ("rail", "lens"):
-            raise StackingError(f"stacking motion {self.motion!r}: use 'rail' (camera or specimen moved along the "
-                                "axis) or 'lens' (the focus ring turned)")
+        if self.motion not in ("auto", "rail", "lens"):
+            raise StackingError(f"stacking motion {self.motion!r}: use 'auto' (chosen from the stack), 'rail' (camera "
+                                "or specimen moved along the axis) or 'lens' (the focus ring turned)")
 
 
 @dataclass
@@ -88,6 +90,7 @@ class StackResult:
     timings: dict = field(default_factory=dict)
     threshold: float | None = None
     passed_through: bool = False
+    motion: dict | None = None  # the composition used and, with motion "auto", why (choose_motion)
 
     @property
     def kept(self) -> list[int]:
@@ -96,6 +99,7 @@ class StackResult:
     def record(self) -> dict:
         return {
             "reference": self.reference, "threshold": self.threshold, "passed_through": self.passed_through,
-            "common_rect": self.common_rect, "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "common_rect": self.common_rect, "motion": self.motion,
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "slices": [asdict(s) for s in self.slices],
         }

@@ -14,8 +14,9 @@ import cv2
 import numpy as np
 
 from ..project import ProjectError, read_image
-from .alignment import (affine3, align_scale, centre_scaling, estimate_transform, exposure_gain, full_rect,
-                        largest_common_rect, rail_compose, refine_full_resolution, refinement_windows, scale_affine)
+from .alignment import (affine3, align_scale, centre_scaling, choose_motion, estimate_transform, exposure_gain,
+                        full_rect, largest_common_rect, rail_compose, refine_full_resolution, refinement_windows,
+                        scale_affine)
 from .blend import blend
 from .energy import energy_in_reference, energy_scale
 from .index import clean_index
@@ -91,6 +92,9 @@ class FocusStacker:
         greys: dict[int, np.ndarray] = {}  # full-resolution greys, for the refinement
         blocks_ref: dict[int, np.ndarray] = {}  # each slice's block sharpness, in the reference frame
         rail_sum: dict[int, float] = {}  # rail motion: the running sum of 1/s - 1 towards the reference
+        # motion "auto": the same steps chained as products too; pass 1 runs on the rail chain and
+        # the choice (choose_motion, once every step is in) picks the transforms the blend uses.
+        lens_to_ref: dict[int, np.ndarray] = {}
         shape = dtype = scale = None
         ref = None
         best_e = best_i = common = None
@@ -182,12 +186,15 @@ class FocusStacker:
                             last_step[step] = w_small
                         else:
                             w_small, T_step = np.eye(2, 3), np.eye(3)
-                        if opt.motion == "rail" and opt.align:
+                        if opt.motion in ("rail", "auto") and opt.align:
                             T, rail_sum[i] = rail_compose(to_ref[p], T_step, rail_sum[p], full)
                         else:
                             T = to_ref[p] @ T_step
+                        if opt.motion == "auto":
+                            lens_to_ref[i] = lens_to_ref[p] @ T_step
                     g = gains[p] * exposure_gain(small, smalls[p], w_small) if opt.correct_exposure else 1.0
                 to_ref[i], gains[i] = T, g
+                lens_to_ref.setdefault(i, T)  # the reference, and the geometry path: one chain
                 # The block sharpness in the reference frame (a block is 8 px at quarter scale).
                 bl = p1["blocks"]
                 S = np.array([[1 / 32, 0, 1 / 64 - 0.5], [0, 1 / 32, 1 / 64 - 0.5], [0, 0, 1]])
@@ -210,7 +217,8 @@ class FocusStacker:
                 rec.kept = True  # provisionally; the pre-filter decides after all scores are in
             while energies:
                 common = fold(*energies.pop(0), common)
-        return {"records": recs, "to_ref": to_ref, "gains": gains, "best_e": best_e, "best_i": best_i,
+        return {"records": recs, "to_ref": to_ref, "lens_to_ref": lens_to_ref, "gains": gains, "best_e": best_e,
+                "best_i": best_i,
                 "quiet": float(np.median(quiet)) if quiet else None, "blocks": blocks_ref,
                 "shape": shape, "dtype": dtype, "reference": ref, "escale": e,
                 "common": common if common is not None or best_e is None else np.ones(best_e.shape, bool)}
@@ -255,6 +263,7 @@ class FocusStacker:
             return StackResult(img, depth, recs, best.index, (0, 0, img.shape[1], img.shape[0]),
                                {"measure": t1 - t0, "total": time.perf_counter() - t0}, thr, True)
         ref = m["reference"]
+        motion = self._motion(m, kept)
         if opt.magnifications is not None and ref != opt.reference:
             bad = recs[opt.reference]
             raise StackingError(f"{bad.source}: the reference slice is unreadable ({bad.reason or 'no image'}); "
@@ -273,7 +282,26 @@ class FocusStacker:
         t3 = time.perf_counter()
         depth = idx_ref.astype(np.uint8 if max(kept) < 256 else np.uint16)
         return StackResult(edof, depth, recs, ref, full_rect(largest_common_rect(m["common"]), m["escale"]),
-                           {"measure": t1 - t0, "index": t2 - t1, "blend": t3 - t2, "total": t3 - t0}, thr)
+                           {"measure": t1 - t0, "index": t2 - t1, "blend": t3 - t2, "total": t3 - t0}, thr,
+                           motion=motion)
+
+    def _motion(self, m: dict, kept: list[int]) -> dict:
+        """The composition the transforms use, and with motion "auto" the choice and why; with
+        "lens" chosen, ``m["to_ref"]`` becomes the product chain (the energy maps of pass 1 were
+        placed with the rail chain, which lies within ``chains_apart_px`` of it). Judged on the kept
+        slices: the dropped ones, with next to nothing in focus, have the least certain steps."""
+        opt = self.options
+        if opt.magnifications is not None or not opt.align:
+            return {"model": "geometry" if opt.align else "none", "chosen_by": "option"}
+        if opt.motion != "auto":
+            return {"model": opt.motion, "chosen_by": "option"}
+        ref = m["reference"]
+        on = [k for k in kept if k in m["to_ref"]] + ([] if ref in kept else [ref])
+        model, why = choose_motion({k: m["to_ref"][k] for k in on}, {k: m["lens_to_ref"][k] for k in on}, ref,
+                                   m["shape"])
+        if model == "lens":
+            m["to_ref"] = m["lens_to_ref"]
+        return {"model": model, "chosen_by": "auto", **why}
 
 
 def focus_stack(sources: Sequence, options: StackOptions | None = None) -> StackResult:
