@@ -1,5 +1,7 @@
 """Benchmark: how long Blender's main thread is held by Remove Pin and Render Inspection, run blocking
-(``execute``, as before issue 20) and as the modal jobs the panels start (``invoke``).
+(``execute``, as before issue 20) and as the modal jobs the panels start (``invoke``); and the bmesh
+pin cut that Remove Pin made on the main thread before it cut the arrays on its worker; Measure
+(area, volume, the CSV's rows) blocking and as a job.
 
 A ball with a pin through it (icosphere, ``--subdivisions``) and a scan camera; the main thread's
 longest stall is the longest gap between two turns of a loop that, like Blender's event loop with
@@ -70,9 +72,40 @@ def main() -> int:
     blocking = time.monotonic() - t
     bpy.data.objects.remove(obj)
     obj = pinned_ball(a.subdivisions)
-    total, stall = longest_stall(pin_removal_job(obj, 0.75, "fill"))
-    print(f"remove pin ({n} vertices): blocking {blocking:.2f} s; as a job {total:.2f} s, "
-          f"longest main-thread stall {stall * 1000:.0f} ms")
+    t = time.monotonic()
+    job = pin_removal_job(obj, 0.75, "fill")  # reads the mesh's arrays: main thread too
+    read = time.monotonic() - t
+    total, stall = longest_stall(job)
+    print(f"remove pin ({n} vertices): blocking {blocking:.2f} s; as a job {total + read:.2f} s, "
+          f"longest main-thread stall {max(stall, read) * 1000:.0f} ms (reading the mesh {read * 1000:.0f} ms)")
+    # The bmesh cut the job made on the main thread before (mesh.cut_pin, kept for shape-key meshes).
+    from blender_addon.postprocess import mesh as pm
+    from scant_core.postprocess.pin import find_pin
+
+    bpy.data.objects.remove(obj)
+    obj = pinned_ball(a.subdivisions)
+    pin = find_pin(*pm.mesh_arrays(obj))
+    t = time.monotonic()
+    pm.cut_pin(obj, pin, "fill")
+    print(f"  the bmesh cut on the main thread instead (as before): {time.monotonic() - t:.2f} s")
+
+    from blender_addon.operators.postprocess import measure_job
+    from blender_addon.postprocess.scene import use_millimetres
+
+    use_millimetres(bpy.context.scene)
+    s = bpy.context.scene.scant
+    s.project_dir, s.project_name = tempfile.mkdtemp(), "ball"  # Measure writes its rows there
+    bpy.context.view_layer.objects.active = obj
+    t = time.monotonic()
+    bpy.ops.scant.measure()
+    blocking = time.monotonic() - t
+    t = time.monotonic()
+    job = measure_job(bpy.context, "distance")  # reads the posed mesh, groups, selection: main thread
+    read = time.monotonic() - t
+    total, stall = longest_stall(job)
+    print(f"measure ({len(obj.data.vertices)} vertices): blocking {blocking:.2f} s; as a job {total + read:.2f} s, "
+          f"longest main-thread stall {max(stall, read) * 1000:.0f} ms (reading the mesh {read * 1000:.0f} ms)")
+    s.project_dir = ""
 
     cam = bpy.data.objects.new("cam v1", bpy.data.cameras.new("cam v1"))
     bpy.context.scene.collection.objects.link(cam)

@@ -1,6 +1,6 @@
 """Blender conventions (issue 20, item 6), on real bpy: every operator polls and says why it is greyed
 out; per-invocation parameters are operator properties; file writers have no undo; the long operations
-(Remove Pin, Render Inspection) run off the main thread, Esc cancels them leaving the scene as it was,
+(Remove Pin, Measure, Render Inspection) run off the main thread, Esc cancels them leaving the scene as it was,
 and they complete when left alone. Tiny meshes and 64 x 48 px renders keep it fast."""
 
 import threading
@@ -239,3 +239,132 @@ def test_turntable_render_in_a_child_blender_writes_every_frame(addon, tmp_path)
             frames.append(np.asarray(im.convert("L"), float))
     assert np.abs(frames[1] - frames[0]).mean() > 1.0  # the box turned between frames
     assert np.array_equal(_co(obj), before)
+
+
+def test_pin_cut_on_arrays_matches_the_bmesh_cut_and_keeps_uvs_materials_groups_and_flags(addon):
+    """Remove Pin cuts the mesh's arrays on its worker and swaps the result in; the bmesh cut it
+    replaced (mesh.cut_pin) is the reference. UVs and a vertex group's weights linear in the position
+    must come back exactly as interpolation gives them, materials and edge flags where they were."""
+    from blender_addon.postprocess import mesh as pm
+    from scant_core.postprocess.pin import cut_pin_arrays, find_pin
+
+    def decorated():
+        obj = _pinned_ball()
+        me = obj.data
+        loops = np.empty(len(me.loops), np.int64)
+        me.loops.foreach_get("vertex_index", loops)
+        co = _co(obj)
+        me.uv_layers.new(name="other")
+        uv = me.uv_layers.new(name="UVMap")
+        me.uv_layers.active = uv
+        uv.data.foreach_set("uv", (0.5 + co[loops, :2] / 10).ravel())
+        for name in ("left", "right"):
+            me.materials.append(bpy.data.materials.new(name))
+        obj["materials"] = [m.name for m in me.materials]
+        centre_x = np.array([p.center.x for p in me.polygons])
+        me.polygons.foreach_set("material_index", (centre_x > 0).astype(np.int32))
+        ends = np.empty(len(me.edges) * 2, np.int64)
+        me.edges.foreach_get("vertices", ends)
+        sharp = (co[ends.reshape(-1, 2), 0] > 0.5).all(axis=1)
+        me.attributes.new("sharp_edge", "BOOLEAN", "EDGE").data.foreach_set("value", sharp)
+        g = obj.vertex_groups.new(name="gauge_1")
+        for i, y in enumerate(co[:, 1]):
+            g.add([i], float(0.5 + y / 10), "REPLACE")
+        return obj
+
+    reference, obj = decorated(), decorated()
+    pin = find_pin(*pm.mesh_arrays(reference))
+    want = pm.cut_pin(reference, pin, "fill")
+    got = pm.cut_pin_result(obj, cut_pin_arrays(pm.read_mesh_arrays(obj), pin), pin)
+    assert want.watertight and got.watertight and pm.is_watertight(obj)
+    assert (got.holes_filled, got.removed_fragments) == (want.holes_filled, want.removed_fragments)
+    v, f = pm.mesh_arrays(obj)
+    rv, rf = pm.mesh_arrays(reference)
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(v).query(rv)[0].max() < 1e-4  # every vertex of the bmesh cut is there
+    assert cKDTree(rv).query(v)[0].max() < 0.05  # the few more lie on the cut (triangles, not quads)
+    vol = trimesh.Trimesh(v, f, process=False).volume
+    assert abs(vol / trimesh.Trimesh(rv, rf, process=False).volume - 1) < 1e-5
+    assert v[:, 2].max() < 3.05 and v[:, 2].min() > -3.05
+
+    me = obj.data
+    assert me.uv_layers.keys() == ["other", "UVMap"] and me.uv_layers.active.name == "UVMap"
+    loops = np.empty(len(me.loops), np.int64)
+    me.loops.foreach_get("vertex_index", loops)
+    uv = np.empty(len(me.loops) * 2)
+    me.uv_layers["UVMap"].data.foreach_get("uv", uv)
+    assert np.abs(uv.reshape(-1, 2) - (0.5 + v[loops, :2] / 10)).max() < 1e-5
+    assert [m.name for m in me.materials] == list(obj["materials"])
+    mat = np.empty(len(me.polygons), np.int32)
+    me.polygons.foreach_get("material_index", mat)
+    tri = np.array([p.vertices[:] for p in me.polygons])
+    xs = v[tri, 0]
+    assert (mat[(xs > 1e-3).all(axis=1)] == 1).all() and (mat[(xs < -1e-3).all(axis=1)] == 0).all()
+    assert set(np.unique(mat)) == {0, 1}
+    ends = np.array([e.vertices[:] for e in me.edges])
+    sharp = np.array([e.use_edge_sharp for e in me.edges])
+    far = (np.hypot(v[ends, 0], v[ends, 1]) > 1.5).all(axis=1)
+    assert sharp[far & (v[ends, 0] > 0.5).all(axis=1)].all() and sharp.any()
+    assert not sharp[(v[ends, 0] < 0.5).any(axis=1)].any()
+    assert [g.name for g in obj.vertex_groups] == ["gauge_1"]
+    weights = np.array([vert.groups[0].weight if len(vert.groups) else np.nan for vert in me.vertices])
+    assert np.abs(weights - (0.5 + v[:, 1] / 10)).max() < 1e-5
+
+
+def test_measure_runs_as_a_job_esc_writes_nothing_and_done_writes_the_rows(addon, tmp_path):
+    import csv
+
+    from blender_addon.operators.postprocess import SCANT_OT_measure, measure_job
+    from blender_addon.postprocess.scene import use_millimetres
+    from scant_core.project import ProjectPaths
+
+    use_millimetres(bpy.context.scene)  # as Import Scan does: a unit is a millimetre
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=3.0)
+    _mesh_object("ball", sphere.vertices, sphere.faces)
+    s = bpy.context.scene.scant
+    s.project_dir, s.project_name = str(tmp_path), "ball"
+    table = ProjectPaths(tmp_path).measurements_csv
+    got, reports = _drive(SCANT_OT_measure, measure_job(bpy.context, "distance"), "ESC")
+    assert got == {"CANCELLED"} and "cancelled" in reports[0]
+    assert not table.exists()  # the rows are written when the job is applied, never by a dropped one
+
+    got, reports = _drive(SCANT_OT_measure, measure_job(bpy.context, "distance"))
+    assert got == {"FINISHED"}, reports
+    assert abs(s.area_mm2 / sphere.area - 1) < 1e-4 and abs(s.volume_mm3 / sphere.volume - 1) < 1e-4
+    with open(table, newline="") as fh:
+        rows = {r["quantity"]: float(r["value"]) for r in csv.DictReader(fh)}
+    assert abs(rows["volume"] / sphere.volume - 1) < 1e-4, rows
+
+
+def test_gauge_steps_run_as_a_job_esc_writes_nothing_and_done_measures_the_steps(addon, tmp_path):
+    from blender_addon.operators.postprocess import SCANT_OT_gauge_table, gauge_job
+    from blender_addon.postprocess.scene import use_millimetres
+    from scant_core.project import ProjectPaths
+
+    use_millimetres(bpy.context.scene)
+    heights = [1.0, 1.5, 1.6]  # three treads side by side: steps of 0.5 and 0.1 mm
+    boxes = []
+    for i, h in enumerate(heights):
+        b = trimesh.creation.box((2.0, 3.0, h))
+        b.apply_translation((2.0 * i, 0.0, h / 2))
+        boxes.append(b)
+    solid = trimesh.boolean.union(boxes)
+    v, f = trimesh.remesh.subdivide_to_size(solid.vertices, solid.faces, 0.2)
+    obj = _mesh_object("gauge", v, f)
+    for i, h in enumerate(heights):
+        top = (np.abs(v[:, 0] - 2.0 * i) < 0.7) & (np.abs(v[:, 1]) < 1.2) & (np.abs(v[:, 2] - h) < 1e-6)
+        obj.vertex_groups.new(name=f"gauge_{i}").add(np.flatnonzero(top).tolist(), 1.0, "REPLACE")
+    s = bpy.context.scene.scant
+    s.project_dir, s.project_name = str(tmp_path), "gauge"
+    table = ProjectPaths(tmp_path).measurements_csv
+    got, reports = _drive(SCANT_OT_gauge_table, gauge_job(bpy.context, "0.5, 0.1", False), "ESC")
+    assert got == {"CANCELLED"} and not table.exists() and "scant gauge steps" not in bpy.data.texts
+
+    got, reports = _drive(SCANT_OT_gauge_table, gauge_job(bpy.context, "0.5, 0.1", False))
+    assert got == {"FINISHED"}, reports
+    assert "2 steps measured" in s.status and table.exists()
+    text = bpy.data.texts["scant gauge steps"].as_string()
+    assert "nominal mm" in text and len(text.strip().splitlines()) == 3
+    worst = float(s.status.split("worst error ")[1].split(" ")[0])
+    assert worst < 0.5  # µm: flat treads, exact heights

@@ -2,10 +2,11 @@
 
 Per-invocation parameters (pin radius, hole filling, smoothing, render size and samples, gauge options)
 are operator properties, starting from the Model panel's scene settings (``scene_defaults``), so F9
-adjusts the last clean-up step. Remove Pin and Render Inspection run off the main thread when pressed
-(a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
+adjusts the last clean-up step. Remove Pin, Measure, Gauge Steps and Render Inspection run off the main
+thread when pressed (a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
 """
 
+import json
 import time
 from pathlib import Path
 
@@ -93,19 +94,29 @@ class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
 
 
 def pin_removal_job(obj, max_radius_mm: float, fill: str) -> jobs.ThreadJob:
-    """Remove Pin as a job: the mesh read here, the pin found on a worker thread (``find_pin``: numpy
-    only), the cut made when the job finishes, on the main thread. Cancelled, the mesh is untouched."""
-    from scant_core.postprocess.pin import PinOptions, find_pin
+    """Remove Pin as a job: the mesh's arrays read here, the pin found and cut off them on a worker
+    thread (``find_pin``, ``cut_pin_arrays``: numpy only), the cut mesh swapped in when the job
+    finishes, on the main thread (a few tens of ms). Cancelled, the mesh is untouched."""
+    from scant_core.postprocess.pin import PinOptions, cut_pin_arrays, find_pin
 
     obj = mesh.require_mesh(obj)
-    v, f = mesh.mesh_arrays(obj)
-    name, n_verts = obj.name, len(v)
+    bmesh_cut = bool(obj.data.shape_keys)  # shape keys: the arrays do not carry them, bmesh cuts there
+    arrays = mesh.read_mesh_arrays(obj)
+    name, n_verts = obj.name, len(arrays.vertices)
+    close = fill != "none"
 
-    def apply(pin):
+    def work():
+        pin = find_pin(arrays.vertices, arrays.faces, PinOptions(max_radius_mm=max_radius_mm))
+        return pin, None if bmesh_cut else cut_pin_arrays(arrays, pin, fill=close)
+
+    def apply(found):
+        pin, cut = found
         target = bpy.data.objects.get(name)
         if target is None or target.type != "MESH" or len(target.data.vertices) != n_verts:
             raise mesh.PostprocessError(f"{name} changed while its pin was being found: run Remove Pin again")
-        res = mesh.cut_pin(mesh.require_mesh(target), pin, fill=None if fill == "none" else fill)
+        target = mesh.require_mesh(target)
+        res = (mesh.cut_pin(target, pin, fill=fill if close else None) if cut is None
+               else mesh.cut_pin_result(target, cut, pin))
         _log_step(target, "remove_pin")
         msg = (f"pin (radius {res.pin.radius_mm:.3f} mm) cut flush with the body at {len(res.pin.cuts)} "
                f"place(s): {res.removed_vertices} vertices removed, {res.holes_filled} hole(s) closed; "
@@ -114,8 +125,7 @@ def pin_removal_job(obj, max_radius_mm: float, fill: str) -> jobs.ThreadJob:
             msg += "; left open: " + "; ".join(res.holes_left[:2])
         return msg
 
-    return jobs.ThreadJob("finding the pin", lambda: find_pin(v, f, PinOptions(max_radius_mm=max_radius_mm)),
-                          apply)
+    return jobs.ThreadJob("removing the pin", work, apply)
 
 
 class SCANT_OT_remove_pin(BackgroundOperator, bpy.types.Operator):
@@ -256,8 +266,47 @@ class SCANT_OT_straighten(ScantOperator, bpy.types.Operator):
         return f"{self.bone} posed straight"
 
 
-class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
-    """Measure the mesh as posed (pose and modifiers applied): area, volume (watertight only), body length, per-part sizes, a named distance between two selected vertices; rows replace earlier ones in measurements.csv"""
+def measure_job(context, distance_name: str) -> jobs.ThreadJob:
+    """Measure as a job: the posed mesh, its groups and the selection read here; area, volume, the
+    per-part morphometry and the CSV on a worker thread; the panel's numbers set when it is done."""
+    from scant_core.postprocess.measure import (enclosed_volume, is_closed, is_oriented, morphometry,
+                                                surface_area, write_measurements_csv)
+
+    s = context.scene.scant
+    obj = mesh.require_mesh(context.active_object)
+    v, f = measure.evaluated_arrays(obj)
+    if not len(f):
+        raise mesh.PostprocessError(f"{obj.name}: the mesh has no faces to measure")
+    groups = measure.group_vertices(obj, len(v))
+    pts = measure.selected_points(obj)
+    named = {distance_name or "distance": (pts[0], pts[1])} if len(pts) == 2 else {}
+    csv = (Path(bpy.path.abspath(str(ProjectPaths(_project(s)).measurements_csv))), s.project_name or obj.name,
+           measure.steps(obj)) if s.project_dir else None
+
+    def work():
+        area = surface_area(v, f)
+        volume = enclosed_volume(v, f) if is_closed(f) and is_oriented(f) else None
+        return area, volume, morphometry(v, f, groups, named)[0] if csv is not None else None
+
+    def apply(result):
+        # The CSV is written here, not on the worker: a cancelled job writes nothing.
+        area, volume, rows = result
+        written = (write_measurements_csv(csv[0], csv[1], rows, steps=csv[2]), rows) if rows is not None else None
+        sc = bpy.context.scene.scant
+        sc.area_mm2 = area
+        sc.volume_mm3 = -1.0 if volume is None else volume  # the panel shows -1 as "not watertight"
+        sc.distance_mm = measure.distance_mm(pts[0], pts[1]) if len(pts) == 2 else 0.0
+        msg = f"area {area:.2f} mm², " + ("volume: none, the mesh is not watertight (Fill Holes first)"
+                                          if volume is None else f"volume {volume:.2f} mm³")
+        if written is not None:
+            msg += f"; {len(written[1])} rows written to {written[0]}"
+        return msg
+
+    return jobs.ThreadJob("measuring", work, apply)
+
+
+class SCANT_OT_measure(BackgroundOperator, bpy.types.Operator):
+    """Measure the mesh as posed (pose and modifiers applied): area, volume (watertight only), body length, per-part sizes, a named distance between two selected vertices; rows replace earlier ones in measurements.csv (Esc cancels)"""
 
     bl_idname = "scant.measure"
     bl_label = "Measure"
@@ -269,25 +318,75 @@ class SCANT_OT_measure(ScantOperator, bpy.types.Operator):
     def poll(cls, context):
         return poll_mesh(cls, context, edit_mode=True) and poll_no_job(cls, context)
 
-    def run(self, context, s):
-        obj = mesh.require_mesh(context.active_object)
-        area, volume = measure.area_and_volume(obj)
-        s.area_mm2 = area
-        s.volume_mm3 = -1.0 if volume is None else volume  # the panel shows -1 as "not watertight"
-        pts = measure.selected_points(obj)
-        s.distance_mm = measure.distance_mm(pts[0], pts[1]) if len(pts) == 2 else 0.0
-        msg = f"area {area:.2f} mm², " + ("volume: none, the mesh is not watertight (Fill Holes first)"
-                                          if volume is None else f"volume {volume:.2f} mm³")
-        if s.project_dir:
-            path, rows, _ = measure.export_measurements(obj, ProjectPaths(_project(s)).measurements_csv,
-                                                        specimen=s.project_name or obj.name,
-                                                        distance_name=self.distance_name)
-            msg += f"; {len(rows)} rows written to {path}"
-        return msg
+    def start_job(self, context, s):
+        return measure_job(context, self.distance_name)
 
 
-class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
-    """Step heights of a gauge-block model by plane fits on the tread tops, as a table"""
+def gauge_job(context, nominal_text: str, use_ground_truth: bool) -> jobs.ThreadJob:
+    """Gauge Steps as a job: the world vertices and the tread groups (or the normals, for the ground
+    truth's treads) read here; the plane fits, the table and the CSV on a worker thread."""
+    from scant_core.meshio import read_labelled_ply
+    from scant_core.postprocess.measure import (
+        format_gauge_table, gauge_regions_from_truth, measure_steps, natural_sorted, region_points, step_rows,
+        write_measurements_csv)
+
+    s = context.scene.scant
+    obj = mesh.require_mesh(context.active_object)
+    try:
+        nominal = [float(x) for x in nominal_text.replace(";", ",").split(",") if x.strip()] or None
+    except ValueError:
+        raise mesh.PostprocessError(f"nominal steps {nominal_text!r}: give millimetres separated by commas") from None
+    project = _project(s) if s.project_dir else None
+    v = scene.world_arrays(obj)[0] * measure.mm_per_unit(context.scene)
+    by_name = {g.name: g for g in obj.vertex_groups if g.name.startswith("gauge_")}
+    groups = [by_name[n] for n in natural_sorted(by_name)]  # gauge_2 before gauge_10
+    truth = None
+    if groups:
+        if not nominal or len(nominal) != len(groups) - 1:
+            raise mesh.PostprocessError(f"{len(groups)} gauge groups need {len(groups) - 1} nominal step heights")
+        members = {g.index: [] for g in groups}
+        for vert in obj.data.vertices:
+            for ge in vert.groups:
+                if ge.group in members and ge.weight > 0.5:
+                    members[ge.group].append(vert.index)
+        tops = [v[members[g.index]] for g in groups]
+    else:
+        if project is None or not use_ground_truth:
+            raise mesh.PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... (a synthetic "
+                                        "project's true treads: 'Synthetic ground truth', for benchmarks and tests only)")
+        spec = ProjectPaths(project).gt_specimen
+        info = json.loads(spec.read_text()) if spec.exists() else {}
+        if info.get("kind") != "gauge_blocks":
+            raise mesh.PostprocessError(f"{spec}: not a gauge-block scene; mark the tread tops as vertex groups "
+                                        "gauge_0, ...")
+        tops = None
+        truth = (ProjectPaths(project).gt_mesh, measure._vertex_normals_world(obj))
+        nominal = nominal or info["steps_mm"]
+    csv = (ProjectPaths(project).measurements_csv, s.project_name or obj.name) if project is not None else None
+
+    def work():
+        found = tops
+        if truth is not None:
+            gv, gf, gl, names = read_labelled_ply(truth[0])
+            found = [region_points(v, truth[1], r) for r in gauge_regions_from_truth(gv, gf, gl, names)]
+        rows = measure_steps(found, list(nominal))
+        return rows, format_gauge_table(rows)
+
+    def apply(result):
+        rows, table = result
+        if csv is not None:  # here, not on the worker: a cancelled job writes nothing
+            write_measurements_csv(csv[0], csv[1], step_rows(rows))
+        print(table)
+        text = bpy.data.texts.get("scant gauge steps") or bpy.data.texts.new("scant gauge steps")
+        text.from_string(table + "\n")
+        worst = max((abs(r.error_um) for r in rows if r.error_um is not None), default=float("nan"))
+        return f"{len(rows)} steps measured, worst error {worst:.1f} µm (table in the text 'scant gauge steps')"
+
+    return jobs.ThreadJob("measuring the gauge steps", work, apply)
+
+
+class SCANT_OT_gauge_table(BackgroundOperator, bpy.types.Operator):
+    """Step heights of a gauge-block model by plane fits on the tread tops, as a table (Esc cancels)"""
 
     bl_idname = "scant.gauge_table"
     bl_label = "Gauge Steps"
@@ -301,24 +400,8 @@ class SCANT_OT_gauge_table(ScantOperator, bpy.types.Operator):
     def poll(cls, context):
         return poll_mesh(cls, context) and poll_no_job(cls, context)
 
-    def run(self, context, s):
-        obj = mesh.require_mesh(context.active_object)
-        try:
-            nominal = [float(x) for x in self.nominal.replace(";", ",").split(",") if x.strip()] or None
-        except ValueError:
-            raise mesh.PostprocessError(f"nominal steps {self.nominal!r}: give millimetres separated by commas") \
-                from None
-        project = _project(s) if s.project_dir else None
-        rows, table = measure.gauge_table(obj, project, nominal, use_ground_truth=self.use_ground_truth)
-        print(table)
-        text = bpy.data.texts.get("scant gauge steps") or bpy.data.texts.new("scant gauge steps")
-        text.from_string(table + "\n")
-        if project is not None:
-            from scant_core.postprocess.measure import step_rows, write_measurements_csv
-
-            write_measurements_csv(ProjectPaths(project).measurements_csv, s.project_name or obj.name, step_rows(rows))
-        worst = max((abs(r.error_um) for r in rows if r.error_um is not None), default=float("nan"))
-        return f"{len(rows)} steps measured, worst error {worst:.1f} µm (table in the text 'scant gauge steps')"
+    def start_job(self, context, s):
+        return gauge_job(context, self.nominal, self.use_ground_truth)
 
 
 class SCANT_OT_scanner_lighting(ScantOperator, bpy.types.Operator):

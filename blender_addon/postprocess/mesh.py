@@ -1,4 +1,5 @@
-"""Mesh clean-up on Blender objects with bmesh: remove the pin, fill holes, smooth.
+"""Mesh clean-up on Blender objects: remove the pin (cut on the mesh's arrays, swapped back in:
+:func:`read_mesh_arrays`, :func:`write_mesh_arrays`), fill holes and smooth (bmesh).
 
 Plain functions (the operators and the tests call the same ones). They work
 in the object's local coordinates, which for an imported scan model are the
@@ -78,16 +79,21 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     Nothing on the body side of a cut goes. ``fill`` closes the cut: "centre" (a fan from the
     centre), "fill" (one face, triangulated) or None.
     """
-    from scant_core.postprocess.pin import PinOptions, find_pin
+    from scant_core.postprocess.pin import PinOptions, cut_pin_arrays, find_pin
 
     require_mesh(obj)
-    v, f = mesh_arrays(obj)
-    return cut_pin(obj, find_pin(v, f, options or PinOptions()), fill)
+    if obj.data.shape_keys:  # the arrays carry no shape keys: cut those meshes with bmesh
+        v, f = mesh_arrays(obj)
+        return cut_pin(obj, find_pin(v, f, options or PinOptions()), fill)
+    arrays = read_mesh_arrays(obj)
+    pin = find_pin(arrays.vertices, arrays.faces, options or PinOptions())
+    return cut_pin_result(obj, cut_pin_arrays(arrays, pin, fill=bool(fill)), pin)
 
 
 def cut_pin(obj, pin, fill: str | None = "centre") -> PinRemoval:
-    """The bmesh half of :func:`remove_pin`: cut ``pin`` (``find_pin``'s model, found from this mesh's
-    :func:`mesh_arrays`, perhaps on a worker thread) off the mesh and close the cut."""
+    """:func:`remove_pin`'s cut with bmesh on the main thread (seconds on a 10k-vertex scan): the way
+    for a mesh with shape keys, which the arrays of :func:`read_mesh_arrays` do not carry, and the
+    reference the array cut (``scant_core.postprocess.pin.cut_pin_arrays``) is tested against."""
     bm = bmesh.new()
     bm.from_mesh(obj.data)
     for cut in pin.cuts:
@@ -151,6 +157,135 @@ def cut_pin(obj, pin, fill: str | None = "centre") -> PinRemoval:
     removed = before[~kept]
     return PinRemoval(pin=pin, removed_vertices=len(removed), removed_fragments=fragments,
                       removed_points=removed, holes_filled=holes, holes_left=left, watertight=watertight)
+
+
+# Attribute data types: the foreach key, the values per element, the numpy type.
+_ATTRIBUTE_LAYOUT = {
+    "FLOAT": ("value", 1, np.float32), "INT": ("value", 1, np.int32), "BOOLEAN": ("value", 1, bool),
+    "INT8": ("value", 1, np.int8), "FLOAT_VECTOR": ("vector", 3, np.float32), "FLOAT2": ("vector", 2, np.float32),
+    "FLOAT_COLOR": ("color", 4, np.float32), "BYTE_COLOR": ("color", 4, np.float32),
+    "INT32_2D": ("value", 2, np.int32), "QUATERNION": ("value", 4, np.float32),
+    "INT16_2D": ("value", 2, np.int16),
+}
+
+
+def read_mesh_arrays(obj):
+    """The mesh as :class:`scant_core.postprocess.pin.MeshArrays` (triangles: n-gons fanned), with its
+    attributes on points, face corners and faces, and its vertex groups' weights as point values; on
+    the main thread, fast (``foreach_get``), so the long work on them can run on a worker."""
+    from scant_core.postprocess.pin import MeshArrays
+
+    me = obj.data
+    v, _ = mesh_arrays(obj)
+    nt = len(me.loop_triangles)
+    tri = np.empty(nt * 3, dtype=np.int64)
+    me.loop_triangles.foreach_get("vertices", tri)
+    loops = np.empty(nt * 3, dtype=np.int64)
+    me.loop_triangles.foreach_get("loops", loops)
+    poly = np.empty(nt, dtype=np.int64)
+    me.loop_triangles.foreach_get("polygon_index", poly)
+    domains = {"POINT": ({}, None), "CORNER": ({}, loops), "FACE": ({}, poly)}
+    for a in me.attributes:
+        if a.name.startswith(".") or a.name == "position" or a.domain not in domains or a.data_type not in _ATTRIBUTE_LAYOUT:
+            continue
+        key, width, dtype = _ATTRIBUTE_LAYOUT[a.data_type]
+        values = np.empty(len(a.data) * width, dtype=dtype)
+        a.data.foreach_get(key, values)
+        values = values.reshape((len(a.data), width) if width > 1 else -1)
+        store, index = domains[a.domain]
+        store[(a.name, a.data_type)] = values if index is None else values[index]
+    point, corner, face = (domains[d][0] for d in ("POINT", "CORNER", "FACE"))
+    corner = {k: x.reshape((nt, 3) + x.shape[1:]) for k, x in corner.items()}
+    if obj.vertex_groups:
+        weights = np.zeros((len(v), len(obj.vertex_groups)), np.float32)
+        member = np.zeros((len(v), len(obj.vertex_groups)), bool)
+        for vert in me.vertices:
+            for g in vert.groups:
+                weights[vert.index, g.group], member[vert.index, g.group] = g.weight, True
+        point[("vertex groups", "WEIGHTS")], point[("vertex groups", "MEMBER")] = weights, member
+    return MeshArrays(v, tri.reshape(-1, 3), point, corner, face)
+
+
+def write_mesh_arrays(obj, arrays) -> None:
+    """Replace the object's mesh data by ``arrays`` (from :func:`read_mesh_arrays`, changed on a worker)
+    in one step: its attributes, UV maps (the active and render ones kept), vertex groups and
+    materials come back; edges are rebuilt, and the edge flags (sharp, seam) of the edges that were
+    there before are kept."""
+    me = obj.data
+    uv = me.uv_layers
+    active_uv = uv.active.name if uv.active else None
+    render_uv = next((u.name for u in uv if u.active_render), None)
+    active_colour = me.color_attributes.active_color_name if me.color_attributes.active_color else None
+    edge_flags = {}
+    old_edges = np.empty(len(me.edges) * 2, dtype=np.int64)
+    me.edges.foreach_get("vertices", old_edges)
+    old_edges = np.sort(old_edges.reshape(-1, 2), axis=1)
+    for a in me.attributes:
+        if a.domain == "EDGE" and not a.name.startswith(".") and a.data_type == "BOOLEAN":
+            values = np.empty(len(a.data), bool)
+            a.data.foreach_get("value", values)
+            if values.any():
+                edge_flags[a.name] = values
+    n_before = len(me.vertices)
+    groups = [(g.name, g.lock_weight) for g in obj.vertex_groups]
+    active_group = obj.vertex_groups.active_index
+    me.clear_geometry()
+    n, m = len(arrays.vertices), len(arrays.faces)
+    me.vertices.add(n)
+    me.vertices.foreach_set("co", arrays.vertices.astype(np.float32).ravel())
+    me.loops.add(3 * m)
+    me.loops.foreach_set("vertex_index", arrays.faces.astype(np.int32).ravel())
+    me.polygons.add(m)
+    me.polygons.foreach_set("loop_start", np.arange(0, 3 * m, 3, dtype=np.int32))
+    me.update(calc_edges=True)
+    domains = {"POINT": arrays.point, "CORNER": {k: x.reshape((3 * m,) + x.shape[2:]) for k, x in arrays.corner.items()},
+               "FACE": arrays.face}
+    for domain, store in domains.items():
+        for (name, data_type), values in store.items():
+            if data_type not in _ATTRIBUTE_LAYOUT:
+                continue
+            key, _, dtype = _ATTRIBUTE_LAYOUT[data_type]
+            a = me.attributes.get(name) or me.attributes.new(name, data_type, domain)
+            a.data.foreach_set(key, np.ascontiguousarray(values, dtype=dtype).ravel())
+    if active_uv and active_uv in uv:
+        uv.active = uv[active_uv]
+    if render_uv and render_uv in uv:
+        uv[render_uv].active_render = True
+    if active_colour and active_colour in me.color_attributes:
+        me.color_attributes.active_color = me.color_attributes[active_colour]
+    if edge_flags:
+        # An edge between two vertices that were joined before keeps its flags; new edges get none.
+        new_edges = np.empty(len(me.edges) * 2, dtype=np.int64)
+        me.edges.foreach_get("vertices", new_edges)
+        ends = arrays.source[new_edges.reshape(-1, 2)]
+        ends.sort(axis=1)
+        n_old = n_before + 1  # keys of (old vertex, old vertex) pairs; -1 for a vertex the cut made
+        old_key, new_key = old_edges[:, 0] * n_old + old_edges[:, 1], ends[:, 0] * n_old + ends[:, 1]
+        order = np.argsort(old_key)
+        pos = np.clip(np.searchsorted(old_key[order], new_key), 0, max(len(order) - 1, 0))
+        match = (ends >= 0).all(axis=1) & (old_key[order][pos] == new_key) if len(order) else np.zeros(len(new_key), bool)
+        for name, values in edge_flags.items():
+            a = me.attributes.get(name) or me.attributes.new(name, "BOOLEAN", "EDGE")
+            a.data.foreach_set("value", np.where(match, values[order][pos], False))
+    if groups:
+        weights = arrays.point[("vertex groups", "WEIGHTS")]
+        member = arrays.point[("vertex groups", "MEMBER")]
+        for j, (name, locked) in enumerate(groups):
+            g = obj.vertex_groups.new(name=name)
+            g.lock_weight = locked
+            idx = np.flatnonzero(member[:, j])
+            for w in np.unique(weights[idx, j]):  # one call per weight: a rigid bind has one
+                g.add(idx[weights[idx, j] == w].tolist(), float(w), "REPLACE")
+        obj.vertex_groups.active_index = active_group
+    me.update()
+
+
+def cut_pin_result(obj, res, pin) -> PinRemoval:
+    """Write :func:`scant_core.postprocess.pin.cut_pin_arrays`'s result into ``obj`` (main thread)."""
+    write_mesh_arrays(obj, res.mesh)
+    return PinRemoval(pin=pin, removed_vertices=len(res.removed_points), removed_fragments=res.removed_fragments,
+                      removed_points=res.removed_points, holes_filled=res.holes_filled, holes_left=res.holes_left,
+                      watertight=res.watertight)
 
 
 def _split_at_radius(bm, pin, cut) -> int:
