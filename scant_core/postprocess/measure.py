@@ -255,8 +255,15 @@ def diameter(points: np.ndarray) -> float:
             p = p[ConvexHull(p).vertices]
         except QhullError:  # flat or degenerate: all of them
             pass
-    d = p[:, None, :] - p[None, :, :]
-    return float(np.sqrt((d * d).sum(axis=2).max()))
+    # In blocks of rows: a rounded specimen keeps most of its points on the hull, and all pairs at once
+    # would be an N x N x 3 array (2.4 GB for 10k points).
+    p = p - p.mean(axis=0)  # centred: the squared-norm form loses digits far from the origin
+    sq = (p * p).sum(axis=1)
+    best = 0.0
+    for i in range(0, len(p), 1024):
+        block = sq[i:i + 1024, None] + sq[None, :] - 2.0 * (p[i:i + 1024] @ p.T)
+        best = max(best, float(block.max()))
+    return float(np.sqrt(max(best, 0.0)))
 
 
 def span(a: np.ndarray, b: np.ndarray) -> float:
