@@ -246,7 +246,8 @@ def test_pin_cut_on_arrays_matches_the_bmesh_cut_and_keeps_uvs_materials_groups_
     replaced (mesh.cut_pin) is the reference. UVs and a vertex group's weights linear in the position
     must come back exactly as interpolation gives them, materials and edge flags where they were."""
     from blender_addon.postprocess import mesh as pm
-    from scant_core.postprocess.pin import cut_pin_arrays, find_pin
+    from scant_core.postprocess.pin import find_pin
+    from scant_core.postprocess.pin_cut import cut_pin_arrays
 
     def decorated():
         obj = _pinned_ball()

@@ -97,7 +97,8 @@ def pin_removal_job(obj, max_radius_mm: float, fill: str) -> jobs.ThreadJob:
     """Remove Pin as a job: the mesh's arrays read here, the pin found and cut off them on a worker
     thread (``find_pin``, ``cut_pin_arrays``: numpy only), the cut mesh swapped in when the job
     finishes, on the main thread (a few tens of ms). Cancelled, the mesh is untouched."""
-    from scant_core.postprocess.pin import PinOptions, cut_pin_arrays, find_pin
+    from scant_core.postprocess.pin import PinOptions, find_pin
+    from scant_core.postprocess.pin_cut import cut_pin_arrays
 
     obj = mesh.require_mesh(obj)
     bmesh_cut = bool(obj.data.shape_keys)  # shape keys: the arrays do not carry them, bmesh cuts there

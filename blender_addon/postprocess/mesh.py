@@ -79,7 +79,8 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
     Nothing on the body side of a cut goes. ``fill`` closes the cut: "centre" (a fan from the
     centre), "fill" (one face, triangulated) or None.
     """
-    from scant_core.postprocess.pin import PinOptions, cut_pin_arrays, find_pin
+    from scant_core.postprocess.pin import PinOptions, find_pin
+    from scant_core.postprocess.pin_cut import cut_pin_arrays
 
     require_mesh(obj)
     if obj.data.shape_keys:  # the arrays carry no shape keys: cut those meshes with bmesh
@@ -93,7 +94,7 @@ def remove_pin(obj, options=None, fill: str | None = "centre") -> PinRemoval:
 def cut_pin(obj, pin, fill: str | None = "centre") -> PinRemoval:
     """:func:`remove_pin`'s cut with bmesh on the main thread (seconds on a 10k-vertex scan): the way
     for a mesh with shape keys, which the arrays of :func:`read_mesh_arrays` do not carry, and the
-    reference the array cut (``scant_core.postprocess.pin.cut_pin_arrays``) is tested against."""
+    reference the array cut (``scant_core.postprocess.pin_cut.cut_pin_arrays``) is tested against."""
     bm = bmesh.new()
     bm.from_mesh(obj.data)
     for cut in pin.cuts:
@@ -170,10 +171,10 @@ _ATTRIBUTE_LAYOUT = {
 
 
 def read_mesh_arrays(obj):
-    """The mesh as :class:`scant_core.postprocess.pin.MeshArrays` (triangles: n-gons fanned), with its
+    """The mesh as :class:`scant_core.postprocess.pin_cut.MeshArrays` (triangles: n-gons fanned), with its
     attributes on points, face corners and faces, and its vertex groups' weights as point values; on
     the main thread, fast (``foreach_get``), so the long work on them can run on a worker."""
-    from scant_core.postprocess.pin import MeshArrays
+    from scant_core.postprocess.pin_cut import MeshArrays
 
     me = obj.data
     v, _ = mesh_arrays(obj)
@@ -281,7 +282,7 @@ def write_mesh_arrays(obj, arrays) -> None:
 
 
 def cut_pin_result(obj, res, pin) -> PinRemoval:
-    """Write :func:`scant_core.postprocess.pin.cut_pin_arrays`'s result into ``obj`` (main thread)."""
+    """Write :func:`scant_core.postprocess.pin_cut.cut_pin_arrays`'s result into ``obj`` (main thread)."""
     write_mesh_arrays(obj, res.mesh)
     return PinRemoval(pin=pin, removed_vertices=len(res.removed_points), removed_fragments=res.removed_fragments,
                       removed_points=res.removed_points, holes_filled=res.holes_filled, holes_left=res.holes_left,

@@ -25,7 +25,10 @@ def read_rig(source) -> Skeleton:
 
     path = Path(source)
     if path.is_dir():
-        rig_json, truth = path / "model" / "rig.json", path / "ground_truth" / "specimen.json"
+        from ..project import ProjectPaths
+
+        paths = ProjectPaths(path)
+        rig_json, truth = paths.model_dir / "rig.json", paths.gt_specimen
         if rig_json.exists():
             path = rig_json
         elif truth.exists():

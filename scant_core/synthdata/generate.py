@@ -152,7 +152,8 @@ def _code_digest() -> str:
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
     kin = here.parent / "kinematics"  # the gait poses are solved by its walk
-    for p in (WORKER, WORKER.parent / "synth_prepare.py", here / "randomize.py", here / "rigkeys.py",
+    for p in (WORKER, WORKER.parent / "synth_prepare.py", WORKER.parent / "synth_scene.py", here / "randomize.py",
+              here / "rigkeys.py",
               kin / "gait.py", kin / "ik.py", kin / "skeleton.py"):
         _file_digest(h, p)
     return h.hexdigest()[:16]
