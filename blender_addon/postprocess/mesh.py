@@ -345,32 +345,9 @@ def _boundary_loops(bm) -> list[list]:
         loop = e.link_loops[0]
         a, b = loop.vert, loop.link_loop_next.vert
         out_edges.setdefault(b, []).append(a)
-    loops = []
-    for e in boundary:
-        loop = e.link_loops[0]
-        start = loop.link_loop_next.vert
-        if not out_edges.get(start):
-            continue
-        path, at = [start], {start: 0}
-        v = start
-        while out_edges.get(v):
-            nxt = out_edges[v].pop()
-            if nxt in at:  # a cycle closes: cut it off the path (a pinch, or the start again)
-                k = at[nxt]
-                cycle = path[k:]
-                for x in cycle[1:]:
-                    del at[x]
-                path = path[:k + 1]
-                if len(cycle) >= 3:
-                    loops.append(cycle)
-                v = nxt
-                if v is start and not out_edges.get(v):
-                    break
-                continue
-            at[nxt] = len(path)
-            path.append(nxt)
-            v = nxt
-    return loops
+    from scant_core.postprocess.pin_cut import simple_cycles
+
+    return simple_cycles(out_edges, [e.link_loops[0].link_loop_next.vert for e in boundary])
 
 
 @dataclass

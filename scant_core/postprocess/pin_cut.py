@@ -171,17 +171,11 @@ def _face_components(faces: np.ndarray) -> np.ndarray:
     return connected_components(g, directed=False)[1]
 
 
-def _boundary_cycles(faces: np.ndarray) -> list[list[int]]:
-    """Each hole's boundary as simple vertex cycles, walked against the neighbouring faces' direction
-    (a face on them continues the surface's winding); a pinch (two holes at one vertex) gives two."""
-    _, fe, count = _edge_face_counts(faces)
-    directed = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2)  # corner k: f[k] -> f[k+1]
-    on_boundary = count[fe] == 1
-    out_edges: dict = {}
-    starts = []
-    for a, b in directed[on_boundary]:  # face runs a -> b; the closing face runs b -> a
-        out_edges.setdefault(int(b), []).append(int(a))
-        starts.append(int(a))
+def simple_cycles(out_edges: dict, starts) -> list[list]:
+    """Boundary edges (``out_edges``: vertex -> the vertices its edges lead to, consumed) walked into
+    simple cycles of three or more, from each of ``starts`` in turn: where a walk meets its own path
+    (a pinch, or its start) the cycle is cut off it. Vertices are any hashable (indices, bmesh verts):
+    the add-on's hole filling walks its holes with this too."""
     loops = []
     for start in starts:
         if not out_edges.get(start):
@@ -189,7 +183,7 @@ def _boundary_cycles(faces: np.ndarray) -> list[list[int]]:
         path, at, v = [start], {start: 0}, start
         while out_edges.get(v):
             nxt = out_edges[v].pop()
-            if nxt in at:
+            if nxt in at:  # a cycle closes: cut it off the path (a pinch, or the start again)
                 k = at[nxt]
                 cycle = path[k:]
                 for x in cycle[1:]:
@@ -205,6 +199,20 @@ def _boundary_cycles(faces: np.ndarray) -> list[list[int]]:
             path.append(nxt)
             v = nxt
     return loops
+
+
+def _boundary_cycles(faces: np.ndarray) -> list[list[int]]:
+    """Each hole's boundary as simple vertex cycles, walked against the neighbouring faces' direction
+    (a face on them continues the surface's winding); a pinch (two holes at one vertex) gives two."""
+    _, fe, count = _edge_face_counts(faces)
+    directed = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2)  # corner k: f[k] -> f[k+1]
+    on_boundary = count[fe] == 1
+    out_edges: dict = {}
+    starts = []
+    for a, b in directed[on_boundary]:  # face runs a -> b; the closing face runs b -> a
+        out_edges.setdefault(int(b), []).append(int(a))
+        starts.append(int(a))
+    return simple_cycles(out_edges, starts)
 
 
 def _fill_cut(m: MeshArrays, pin: PinModel) -> tuple[MeshArrays, int, list]:
