@@ -63,7 +63,6 @@ def test_ground_truth_is_read_only_where_it_is_truth():
         "scant_core/cli/demo.py": "lists what the synthetic scan wrote",
         "blender_addon/postprocess/rig.py": "use_ground_truth=True ('Synthetic ground truth')",
         "blender_addon/postprocess/measure.py": "use_ground_truth=True ('Synthetic ground truth')",
-        "blender_addon/operators/postprocess.py": "Gauge Steps' use_ground_truth=True, read for its worker job",
         "scant_core/synthdata/generate.py": "synth-data MODEL: a synthetic project's true rig (issue 21's input)",
         "blender_addon/helpers/synth_prepare.py": "synth-data MODEL: rigs the model from the project's true joints",
         "scant_core/kinematics/job.py": "animate PROJECT: a synthetic project's true rig where scant rig has not run",

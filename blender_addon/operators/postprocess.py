@@ -6,7 +6,6 @@ adjusts the last clean-up step. Remove Pin, Measure, Gauge Steps and Render Insp
 thread when pressed (a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
 """
 
-import json
 import time
 from pathlib import Path
 
@@ -326,10 +325,7 @@ class SCANT_OT_measure(BackgroundOperator, bpy.types.Operator):
 def gauge_job(context, nominal_text: str, use_ground_truth: bool) -> jobs.ThreadJob:
     """Gauge Steps as a job: the world vertices and the tread groups (or the normals, for the ground
     truth's treads) read here; the plane fits, the table and the CSV on a worker thread."""
-    from scant_core.meshio import read_labelled_ply
-    from scant_core.postprocess.measure import (
-        format_gauge_table, gauge_regions_from_truth, measure_steps, natural_sorted, region_points, step_rows,
-        write_measurements_csv)
+    from scant_core.postprocess.measure import step_rows, write_measurements_csv
 
     s = context.scene.scant
     obj = mesh.require_mesh(context.active_object)
@@ -338,40 +334,11 @@ def gauge_job(context, nominal_text: str, use_ground_truth: bool) -> jobs.Thread
     except ValueError:
         raise mesh.PostprocessError(f"nominal steps {nominal_text!r}: give millimetres separated by commas") from None
     project = _project(s) if s.project_dir else None
-    v = scene.world_arrays(obj)[0] * measure.mm_per_unit(context.scene)
-    by_name = {g.name: g for g in obj.vertex_groups if g.name.startswith("gauge_")}
-    groups = [by_name[n] for n in natural_sorted(by_name)]  # gauge_2 before gauge_10
-    truth = None
-    if groups:
-        if not nominal or len(nominal) != len(groups) - 1:
-            raise mesh.PostprocessError(f"{len(groups)} gauge groups need {len(groups) - 1} nominal step heights")
-        members = {g.index: [] for g in groups}
-        for vert in obj.data.vertices:
-            for ge in vert.groups:
-                if ge.group in members and ge.weight > 0.5:
-                    members[ge.group].append(vert.index)
-        tops = [v[members[g.index]] for g in groups]
-    else:
-        if project is None or not use_ground_truth:
-            raise mesh.PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... (a synthetic "
-                                        "project's true treads: 'Synthetic ground truth', for benchmarks and tests only)")
-        spec = ProjectPaths(project).gt_specimen
-        info = json.loads(spec.read_text()) if spec.exists() else {}
-        if info.get("kind") != "gauge_blocks":
-            raise mesh.PostprocessError(f"{spec}: not a gauge-block scene; mark the tread tops as vertex groups "
-                                        "gauge_0, ...")
-        tops = None
-        truth = (ProjectPaths(project).gt_mesh, measure._vertex_normals_world(obj))
-        nominal = nominal or info["steps_mm"]
+    inputs = measure.gauge_inputs(obj, project, nominal, context.scene, use_ground_truth)
     csv = (ProjectPaths(project).measurements_csv, s.project_name or obj.name) if project is not None else None
 
     def work():
-        found = tops
-        if truth is not None:
-            gv, gf, gl, names = read_labelled_ply(truth[0])
-            found = [region_points(v, truth[1], r) for r in gauge_regions_from_truth(gv, gf, gl, names)]
-        rows = measure_steps(found, list(nominal))
-        return rows, format_gauge_table(rows)
+        return measure.gauge_rows(*inputs)
 
     def apply(result):
         rows, table = result

@@ -135,25 +135,21 @@ def export_measurements(obj, path: Path, specimen: str | None = None, scene=None
     return out, rows, notes
 
 
-def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None,
-                use_ground_truth: bool = False):
-    """Step heights of a gauge-block model; returns (rows, text table).
+def gauge_inputs(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None,
+                 use_ground_truth: bool = False):
+    """What Gauge Steps needs from Blender, read on the main thread: ``(v, tops, truth, nominal_mm)``,
+    the world vertices (mm), the tread tops' points (or None) and, for the ground truth's treads,
+    ``(truth mesh path, world vertex normals)``. :func:`gauge_rows` does the rest without ``bpy``.
 
     The tread top faces come from vertex groups ``gauge_0`` (the lowest, the
     reference), ``gauge_1``, ... (marked by hand on a real scan). Only with
     ``use_ground_truth`` (benchmarks and tests) do they come from the synthetic
     project's ``ground_truth/`` when the mesh has no such groups.
     """
-    from scant_core.meshio import read_labelled_ply
-    from scant_core.postprocess.measure import (
-        format_gauge_table, gauge_regions_from_truth, measure_steps, region_points)
-
-    require_mesh(obj)
-    s = mm_per_unit(scene or bpy.context.scene)
-    v, _ = world_arrays(obj)
-    v = v * s
     from scant_core.postprocess.measure import natural_sorted
 
+    require_mesh(obj)
+    v = world_arrays(obj)[0] * mm_per_unit(scene or bpy.context.scene)
     by_name = {g.name: g for g in obj.vertex_groups if g.name.startswith("gauge_")}
     groups = [by_name[n] for n in natural_sorted(by_name)]  # gauge_2 before gauge_10
     if groups:
@@ -164,22 +160,36 @@ def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None
             for ge in vert.groups:
                 if ge.group in members and ge.weight > 0.5:
                     members[ge.group].append(vert.index)
-        tops = [v[members[g.index]] for g in groups]
-    else:
-        if project is None or not use_ground_truth:
-            raise PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... (a synthetic project's "
-                                   "true treads: 'Synthetic ground truth', for benchmarks and tests only)")
-        spec = ProjectPaths(project).gt_specimen
-        info = json.loads(spec.read_text()) if spec.exists() else {}
-        if info.get("kind") != "gauge_blocks":
-            raise PostprocessError(f"{spec}: not a gauge-block scene; mark the tread tops as vertex groups gauge_0, ...")
-        gv, gf, gl, names = read_labelled_ply(ProjectPaths(project).gt_mesh)
-        regions = gauge_regions_from_truth(gv, gf, gl, names)
-        normals = _vertex_normals_world(obj)
-        tops = [region_points(v, normals, r) for r in regions]
-        nominal_mm = nominal_mm or info["steps_mm"]
+        return v, [v[members[g.index]] for g in groups], None, list(nominal_mm)
+    if project is None or not use_ground_truth:
+        raise PostprocessError("mark the tread tops as vertex groups gauge_0, gauge_1, ... (a synthetic project's "
+                               "true treads: 'Synthetic ground truth', for benchmarks and tests only)")
+    spec = ProjectPaths(project).gt_specimen
+    info = json.loads(spec.read_text()) if spec.exists() else {}
+    if info.get("kind") != "gauge_blocks":
+        raise PostprocessError(f"{spec}: not a gauge-block scene; mark the tread tops as vertex groups gauge_0, ...")
+    truth = (ProjectPaths(project).gt_mesh, _vertex_normals_world(obj))
+    return v, None, truth, list(nominal_mm or info["steps_mm"])
+
+
+def gauge_rows(v, tops, truth, nominal_mm):
+    """Step heights from :func:`gauge_inputs` (numpy only: Gauge Steps runs it on a worker thread);
+    returns (rows, text table)."""
+    from scant_core.meshio import read_labelled_ply
+    from scant_core.postprocess.measure import (
+        format_gauge_table, gauge_regions_from_truth, measure_steps, region_points)
+
+    if truth is not None:
+        gv, gf, gl, names = read_labelled_ply(truth[0])
+        tops = [region_points(v, truth[1], r) for r in gauge_regions_from_truth(gv, gf, gl, names)]
     rows = measure_steps(tops, list(nominal_mm))
     return rows, format_gauge_table(rows)
+
+
+def gauge_table(obj, project: Path | None = None, nominal_mm: list[float] | None = None, scene=None,
+                use_ground_truth: bool = False):
+    """Step heights of a gauge-block model; returns (rows, text table) (:func:`gauge_inputs`)."""
+    return gauge_rows(*gauge_inputs(obj, project, nominal_mm, scene, use_ground_truth))
 
 
 def _vertex_normals_world(obj) -> np.ndarray:
