@@ -74,6 +74,13 @@ def _points(text: str) -> list[tuple[float, float]]:
     return out
 
 
+# The plane's options, shared by the click and membrane operators (module constants: see properties.py).
+_ORIENT = bpy.props.EnumProperty(name="Orientation", items=[
+    ("fit", "Fit to the wing", "the plane of the reconstructed membrane: right from every view"),
+    ("view", "Face the view", "perpendicular to the source view: needs no reconstructed wing")], default="fit")
+_REMOVE_FRAGMENTS = bpy.props.BoolProperty(name="Remove wing fragments", default=False)
+
+
 class SCANT_OT_wing_from_clicks(ScantOperator, bpy.types.Operator):
     """Make a wing plane from points on the wing (and on what is not wing) in a view, refined by its cut-out"""
 
@@ -83,10 +90,8 @@ class SCANT_OT_wing_from_clicks(ScantOperator, bpy.types.Operator):
     view: bpy.props.EnumProperty(name="View", items=_views, description="the view the wing is seen best in")
     wing_points: bpy.props.StringProperty(name="On the wing", description="pixels x,y apart by spaces")
     body_points: bpy.props.StringProperty(name="Not wing", description="pixels x,y apart by spaces (optional)")
-    orient: bpy.props.EnumProperty(name="Orientation", items=[
-        ("fit", "Fit to the wing", "the plane of the reconstructed membrane: right from every view"),
-        ("view", "Face the view", "perpendicular to the source view: needs no reconstructed wing")], default="fit")
-    remove_vertices: bpy.props.BoolProperty(name="Remove wing fragments", default=False)
+    orient: _ORIENT
+    remove_vertices: _REMOVE_FRAGMENTS
 
     @classmethod
     def poll(cls, context):
@@ -110,10 +115,8 @@ class SCANT_OT_wing_from_membrane(ScantOperator, bpy.types.Operator):
                                  description="a view masking found a transparent membrane in")
     near: bpy.props.StringProperty(name="Near", description="optional pixel x,y: the membrane region nearest it "
                                    "(a view showing both wings); empty: the largest")
-    orient: bpy.props.EnumProperty(name="Orientation", items=[
-        ("fit", "Fit to the wing", "the plane of the reconstructed membrane: right from every view"),
-        ("view", "Face the view", "perpendicular to the source view: needs no reconstructed wing")], default="fit")
-    remove_vertices: bpy.props.BoolProperty(name="Remove wing fragments", default=False)
+    orient: _ORIENT
+    remove_vertices: _REMOVE_FRAGMENTS
 
     @classmethod
     def poll(cls, context):
