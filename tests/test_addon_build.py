@@ -94,9 +94,10 @@ def test_one_zip_per_platform_with_its_wheels_checked_by_blender(build_addon, tm
         inside = sorted(Path(n).name for n in zipfile.ZipFile(path).namelist() if n.startswith("wheels/"))
         assert inside == sorted(w for w, p in WHEELS.items() if platform in p)
         assert sorted(Path(w).name for w in manifest["wheels"]) == inside
-        # Permissions: files and the camera, no network; a website and a maintainer with an address.
+        # Permissions: files and the camera, no network; a maintainer with an address. No website until a
+        # public page exists (Blender opens it as a URL: a placeholder would be a dead link).
         assert set(manifest["permissions"]) == {"files", "camera"}
-        assert manifest["website"].startswith("https://") and "<" in manifest["maintainer"]
+        assert "website" not in manifest and "<" in manifest["maintainer"]
 
 
 def test_a_wheel_for_another_python_is_refused(build_addon, tmp_path):

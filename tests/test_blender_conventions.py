@@ -369,3 +369,125 @@ def test_gauge_steps_run_as_a_job_esc_writes_nothing_and_done_measures_the_steps
     assert "nominal mm" in text and len(text.strip().splitlines()) == 3
     worst = float(s.status.split("worst error ")[1].split(" ")[0])
     assert worst < 0.5  # µm: flat treads, exact heights
+
+
+LEGS = [f"leg_{p}_{s}" for p in ("front", "middle", "hind") for s in ("left", "right")]
+
+
+@pytest.fixture
+def real_scan(small_model, tmp_path):
+    """The small model's project as a real scan has it: the model and scan.yaml, no ground_truth/, no rig."""
+    import shutil
+
+    root = tmp_path / "real scan"
+    shutil.copytree(small_model / "model", root / "model",
+                    ignore=shutil.ignore_patterns("rig.json", "specimen.blend", "evaluation.json"))
+    shutil.copy(small_model / "scan.yaml", root / "scan.yaml")
+    assert not (root / "ground_truth").exists()
+    return root
+
+
+def test_rig_specimen_without_ground_truth_rigs_from_the_shape_as_a_job(addon, real_scan):
+    """Rig Specimen's default is the automatic rig (a worker thread; Esc leaves the mesh unrigged); the
+    ground-truth option is refused on a real scan, in poll and in the job, saying what to do; with an
+    armature selected it binds to that one."""
+    from blender_addon.operators.postprocess import SCANT_OT_rig_specimen, rig_specimen_job
+    from blender_addon.postprocess import mesh as pm
+    from blender_addon.postprocess import scene
+
+    s = bpy.context.scene.scant
+    s.project_dir = str(real_scan)
+    obj = scene.import_model(real_scan)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    s.use_ground_truth = True
+    assert not bpy.ops.scant.rig_specimen.poll()
+    with pytest.raises(RuntimeError, match="no ground truth .*untick 'Synthetic ground truth'"):
+        bpy.ops.scant.rig_specimen()
+    with pytest.raises(pm.PostprocessError, match=r"no ground truth \(a real scan.*untick 'Synthetic ground truth'"):
+        rig_specimen_job(bpy.context, use_ground_truth=True)  # an operator property set by a script
+    s.use_ground_truth = False
+    assert bpy.ops.scant.rig_specimen.poll()
+
+    before = _co(obj)
+    job = rig_specimen_job(bpy.context, pitch_mm=0.3)  # coarse voxels: the cancelled worker ends sooner
+    got, reports = _drive(SCANT_OT_rig_specimen, job, "ESC")
+    assert got == {"CANCELLED"} and "nothing was changed" in reports[0]
+    job.wait()
+    assert obj.parent is None and not [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    assert np.array_equal(_co(obj), before) and not obj.vertex_groups
+
+    got, reports = _drive(SCANT_OT_rig_specimen, rig_specimen_job(bpy.context), timeout_s=300)
+    assert got == {"FINISHED"}, reports
+    assert "6 of 6 legs, 2 of 2 antennae" in reports[-1]
+    arm = obj.parent
+    assert arm is not None and arm.type == "ARMATURE"
+    names = {b.name for b in arm.data.bones}
+    assert {f"{leg}_{seg}" for leg in LEGS for seg in ("femur", "tibia", "tarsus")} <= names
+    assert {"head", "thorax", "abdomen", "antenna_left_scape", "antenna_right_flagellum"} <= names
+    assert all(len(v.groups) == 1 and v.groups[0].weight == 1.0 for v in obj.data.vertices)  # rigid
+
+    # An armature selected with the mesh (the user's, here the automatic one): bound to it, each vertex
+    # to its nearest bone (checked on a sample by the point-segment distance), no new armature made.
+    arm.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.scant.rig_specimen() == {"FINISHED"}  # a script's call: the same job, waited for
+    assert f"bound to {arm.name}" in s.status and obj.parent == arm
+    assert [o.name for o in bpy.data.objects if o.type == "ARMATURE"] == [arm.name]
+    heads = np.array([tuple(b.head_local) for b in arm.data.bones])
+    axes = np.array([tuple(b.tail_local) for b in arm.data.bones]) - heads
+    sample = np.random.default_rng(0).choice(len(obj.data.vertices), 400, replace=False)
+    pts = _co(obj)[sample]
+    t = np.clip(np.einsum("pbk,bk->pb", pts[:, None] - heads, axes) / (axes ** 2).sum(1), 0, 1)
+    nearest = np.linalg.norm(pts[:, None] - (heads + t[..., None] * axes), axis=2).argmin(axis=1)
+    groups = {g.index: g.name for g in obj.vertex_groups}
+    bound = [groups[obj.data.vertices[int(i)].groups[0].group] for i in sample]
+    bone_names = [b.name for b in arm.data.bones]
+    assert np.mean([bound[k] == bone_names[nearest[k]] for k in range(len(sample))]) > 0.98
+
+
+def test_a_scan_without_ground_truth_is_rigged_and_animated(real_scan, tmp_path, capsys):
+    """`scant animate`'s Blender side (helpers/animate_render.py, in this process) asked for the ground
+    truth's rig on a real scan: it says it has none, rigs the model from its shape, walks it and writes
+    the glTF; with `scant rig`'s model/rig.json there, that rig is used instead."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "blender_addon" / "helpers" / "animate_render.py"
+    spec = importlib.util.spec_from_file_location("animate_render_under_test", path)
+    animate_render = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(animate_render)
+    job = {"project": str(real_scan), "rig": "ground-truth", "gltf": str(tmp_path / "walk.glb"),
+           "motion": {"gait": "tripod", "fps": 12.0, "frames": 6, "frequency": 2.0}}
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    assert animate_render.main(str(tmp_path / "job.json")) == 0
+    out, err = capsys.readouterr()
+    assert "no ground truth (a real scan" in err and "rigging the model from its shape" in err
+    assert "6 of 6 legs" in err
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["frames"] == 6 and result["written"] == [str(tmp_path / "walk.glb")]
+    glb = (tmp_path / "walk.glb").read_bytes()
+    doc = json.loads(glb[20:20 + int.from_bytes(glb[12:16], "little")])
+    assert doc["animations"] and {f"{leg}_femur" for leg in LEGS} <= {n.get("name") for n in doc["nodes"]}
+    # The walk moves the mesh: a tarsus's vertices are elsewhere at another frame.
+    from blender_addon.postprocess.rig import posed_vertices
+
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    mesh = next(o for o in arm.children if o.type == "MESH")  # the specimen (the studio look adds a floor)
+    group = mesh.vertex_groups["leg_front_left_tarsus"].index
+    tarsus = np.array([any(e.group == group for e in v.groups) for v in mesh.data.vertices])
+    sc = bpy.context.scene
+    sc.frame_set(1)
+    first = posed_vertices(mesh)[tarsus]
+    sc.frame_set(4)
+    assert tarsus.sum() > 10 and np.linalg.norm(posed_vertices(mesh)[tarsus] - first, axis=1).max() > 0.05  # mm
+
+    # `scant rig`'s rig.json (here this rig's bones) is the project's automatic rig: used, and said so.
+    bones = [{"name": b.name, "head": list(b.head_local), "tail": list(b.tail_local),
+              "parent": b.parent.name if b.parent else None} for b in arm.data.bones]
+    (real_scan / "model" / "rig.json").write_text(json.dumps({"bones": bones}))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    obj, arm2 = animate_render.load_rigged_specimen(real_scan, "ground-truth", drop_pin=False)
+    assert "using its automatic rig instead" in capsys.readouterr().err
+    assert {b.name for b in arm2.data.bones} == {b["name"] for b in bones} and obj.parent == arm2

@@ -243,9 +243,6 @@ def test_rig_moves_each_segment_rigidly(addon, specimen, tmp_path):
     (project / "ground_truth" / "specimen.json").write_text(json.dumps({"labels": sp.label_names, **sp.info}))
     obj = mesh_object("body", body.vertices, body.faces)
     bpy.context.scene.scant.project_dir = str(project)
-    # No armature selected and the ground truth not asked for: refused.
-    with pytest.raises(RuntimeError, match="place an armature"):
-        bpy.ops.scant.rig_specimen()
     bpy.context.scene.scant.use_ground_truth = True  # the synthetic joints on purpose (a test of the rig)
     assert bpy.ops.scant.rig_specimen() == {"FINISHED"}
     arm = obj.parent

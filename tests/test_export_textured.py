@@ -184,3 +184,34 @@ def test_export_operators_poll_and_leave_undo_alone(addon):
     assert "UNDO" in SCANT_OT_import_project.bl_options  # adds objects
     props = bpy.ops.scant.export_specimen.get_rna_type().properties
     assert props["web_faces"].default == 100_000 and props["web_texture_px"].default == 2048
+
+
+def test_the_addon_ply_carries_the_texture_as_vertex_colours(imported, small_model, tmp_path):
+    model = trimesh.load(small_model / "model" / "specimen.obj", process=False, force="mesh")
+    assert bpy.ops.scant.export_specimen(directory=str(tmp_path), formats={"ply"}) == {"FINISHED"}
+    assert "vertex colours" in bpy.context.scene.scant.status
+    assert not imported.data.color_attributes  # baked on an evaluated copy: the user's mesh is untouched
+    ply = trimesh.load(tmp_path / "specimen.ply", process=False)
+    assert ply.visual.kind == "vertex"
+    np.testing.assert_allclose(np.sort(ply.extents), np.sort(model.extents), rtol=1e-4)  # mm
+    rgb = ply.visual.vertex_colors[:, :3].astype(float)
+    # Against the model's texture (trimesh's OBJ reader, nearest texel) at the closest point of its surface.
+    closest, _, tri = trimesh.proximity.closest_point(model, ply.vertices)
+    bary = trimesh.triangles.points_to_barycentric(model.triangles[tri], closest)
+    ref = _texel_colours(model, np.einsum("ij,ijk->ik", bary, model.visual.uv[model.faces[tri]]))
+    err = np.median(np.abs(rgb - ref).mean(axis=1))
+    shuffled = np.median(np.abs(rgb[np.random.default_rng(0).permutation(len(rgb))] - ref).mean(axis=1))
+    assert err < 8 and err < 0.3 * shuffled, (err, shuffled)
+    np.testing.assert_allclose(np.median(rgb, axis=0), np.median(_texel_colours(model), axis=0), atol=8)
+    assert np.ptp(rgb, axis=0).max() > 30  # a texture, not one flat colour
+    # The core's model/specimen.ply (its own colours) agrees at the same vertices.
+    core = trimesh.load(small_model / "model" / "specimen.ply", process=False)
+    _, nearest = trimesh.proximity.ProximityQuery(core).vertex(ply.vertices)
+    assert np.median(np.abs(rgb - core.visual.vertex_colors[nearest, :3]).mean(axis=1)) < 4
+    side = json.loads((tmp_path / "specimen.json").read_text())
+    assert next(e for e in side["scant:files"] if e["file"] == "specimen.ply")["scant:faces"] == len(ply.faces)
+    # Blender's own PLY importer finds the colours too.
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.ply_import(filepath=str(tmp_path / "specimen.ply"))
+    back = next(o for o in bpy.data.objects if o.type == "MESH")
+    assert len(back.data.vertices) == len(ply.vertices) and len(back.data.color_attributes) == 1

@@ -3,9 +3,11 @@
 ``scant animate`` checks the recording's files and runs this script in a
 subprocess with the job: the project; the rig (``auto``: the project's
 ``model/rig.json`` from ``scant rig``; ``ground-truth``: a synthetic
-project's true joints, for tests, benchmarks and figures; or a bones JSON
-file of name, head, tail, parent); the motion's options (joint angles,
-keypoints with their rate, or a gait; the scene's fps and frames), built here
+project's true joints, for tests, benchmarks and figures, and on a real
+scan, with a note, its automatic rig: rig.json, else one made here from the
+model's shape; or a bones JSON file of name, head, tail, parent); the
+motion's options (joint angles, keypoints with their rate, or a gait; the
+scene's fps and frames), built here
 for the armature Blender holds; and the outputs (MP4, GIF, glTF, IK report)
 with size, engine, samples, camera and look. Prints one JSON line: the files
 written, the frames and the times. Bad input exits with status 2 and one
@@ -28,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from blender_addon.postprocess import animate, rig, scene  # noqa: E402
-from blender_addon.postprocess.mesh import PostprocessError, remove_pin  # noqa: E402
+from blender_addon.postprocess.mesh import PostprocessError, mesh_arrays, remove_pin  # noqa: E402
 from scant_core.kinematics import KinematicsError, build_motion  # noqa: E402
 from scant_core.postprocess.rig import Bone  # noqa: E402
 from scant_core.project import ProjectPaths  # noqa: E402
@@ -44,9 +46,39 @@ def bones_file(project: Path, rig_source: str) -> Path:
     return path
 
 
+def auto_rig_here(obj):
+    """The automatic rig (``scant rig``'s, from the mesh's shape) built and bound here; the armature."""
+    from scant_core.postprocess.autorig import AutoRigError, auto_rig
+
+    world = rig.world_vertices(obj)
+    _, faces = mesh_arrays(obj)
+    try:
+        result = auto_rig(world, faces)
+    except AutoRigError as exc:
+        raise PostprocessError(f"{obj.name}: {exc}") from None
+    arm = rig.build_armature(result.bones)
+    rig.bind_rigid(obj, arm, result.bones, result.vertex_bone)
+    print(f"note: automatic rig: {result.legs} of 6 legs, {result.antennae} of 2 antennae, {len(result.bones)} "
+          "bones", file=sys.stderr)
+    return arm
+
+
 def load_rigged_specimen(project: Path, rig_source: str, drop_pin: bool = True):
-    """Import the project's model and rig it; returns (mesh, armature)."""
-    path = None if rig_source == "ground-truth" else bones_file(project, rig_source)  # refused before the work
+    """Import the project's model and rig it; returns (mesh, armature).
+
+    ``auto``: the bones of ``model/rig.json`` (``scant rig``), refused before any work where there is
+    none. ``ground-truth`` on a project without ground truth (a real scan) cannot be honoured: with a
+    note on stderr, the project's automatic rig is used instead, ``model/rig.json`` where ``scant rig``
+    wrote one, else the rig made here from the imported model's shape (after pin removal)."""
+    rig_here = False
+    if rig_source == "ground-truth" and not rig.has_ground_truth(project):
+        rig_json = ProjectPaths(project).model_dir / "rig.json"
+        rig_here = not rig_json.exists()
+        print(f"note: {project}: no ground truth (a real scan, not a synthetic one): "
+              + (f"rigging the model from its shape instead (`scant rig {project}` saves that rig)" if rig_here
+                 else f"using its automatic rig instead ({rig_json})"), file=sys.stderr)
+        rig_source = "auto"
+    path = None if rig_source == "ground-truth" or rig_here else bones_file(project, rig_source)
     obj = scene.import_model(project)
     if drop_pin:
         try:
@@ -56,6 +88,8 @@ def load_rigged_specimen(project: Path, rig_source: str, drop_pin: bool = True):
     if rig_source == "ground-truth":
         arm, _ = rig.rig_specimen(obj, project=project, use_ground_truth=True)
         return obj, arm
+    if rig_here:
+        return obj, auto_rig_here(obj)
     try:
         data = json.loads(path.read_text())
         bones = [Bone(b["name"], tuple(b["head"]), tuple(b["tail"]), b.get("parent")) for b in data["bones"]]

@@ -1,7 +1,8 @@
 """File › Export › scant specimen: the active specimen as other tools open it (GLB in metres, STL / PLY /
-OBJ in millimetres, the GLB and OBJ with the texture, an optional decimated web GLB, a JSON sidecar),
-through the core's ``scant_core.meshio.export_specimen``."""
+OBJ in millimetres, the GLB and OBJ with the texture, the PLY with the texture baked to vertex colours,
+an optional decimated web GLB, a JSON sidecar), through the core's ``scant_core.meshio.export_specimen``."""
 
+import os
 from pathlib import Path
 
 import bpy
@@ -93,6 +94,73 @@ def decimated_copy_arrays(obj, face_budget: int):
         bpy.data.meshes.remove(data)
 
 
+def texture_pixels(texture) -> np.ndarray:
+    """A ``base_colour_texture`` (an image file or an H x W x 3 uint8 array) as an H x W x 3 uint8 array."""
+    if isinstance(texture, np.ndarray):
+        return texture[..., :3]
+    from PIL import Image
+
+    with Image.open(texture) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """The colour of ``image`` (H x W x 3, row 0 at the top) at each UV (N x 2, v up), bilinear between
+    texel centres and clamped at the border, as float RGB 0-255."""
+    h, w = image.shape[:2]
+    x = np.clip(uv[:, 0] * w - 0.5, 0, w - 1)
+    y = np.clip((1.0 - uv[:, 1]) * h - 0.5, 0, h - 1)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    img = image.astype(np.float64)
+    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
+    bottom = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def baked_vertex_colours(obj, texture) -> np.ndarray | None:
+    """The texture baked to vertex colours of the evaluated mesh (the vertices ``measure.evaluated_arrays``
+    returns, in its order): each vertex the mean of the texture at its corners' UVs (a vertex on a UV
+    seam gets both islands' texels, which show the same surface), N x 3 uint8 sRGB as the texture
+    stores it; None without a UV layer. A vertex no face uses gets the mean of the others."""
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    me = ev.to_mesh()  # an evaluated copy: the user's mesh gets no colour attribute
+    try:
+        if me.uv_layers.active is None:
+            return None
+        n_vertices = len(me.vertices)
+        corner_vertex = np.empty(len(me.loops), np.int64)
+        me.loops.foreach_get("vertex_index", corner_vertex)
+        uv = np.empty(len(me.loops) * 2)
+        me.uv_layers.active.data.foreach_get("uv", uv)
+    finally:
+        ev.to_mesh_clear()
+    samples = sample_bilinear(texture_pixels(texture), uv.reshape(-1, 2))
+    sums = np.zeros((n_vertices, 3))
+    np.add.at(sums, corner_vertex, samples)
+    counts = np.bincount(corner_vertex, minlength=n_vertices)
+    used = counts > 0
+    colours = np.empty((n_vertices, 3))
+    colours[used] = sums[used] / counts[used, None]
+    colours[~used] = colours[used].mean(axis=0) if used.any() else 128.0
+    return np.clip(np.rint(colours), 0, 255).astype(np.uint8)
+
+
+def write_coloured_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> Path:
+    """``path`` as a binary PLY (mm) with an RGB(A) colour per vertex (red, green, blue, alpha uchar, as
+    MeshLab, CloudCompare and Blender read them), welded as the core's uncoloured PLY export welds it,
+    so the sidecar's face count still holds; written beside and moved into place."""
+    import trimesh
+
+    rgba = np.column_stack([colours, np.full(len(colours), 255, np.uint8)])
+    coloured = trimesh.Trimesh(np.asarray(vertices, float), np.asarray(faces), vertex_colors=rgba, process=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_bytes(coloured.export(file_type="ply"))
+    os.replace(tmp, path)
+    return path
+
+
 # Properties as module constants: pyflakes reads the strings inside annotations as names.
 DIRECTORY = bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
 FORMATS = bpy.props.EnumProperty(
@@ -173,8 +241,18 @@ class SCANT_OT_export_specimen(ScantOperator, bpy.types.Operator):
                                 corner_uv=uv if texture is not None else None, texture=texture,
                                 web=self.web, web_faces=self.web_faces, web_texture_px=self.web_texture_px,
                                 web_mesh=web_mesh)
+        note = ""
+        if "ply" in files:
+            # The core writes the PLY without colours for a given mesh; the model's own PLY has them,
+            # so this one gets the texture baked to its vertices.
+            colours = baked_vertex_colours(obj, texture) if texture is not None else None
+            if colours is not None and len(colours) == len(v):
+                write_coloured_ply(files["ply"], v, f, colours)
+                note = "; the PLY with the texture as vertex colours"
+            else:
+                note = f"; the PLY without colours ({obj.name} has no UVs and base-colour texture)"
         return "exported " + ", ".join(f"{p.name} ({EXPORT_UNITS.get(k, 'sidecar')}, {p.stat().st_size / 1e6:.2f} MB)"
-                                       for k, p in files.items())
+                                       for k, p in files.items()) + note
 
 
 def _menu(self, context):

@@ -2,8 +2,8 @@
 
 Per-invocation parameters (pin radius, hole filling, smoothing, render size and samples, gauge options)
 are operator properties, starting from the Model panel's scene settings (``scene_defaults``), so F9
-adjusts the last clean-up step. Remove Pin, Measure, Gauge Steps and Render Inspection run off the main
-thread when pressed (a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
+adjusts the last clean-up step. Remove Pin, Rig Specimen, Measure, Gauge Steps and Render Inspection run off
+the main thread when pressed (a progress bar, Esc cancels); Measure and Gauge Steps write files and have no undo.
 """
 
 import time
@@ -36,6 +36,8 @@ _SMOOTH_SELECTED = _SETTING["smooth_selected"]
 _BONE = _SETTING["bone"]
 _GAUGE_NOMINAL = _SETTING["gauge_nominal"]
 _GROUND_TRUTH = _SETTING["use_ground_truth"]
+_RIG_PITCH = bpy.props.FloatProperty(name="Voxel size (mm)", default=0.0, min=0.0, soft_max=0.5, precision=3,
+                                     description="Of the automatic rig; 0: the specimen's longest extent / 280")
 _SAMPLES = _SETTING["render_samples"]
 _RENDER_PATH = _SETTING["render_path"]
 _PERCENT = bpy.props.IntProperty(name="Size (%)", default=100, min=1, max=100, subtype="PERCENTAGE",
@@ -214,32 +216,86 @@ class SCANT_OT_wing_plane(ScantOperator, bpy.types.Operator):
             f", {res.removed_vertices} wing vertices removed" if s.wing_remove else "")
 
 
-class SCANT_OT_rig_specimen(ScantOperator, bpy.types.Operator):
-    """Rig the specimen: bind it to the selected armature ('Synthetic ground truth': a synthetic scan's true joints)"""
+def rig_specimen_job(context, use_ground_truth: bool = False, pitch_mm: float = 0.0) -> jobs.ThreadJob:
+    """Rig Specimen as a job. With an armature selected: bind the active mesh to it (each vertex to its
+    nearest bone). Otherwise, by default, the automatic rig from the mesh's own shape (Auto Rig's job;
+    a real scan has nothing else). ``use_ground_truth``: a synthetic project's true joints and segments,
+    for benchmarks and tests only; a project without ``ground_truth/`` is refused in one line. The
+    inputs are read here, the bones and the binding computed on a worker thread, the armature built
+    and bound on the main thread when it is done; cancelled, the specimen stays as it was."""
+    from scant_core.postprocess.rig import assign_bones
+
+    from .rig import auto_rig_job
+
+    obj = mesh.require_mesh(context.active_object)
+    arm = next((o for o in context.selected_objects if o.type == "ARMATURE"), None)
+    if arm is None and not use_ground_truth:
+        return auto_rig_job(obj, pitch_mm)
+    name, n_verts = obj.name, len(obj.data.vertices)
+    world = rig.world_vertices(obj)
+
+    def target():
+        found = bpy.data.objects.get(name)
+        if found is None or found.type != "MESH" or len(found.data.vertices) != n_verts:
+            raise mesh.PostprocessError(f"{name} changed while it was being rigged: run Rig Specimen again")
+        return found
+
+    if arm is not None:
+        bones, arm_name = rig.armature_bones(arm), arm.name
+
+        def bind(index):
+            armature = bpy.data.objects.get(arm_name)
+            if armature is None:
+                raise mesh.PostprocessError(f"{arm_name} was deleted while {name} was being bound: bind again")
+            counts = rig.bind_rigid(target(), armature, bones, index)
+            return f"{name} bound to {arm_name}: {len(counts)} bones, every vertex bound to one"
+
+        return jobs.ThreadJob(f"binding {name}", lambda: assign_bones(world, bones), bind)
+
+    joints, truth = rig.truth_rig_inputs(_project(context.scene.scant))  # refused here on a real scan
+
+    def apply(result):
+        bones, index = result
+        obj = target()
+        rig.drop_automatic_rig(obj)  # re-rigging replaces the earlier automatic rig
+        armature = rig.build_armature(bones)
+        counts = rig.bind_rigid(obj, armature, bones, index)
+        for o in bpy.context.view_layer.objects:
+            o.select_set(False)
+        obj.select_set(True)
+        bpy.context.view_layer.objects.active = obj
+        return (f"{armature.name}: {len(counts)} bones from the synthetic ground truth's joints "
+                "(benchmarks and tests; a real scan: untick 'Synthetic ground truth')")
+
+    return jobs.ThreadJob(f"rigging {name} (ground truth)", lambda: rig.rig_bones(world, joints, truth=truth), apply)
+
+
+class SCANT_OT_rig_specimen(BackgroundOperator, bpy.types.Operator):
+    """Rig the specimen from its own shape (as Auto Rig), or bind it to the selected armature; 'Synthetic ground truth': a synthetic scan's true joints, for benchmarks and tests only (Esc cancels)"""
 
     bl_idname = "scant.rig_specimen"
     bl_label = "Rig Specimen"
 
     use_ground_truth: _GROUND_TRUTH
+    pitch_mm: _RIG_PITCH
     scene_defaults = {"use_ground_truth": "use_ground_truth"}
 
     @classmethod
     def poll(cls, context):
-        if not poll_mesh(cls, context):
+        if not (poll_mesh(cls, context) and poll_no_job(cls, context)):
             return False
-        if any(o.type == "ARMATURE" for o in context.selected_objects):
+        s = context.scene.scant
+        if not s.use_ground_truth or any(o.type == "ARMATURE" for o in context.selected_objects):
             return True
-        return bool(context.scene.scant.project_dir) or disabled(
-            cls, "select an armature with the mesh, or open the synthetic project (its joints)")
+        if not s.project_dir:
+            return disabled(cls, "'Synthetic ground truth' reads a synthetic project's joints: open it, or untick "
+                                 "it to rig the specimen from its shape")
+        return rig.has_ground_truth(bpy.path.abspath(s.project_dir)) or disabled(
+            cls, "this project has no ground truth (a real scan): untick 'Synthetic ground truth' to rig the "
+                 "specimen from its shape")
 
-    def run(self, context, s):
-        obj = mesh.require_mesh(context.active_object)
-        arm = next((o for o in context.selected_objects if o.type == "ARMATURE"), None)
-        if arm is not None:
-            counts = rig.bind_to_armature(obj, arm)
-        else:
-            arm, counts = rig.rig_specimen(obj, project=_project(s), use_ground_truth=self.use_ground_truth)
-        return f"{arm.name}: {len(counts)} bones, every vertex bound to one"
+    def start_job(self, context, s):
+        return rig_specimen_job(context, self.use_ground_truth, self.pitch_mm)
 
 
 class SCANT_OT_straighten(ScantOperator, bpy.types.Operator):

@@ -57,11 +57,7 @@ def auto_rig_job(obj, pitch_mm: float = 0.0) -> jobs.ThreadJob:
 
 def apply_auto_rig(obj, result, n_triangles: int) -> str:
     """Replace an earlier automatic rig, build the armature and bind ``obj`` to it rigidly."""
-    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent.name.startswith("specimen rig"):
-        old, mw = obj.parent, obj.matrix_world.copy()
-        obj.parent = None
-        obj.matrix_world = mw
-        bpy.data.objects.remove(old)  # re-rigging replaces the earlier automatic rig
+    rig.drop_automatic_rig(obj)  # re-rigging replaces the earlier automatic rig
     arm = rig.build_armature(result.bones)
     rig.bind_rigid(obj, arm, result.bones, result.vertex_bone)
     # Each triangle's part as a face attribute (only for all-triangle meshes, where faces are the triangles).

@@ -56,47 +56,88 @@ def bind_rigid(mesh_obj, armature_obj, bones, bone_index: np.ndarray) -> dict[st
     return counts
 
 
+def drop_automatic_rig(mesh_obj) -> None:
+    """Remove the automatic rig (an armature named "specimen rig...") ``mesh_obj`` hangs from, keeping the
+    mesh where it is, before rigging it again; an armature the user made and named is left alone."""
+    parent = mesh_obj.parent
+    if parent is not None and parent.type == "ARMATURE" and parent.name.startswith("specimen rig"):
+        mw = mesh_obj.matrix_world.copy()
+        mesh_obj.parent = None
+        mesh_obj.matrix_world = mw
+        bpy.data.objects.remove(parent)
+
+
+def has_ground_truth(project) -> bool:
+    """Whether ``project`` is a synthetic scan with true joints (``ground_truth/specimen.json``): a real
+    scan has none, and its rig comes from the mesh's shape (Auto Rig, ``scant rig``)."""
+    return project is not None and ProjectPaths(Path(project)).gt_specimen.exists()
+
+
+def world_vertices(mesh_obj) -> np.ndarray:
+    """The mesh's vertices in world coordinates (the armature's frame), N x 3."""
+    v, _ = mesh_arrays(mesh_obj)
+    M = np.array(mesh_obj.matrix_world)
+    return v @ M[:3, :3].T + M[:3, 3]
+
+
+def truth_rig_inputs(project: Path):
+    """A synthetic project's true joints and labelled mesh (read on the main thread, so a missing file
+    is refused before any work): (joints, (vertices, faces, labels, names))."""
+    from scant_core.meshio import read_labelled_ply
+
+    paths = ProjectPaths(Path(project))
+    spec = paths.gt_specimen
+    if not spec.exists():
+        raise PostprocessError(f"{project}: no ground truth (a real scan, not a synthetic one): untick 'Synthetic "
+                               "ground truth' to rig the specimen from its shape (Auto Rig)")
+    joints = json.loads(spec.read_text()).get("joints")
+    if not joints:
+        raise PostprocessError(f"{spec}: holds no joints (the scene is not an arthropod)")
+    return joints, read_labelled_ply(paths.gt_mesh)
+
+
+def rig_bones(vertices: np.ndarray, joints: dict, labels: list[str] | None = None, truth=None):
+    """The bones from joints and the bone of each vertex (world coordinates, mm); numpy only, for a
+    worker thread. With ``truth`` (a labelled mesh), each vertex takes the label of the nearest true
+    surface; without labels, each vertex goes to the nearest bone."""
+    from scant_core.postprocess.rig import assign_bones, labels_from_truth, skeleton_from_joints
+
+    if truth is not None:
+        labels = labels_from_truth(vertices, *truth)
+    bones = skeleton_from_joints(joints)
+    index = assign_bones(vertices, bones, labels)
+    if (index < 0).any() and labels is not None:
+        # Vertices whose nearest truth is the pin (a stub left after pin removal): nearest bone.
+        rest = np.flatnonzero(index < 0)
+        index[rest] = assign_bones(vertices[rest], bones)
+    return bones, index
+
+
 def rig_specimen(mesh_obj, joints: dict | None = None, project: Path | None = None, labels: list[str] | None = None,
                  use_ground_truth: bool = False):
     """Rig a specimen from joints (``specimen.json`` style) and bind every vertex to one bone.
 
     Without ``joints``, and only with ``use_ground_truth`` (benchmarks, tests, the docs' figures),
-    joints and segment labels come from a synthetic project's ground truth: each vertex takes the
-    label of the nearest true surface. Without labels, each vertex goes to the nearest bone.
+    joints and segment labels come from a synthetic project's ground truth. A real scan has neither:
+    its rig comes from the mesh's shape (``operators.rig.auto_rig_job``, *Rig Specimen*'s default).
     """
-    from scant_core.meshio import read_labelled_ply
-    from scant_core.postprocess.rig import assign_bones, labels_from_truth, skeleton_from_joints
-
     require_mesh(mesh_obj)
-    v, _ = mesh_arrays(mesh_obj)
+    truth = None
     if joints is None:
         if project is None or not use_ground_truth:
-            raise PostprocessError("rigging needs joint positions: place an armature on the joints and select it with "
-                                   "the mesh (a synthetic project's true joints: 'Synthetic ground truth', for "
-                                   "benchmarks and tests only)")
-        spec = ProjectPaths(project).gt_specimen
-        if not spec.exists():
-            raise PostprocessError(f"{spec}: no joint positions (not a synthetic project); place an armature instead")
-        joints = json.loads(spec.read_text()).get("joints")
-        if not joints:
-            raise PostprocessError(f"{spec}: holds no joints (the scene is not an arthropod)")
-        gv, gf, gl, names = read_labelled_ply(ProjectPaths(project).gt_mesh)
-        M = np.array(mesh_obj.matrix_world)
-        labels = labels_from_truth(v @ M[:3, :3].T + M[:3, 3], gv, gf, gl, names)
-    bones = skeleton_from_joints(joints)
-    index = assign_bones(v, bones, labels)
-    if (index < 0).any() and labels is not None:
-        # Vertices whose nearest truth is the pin (a stub left after pin removal): nearest bone.
-        rest = np.flatnonzero(index < 0)
-        index[rest] = assign_bones(v[rest], bones)
+            raise PostprocessError("rigging from joints needs joint positions: use Auto Rig (the mesh's shape), or "
+                                   "select an armature placed on the joints with the mesh ('Synthetic ground "
+                                   "truth': a synthetic project's true joints, for benchmarks and tests only)")
+        joints, truth = truth_rig_inputs(project)
+    bones, index = rig_bones(world_vertices(mesh_obj), joints, labels, truth)
     arm = build_armature(bones)
     counts = bind_rigid(mesh_obj, arm, bones, index)
     return arm, counts
 
 
-def bind_to_armature(mesh_obj, armature_obj) -> dict[str, int]:
-    """Bind a mesh rigidly to a user-placed armature: each vertex to its nearest bone."""
-    from scant_core.postprocess.rig import Bone, assign_bones
+def armature_bones(armature_obj) -> list:
+    """An armature's bones as ``scant_core.postprocess.rig.Bone`` records in world coordinates."""
+    from scant_core.postprocess.rig import Bone
 
     if armature_obj is None or armature_obj.type != "ARMATURE":
         raise PostprocessError("select the specimen mesh and an armature (placed on the joints) to bind")
@@ -108,9 +149,15 @@ def bind_to_armature(mesh_obj, armature_obj) -> dict[str, int]:
         bones.append(Bone(b.name, tuple(h), tuple(t), b.parent.name if b.parent else None))
     if not bones:
         raise PostprocessError(f"armature {armature_obj.name!r} has no bones")
-    v, _ = mesh_arrays(mesh_obj)
-    Mm = np.array(mesh_obj.matrix_world)
-    return bind_rigid(mesh_obj, armature_obj, bones, assign_bones(v @ Mm[:3, :3].T + Mm[:3, 3], bones))
+    return bones
+
+
+def bind_to_armature(mesh_obj, armature_obj) -> dict[str, int]:
+    """Bind a mesh rigidly to a user-placed armature: each vertex to its nearest bone."""
+    from scant_core.postprocess.rig import assign_bones
+
+    bones = armature_bones(armature_obj)
+    return bind_rigid(mesh_obj, armature_obj, bones, assign_bones(world_vertices(require_mesh(mesh_obj)), bones))
 
 
 def straighten(armature_obj, bone_name: str):
