@@ -2,7 +2,7 @@
 
 An independent-world view (benchmarks/independent_masks.py) drawn at 1368 x 912 and enlarged to
 5472 x 3648 (the reference scanner's frame): the time of scant's mask, of the soft alpha the cut-out
-adds (matting.py), and of the Otsu baseline, best of three each, in one run.
+adds (matting.py), and of the Otsu baseline, best of three each, in one run; wall and CPU time.
 
     .venv/bin/python benchmarks/masking_20mp.py [--seed 1000] [--repeat 3]
 """
@@ -26,13 +26,16 @@ from scant_core.masking import mask_image  # noqa: E402
 from scant_core.masking.matting import soft_alpha  # noqa: E402
 
 
-def best(fn, repeat: int) -> float:
-    times = []
+def best(fn, repeat: int) -> tuple[float, float]:
+    """The best wall time and the best CPU time (all threads) of ``repeat`` runs: on a shared machine
+    the CPU time says more."""
+    times, cpu = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t)
-    return min(times)
+        cpu.append(time.process_time() - c)
+    return min(times), min(cpu)
 
 
 def main() -> int:
@@ -46,10 +49,10 @@ def main() -> int:
     rows = {"scant mask": best(lambda: mask_image(image), args.repeat),
             "scant soft alpha (cut-out)": best(lambda: soft_alpha(image, mask), args.repeat),
             "Otsu baseline": best(lambda: otsu_mask(image), args.repeat)}
-    base = rows["Otsu baseline"]
-    print("| step, 5472 x 3648 | s | vs Otsu |\n|---|---|---|")
-    for name, s in rows.items():
-        print(f"| {name} | {s:.2f} | {s / base:.1f}x |")
+    base = rows["Otsu baseline"][0]
+    print("| step, 5472 x 3648 | s | CPU s | vs Otsu |\n|---|---|---|---|")
+    for name, (s, c) in rows.items():
+        print(f"| {name} | {s:.2f} | {c:.2f} | {s / base:.1f}x |")
     return 0
 
 

@@ -19,6 +19,11 @@ membrane's pixels, truth ``wing`` >= 0.5, in the mask) and membrane IoU (of scan
 wings are opaque); seconds per image.
 
     .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--chroma-views 4] [--project-views 6] [--size 1280x960]
+        [--seed 1000] [--per-view] [--breakdown] [--project-half-coverage N]
+
+``--breakdown`` adds, per view, scant's wrong pixels by kind: extra pixels in enclosed background,
+within 1.5 px of the true outline, 1.5-8 px from it (hairs, junctions), farther (dark corners, dust),
+and missed pixels.
 """
 
 from __future__ import annotations
@@ -95,6 +100,11 @@ METHODS = {
     # holes under min_hole_fraction filled whatever their colour.
     "scant before (edge_fraction 0.25, holes by size)":
         lambda img: mask_image(img, MaskOptions(edge_fraction=0.25, enclosed_min_px=0)).mask,
+    # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5; the default 0.3 keeps the
+    # project world's IoU, whose truth is every pixel any ray hits): docs/masking.md, "Outline width".
+    "scant, outline at half coverage (edge_fraction 0.5)": lambda img: mask_image(img, MaskOptions(edge_fraction=0.5)),
+    # The same without the dome-rim rule (MaskOptions.rim_max_sine): dark frame corners as before.
+    "scant without the rim rule": lambda img: mask_image(img, MaskOptions(rim_max_sine=0.0)).mask,
     # The same pipeline with the learned edge forest for the outline (the default thresholds the distance).
     "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
     # The background model forced to the dome's (the default is auto: chroma on a saturated screen).
@@ -104,25 +114,45 @@ METHODS = {
 }
 
 
-def independent_world(n: int, size, variant: str | None = None):
+def independent_world(n: int, size, variant: str | None = None, first_seed: int = 1000):
     out = []
     for i in range(n):
-        v = make_view(1000 + i, size, variant)
+        v = make_view(first_seed + i, size, variant)
         out.append((v.image, v.truth, thin_mask(v.labels, v.label_names), float(v.coverage.sum()), v.variant,
                     v.wing >= 0.5))
     return out
 
 
-def project_world(n: int, size):
+def project_world(n: int, size, half_coverage: bool = False):
+    """Today's world; truth: every pixel any of 2 x 2 rays hits, or (``half_coverage``) the pixels the
+    renderer's coverage (``Trace.alpha``) holds at least half of, as the independent world's truth."""
     from scant_core.masking.train import random_view
 
     rng = np.random.default_rng(BENCH_SEED)
     out = []
     for i in range(n):
-        img, mask, labels, names, _ = random_view(rng, i, BENCH_SEED, size)
-        truth = mask > 0
-        out.append((img, truth, thin_mask(labels, names), float(truth.sum()), "project", None))
+        img, mask, labels, names, _, cov = random_view(rng, i, BENCH_SEED, size, with_coverage=True)
+        truth = cov >= 0.5 if half_coverage else mask > 0
+        area = float(cov.sum()) if half_coverage else float(truth.sum())
+        out.append((img, truth, thin_mask(labels, names), area, "project", None))
     return out
+
+
+def breakdown(views, method) -> str:
+    """A markdown table of ``method``'s wrong pixels by kind, one row per view."""
+    lines = ["", "| view | IoU | extra: enclosed bg | extra: <= 1.5 px | extra: 1.5-8 px | extra: farther | missed |",
+             "|---|---|---|---|---|---|---|"]
+    for k, (img, truth, *rest) in enumerate(views):
+        m = method(img)
+        pred = (m.mask if hasattr(m, "mask") else m) > 0
+        extra = pred & ~truth
+        enc = enclosed_background(truth, 0.0)
+        away = cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, 5)
+        kinds = [extra & enc, extra & ~enc & (away <= 1.5), extra & ~enc & (away > 1.5) & (away <= NEAR_PX),
+                 extra & ~enc & (away > NEAR_PX), ~pred & truth]
+        counts = " | ".join(str(int(x.sum())) for x in kinds)
+        lines.append(f"| {k} ({rest[2]}) | {iou(pred, truth):.4f} | {counts} |")
+    return "\n".join(lines)
 
 
 def run(views, methods):
@@ -166,24 +196,35 @@ def main() -> int:
     ap.add_argument("--chroma-views", type=int, default=4, help="independent views on a green screen with cast "
                     "shadows (variant chroma)")
     ap.add_argument("--project-size", default="1024x768")
+    ap.add_argument("--project-half-coverage", type=int, default=0, metavar="N",
+                    help="also N project views scored against coverage >= 1/2 (the independent world's truth)")
     ap.add_argument("--per-view", action="store_true")
+    ap.add_argument("--breakdown", action="store_true", help="scant's wrong pixels by kind, per view")
+    ap.add_argument("--seed", type=int, default=1000, help="the independent world's first seed (a second set, "
+                    "never tuned on: 7000)")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     psize = tuple(int(v) for v in args.project_size.split("x"))
     mask_image(np.full((64, 64, 3), 200, np.uint8))  # load the forest outside the timing
     t0 = time.perf_counter()
-    worlds = [(f"independent world, {args.views} views at {size[0]} x {size[1]}", independent_world(args.views, size))]
+    worlds = [(f"independent world, {args.views} views at {size[0]} x {size[1]}, seeds {args.seed}..",
+               independent_world(args.views, size, first_seed=args.seed))]
     if args.chroma_views:
         worlds.append((f"independent world on a green screen with cast shadows, {args.chroma_views} views at "
-                       f"{size[0]} x {size[1]}", independent_world(args.chroma_views, size, "chroma")))
+                       f"{size[0]} x {size[1]}", independent_world(args.chroma_views, size, "chroma", args.seed)))
     if args.project_views:
         worlds.append((f"project world (random_view, seed {BENCH_SEED}), {args.project_views} views at "
                        f"{psize[0]} x {psize[1]}", project_world(args.project_views, psize)))
+    if args.project_half_coverage:
+        worlds.append((f"project world scored against the renderer's coverage >= 1/2, {args.project_half_coverage} "
+                       f"views at {psize[0]} x {psize[1]}", project_world(args.project_half_coverage, psize, True)))
     print(f"rendered in {time.perf_counter() - t0:.0f} s", flush=True)
     for title, views in worlds:
         rows = run(views, METHODS)
         print()
         print(markdown(title + ":", rows))
+        if args.breakdown:
+            print(breakdown(views, METHODS["scant"]))
         if args.per_view:
             for name, r in rows.items():
                 print(name, [(v[4], round(s["iou"], 4), round(s["enclosed_recall"], 3), round(s["bias_px"], 2))

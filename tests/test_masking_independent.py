@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scant_core.masking import mask_image
+from scant_core.masking import MaskOptions, mask_image
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -187,3 +187,49 @@ def test_the_masking_stage_writes_the_membrane_label_only_where_one_is_found(tmp
     stale.write_bytes(label.read_bytes())
     rec = mask_view(tmp_path, cfg, "opaque")
     assert "membrane" not in rec and rec["membrane_px"] == 0 and not stale.exists()
+
+
+def _dark_corner_and_edge_part(h=600, w=800, seed=7):
+    """A dome whose top-left corner alone falls steeply into shadow (the radial rim model cannot
+    follow one corner), a brown body in the middle, and a brown part of the specimen cut by the
+    frame's bottom-right edge, apart from the body: the shadow goes, the part stays."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(xx / w, yy / h)  # 0 at the top-left corner
+    gain = 1 - 0.55 * np.clip((0.22 - r) / 0.22, 0, 1) ** 1.5
+    img = np.array([200.0, 196.0, 188.0])[None, None, :] * gain[:, :, None]
+    spec = np.zeros((h, w), np.uint8)
+    cv2.ellipse(spec, (400, 300), (150, 60), 10, 0, 360, 1, -1)
+    part = np.zeros((h, w), np.uint8)
+    cv2.ellipse(part, (w - 5, h - 40), (40, 14), 30, 0, 360, 1, -1)
+    img[(spec | part) > 0] = (95.0, 62.0, 35.0)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + rng.normal(0, 1.5, img.shape)
+    corner = r < 0.15
+    return np.clip(img, 0, 255).astype(np.uint8), corner, part > 0
+
+
+def test_a_dark_frame_corner_is_never_specimen_but_a_part_at_the_frame_edge_stays():
+    img, corner, part = _dark_corner_and_edge_part()
+    mask = mask_image(img).mask > 0
+    assert not mask[corner].any(), int(mask[corner].sum())
+    assert mask[part].mean() > 0.95, mask[part].mean()
+    # The rule is what does it: without it the shadowed corner is specimen.
+    plain = mask_image(img, MaskOptions(rim_max_sine=0.0)).mask > 0
+    assert plain[corner].mean() > 0.5, plain[corner].mean()
+
+
+def test_outline_at_half_coverage_is_within_a_third_of_a_pixel(views):
+    """MaskOptions(edge_fraction=0.5): the outline where each pixel is half covered (this world's
+    truth), with thin legs and antennae kept."""
+    from scant_core.evaluate import recall, thin_mask
+
+    default, half = [], []
+    for v in views:
+        near = cv2.dilate(v.truth.astype(np.uint8), np.ones((17, 17), np.uint8)) > 0
+        length, area = outline_length(v.truth), float(v.coverage.sum())
+        default.append(outline_bias((mask_image(v.image).mask > 0) & near, area, length))
+        m = mask_image(v.image, MaskOptions(edge_fraction=0.5)).mask > 0
+        half.append(outline_bias(m & near, area, length))
+        assert recall(m, thin_mask(v.labels, v.label_names) & v.truth) > 0.95, v.seed
+    assert max(abs(b) for b in half) < 0.35, half
+    assert np.mean(np.abs(half)) < np.mean(np.abs(default)), (half, default)

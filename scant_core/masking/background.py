@@ -24,6 +24,7 @@ class Background:
     noise: float  # 99.9th percentile of the relative distance on the dome (0..1)
     fraction: float  # share of the image the fit took as dome
     inliers_small: np.ndarray  # (h, w) bool, those pixels on the fitting copy
+    small: np.ndarray | None = None  # (h, w, 3) uint8, the fitted dome at the fitting copy's size
 
 
 def _design(h: int, w: int) -> np.ndarray:
@@ -61,10 +62,10 @@ def fit_background(rgb8: np.ndarray, iterations: int = 6) -> Background:
     inliers_small = inl.reshape(h, w)
     # The dome's noise is measured against the surface its inliers were chosen by; the rim's
     # correction (coarser than the dome's grain) only moves what the dome is taken to be.
-    noise = _dome_noise(rgb8, *_full_size(surface, W, H), inliers_small)
+    noise = _dome_noise(rgb8, surface, inliers_small)
     model = _vignette(small.reshape(h, w, 3), surface, inliers_small, spread)
     image, luminance = _full_size(model, W, H)
-    return Background(image, luminance, noise, float(inl.mean()), inliers_small)
+    return Background(image, luminance, noise, float(inl.mean()), inliers_small, np.rint(model).astype(np.uint8))
 
 
 def _full_size(model: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
@@ -119,8 +120,11 @@ def relative_distance(rgb8: np.ndarray, bg: Background) -> np.ndarray:
     return cv2.divide(d, bg.luminance, scale=255.0)
 
 
-def _dome_noise(rgb8, image, luminance, inliers_small) -> float:
-    """How far pure dome pixels stray from the fit, measured at full resolution on a sample."""
+def _dome_noise(rgb8, surface, inliers_small) -> float:
+    """How far pure dome pixels stray from the fit, measured at full resolution on a sample.
+
+    The surface is enlarged to the sample's grid only (at 20 MP, two full-size enlargements saved);
+    where the sample is every pixel (images up to 0.8 MP), that is the full-size surface exactly."""
     H, W = rgb8.shape[:2]
     h, w = inliers_small.shape
     keep = cv2.erode(inliers_small.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -129,9 +133,9 @@ def _dome_noise(rgb8, image, luminance, inliers_small) -> float:
     sel = keep[(rows * h // H)[:, None], (cols * w // W)[None, :]]
     if sel.sum() < 100:
         return 0.02
-    sub = np.ix_(rows, cols)
-    diff = np.abs(rgb8[sub].astype(np.int16) - image[sub].astype(np.int16)).max(axis=2)
-    rel = diff[sel] / luminance[sub][sel].astype(np.float32)
+    image, luminance = _full_size(surface, len(cols), len(rows))
+    diff = np.abs(rgb8[np.ix_(rows, cols)].astype(np.int16) - image.astype(np.int16)).max(axis=2)
+    rel = diff[sel] / luminance[sel].astype(np.float32)
     return float(np.percentile(rel, 99.9))
 
 

@@ -48,14 +48,10 @@ def edge_features(rgb8: np.ndarray, bg_image: np.ndarray, distance: np.ndarray, 
     serves every exposure and noise level.
     """
     t = max(threshold * 255.0, 1.0)
-    # Median then Gaussian: salt noise out, then sensor noise down.
-    d = cv2.GaussianBlur(cv2.medianBlur(distance, 3), (0, 0), 0.7).astype(np.float32) / t
-    d1 = cv2.GaussianBlur(d, (0, 0), 1.0)
+    d, d1, rng, candidates = distance_features(distance, threshold)
     d2 = cv2.GaussianBlur(d, (0, 0), 2.5)
     g1 = _grad(d1)
     g2 = _grad(cv2.GaussianBlur(d, (0, 0), 2.0))
-    kernel = np.ones((5, 5), np.uint8)
-    rng = (cv2.dilate(d, kernel) - cv2.erode(d, kernel))
     grey = clahe_grey(rgb8, clahe_clip, clahe_tiles).astype(np.float32) / 255.0
     log = np.abs(cv2.Laplacian(cv2.GaussianBlur(grey, (0, 0), 1.5), cv2.CV_32F, ksize=3))
     gg = _grad(cv2.GaussianBlur(grey, (0, 0), 1.0))
@@ -68,10 +64,23 @@ def edge_features(rgb8: np.ndarray, bg_image: np.ndarray, distance: np.ndarray, 
     chroma = (ratio.max(axis=2) - ratio.min(axis=2)) * 255.0 / t
     feats = np.stack([d, d1, d2, g1, g2, rng, log * 10, gg * 10, std * 10, grey, signed, chroma], axis=-1)
     np.clip(feats, -50, 50, out=feats)
+    return feats, candidates
+
+
+def distance_features(distance: np.ndarray, threshold: float) -> tuple[np.ndarray, ...]:
+    """The distance features alone (in thresholds, float32): denoised, smoothed (σ 1) and its 5 x 5
+    range, and the outline candidates (H, W) bool. All the default detector needs: the other nine
+    features cost most of ``edge_features``' time."""
+    t = max(threshold * 255.0, 1.0)
+    # Median then Gaussian: salt noise out, then sensor noise down.
+    d = cv2.GaussianBlur(cv2.medianBlur(distance, 3), (0, 0), 0.7).astype(np.float32) / t
+    d1 = cv2.GaussianBlur(d, (0, 0), 1.0)
+    kernel = np.ones((5, 5), np.uint8)
+    rng = (cv2.dilate(d, kernel) - cv2.erode(d, kernel))
     # The outline changes the distance and touches the dome; texture deep inside the specimen
     # only does the first, so it is never classified (most of the cost saved).
     candidates = (rng > CANDIDATE_RANGE) & (cv2.erode(d, kernel) < DOME_LIKE)
-    return feats, candidates
+    return d, d1, rng, candidates
 
 
 def _grad(img: np.ndarray) -> np.ndarray:

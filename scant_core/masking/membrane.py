@@ -142,10 +142,14 @@ def membrane_full(cells_w: np.ndarray, level: float, rgb: np.ndarray, bg: np.nda
     if not cells_w.any():
         return out
     grown = cv2.dilate(cells_w, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    up = grown if grown.shape == (H, W) else cv2.resize(grown, (W, H), interpolation=cv2.INTER_NEAREST)
-    rows = np.flatnonzero(cv2.reduce(up, 1, cv2.REDUCE_MAX).ravel())
-    cols = np.flatnonzero(cv2.reduce(up, 0, cv2.REDUCE_MAX).ravel())
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    h_w, w_w = grown.shape
+    x, y, w, h = cv2.boundingRect(grown)
+    # The box at full resolution, and the cells enlarged (nearest) into it only, not to the whole frame.
+    r0, r1 = -(-y * H // h_w), -(-(y + h) * H // h_w)
+    c0, c1 = -(-x * W // w_w), -(-(x + w) * W // w_w)
+    box = (slice(r0, r1), slice(c0, c1))
+    up = np.zeros((H, W), np.uint8)
+    up[box] = grown[(np.arange(r0, r1) * h_w // H)[:, None], (np.arange(c0, c1) * w_w // W)[None, :]]
     rgb_b = cv2.blur(np.ascontiguousarray(rgb[box]), (3, 3))
     trans = _transmission(rgb_b, np.ascontiguousarray(bg[box]))
     d = cv2.blur(np.ascontiguousarray(dist[box]), (3, 3))

@@ -27,7 +27,7 @@ import numpy as np
 
 from .background import (CHROMA_SATURATION, Background, background_saturation, chroma_distance, chroma_noise,
                          fit_background, relative_distance)
-from .edges import EdgeForest, edge_features, structured_edges
+from .edges import EdgeForest, distance_features, edge_features, structured_edges
 from .membrane import MembraneOptions, membrane_cells, membrane_full
 
 _FOREST: dict[str, EdgeForest] = {}
@@ -49,7 +49,12 @@ class MaskOptions:
     min_hole_fraction: float = 2e-5
     work_px: int = 1280
     edge_probability: float = 0.5
-    edge_fraction: float = 0.3  # share of the neighbouring contrast an outline pixel must reach
+    # Share of the neighbouring contrast an outline pixel must reach. The distance is linear in a
+    # pixel's coverage (I = a F + (1 - a) B), so 0.5 is the half-coverage point: on the independent
+    # mask world outlines +0.17 px, IoU 0.982; 0.3 there +0.5 px, IoU 0.961. 0.3 stays the default
+    # because today's synthetic world drops with 0.5 (IoU 0.9877 -> 0.9719; docs/masking.md).
+    edge_fraction: float = 0.3
+    edge_reach_px: int = 2  # the neighbourhood's radius for that contrast
     # Dome seen through the specimen is ringed by its outline, a step of at least the threshold
     # within a pixel or two; a highlight that happens to match the dome's colour (a polished pin)
     # is ringed by smooth shading. The ring's mean slope, in thresholds per pixel, that separates them.
@@ -57,6 +62,11 @@ class MaskOptions:
     # Dome-matching regions inside the mask with a steep rim are background from this many pixels
     # up (0: only those of min_hole_fraction, as before).
     enclosed_min_px: int = 2
+    # A part apart from the specimen, at the frame's edge in its outer half, darker than the dome
+    # and of the dome's colour (the sine of the angle between the two under this) is the dome's rim
+    # in shadow, not specimen: vignetting steeper than the fitted dome follows, or one corner darker
+    # than the others. Measured: 0.006-0.01 on such corners, 0.06-0.32 on the specimens' bodies.
+    rim_max_sine: float = 0.03
     frame_gap_fraction: float = 0.03  # longest gap closed along the frame's edge, of its short side
     # What is behind the specimen: "dome" (the illumination dome: the distance is the largest channel's
     # difference), "chroma" (a green or blue screen: shadows keep its colour and stay background), or
@@ -149,21 +159,27 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     if scale < 1.0:
         w, h = max(int(round(W * scale)), 16), max(int(round(H * scale)), 16)
         rgb_w = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        bg_w = cv2.resize(bg.image, (w, h), interpolation=cv2.INTER_AREA)
+        # From the fitted copy, not the full-size dome (a 20 MP reduction saved; the dome is smooth).
+        bg_w = cv2.resize(bg.small, (w, h), interpolation=cv2.INTER_LINEAR) if bg.small is not None else \
+            cv2.resize(bg.image, (w, h), interpolation=cv2.INTER_AREA)
         dist_w = cv2.resize(dist, (w, h), interpolation=cv2.INTER_AREA)
     else:
         rgb_w, bg_w, dist_w = rgb, bg.image, dist
-    feats, cand = edge_features(rgb_w, bg_w, dist_w, thr, opts.clahe_clip, opts.clahe_tiles)
     if opts.detector == "structured":
+        _, smooth, _, _ = distance_features(dist_w, thr)
         edges = structured_edges(rgb_w, opts.structured_model)
     elif opts.detector == "forest" or opts.forest_path is not None:
+        feats, cand = edge_features(rgb_w, bg_w, dist_w, thr, opts.clahe_clip, opts.clahe_tiles)
+        smooth = feats[:, :, 1]
         edges = _forest(opts.forest_path).probability(feats, cand)
     else:  # "threshold": an outline candidate is outline where the smoothed distance passes the threshold
-        edges = (cand & (feats[:, :, 1] > 1.0)).astype(np.float32)
+        # (only the distance's features: the forest's other nine were most of this step's time).
+        _, smooth, _, cand = distance_features(dist_w, thr)
+        edges = (cand & (smooth > 1.0)).astype(np.float32)
     timings["edges"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    strong_w = (feats[:, :, 1] > 2.0).astype(np.uint8)  # twice the threshold, smoothed: surely specimen
+    strong_w = (smooth > 2.0).astype(np.uint8)  # twice the threshold, smoothed: surely specimen
     solid = strong_w | (edges > opts.edge_probability).astype(np.uint8)
     solid = cv2.morphologyEx(solid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     area_w = solid.shape[0] * solid.shape[1]
@@ -178,7 +194,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     filled = _fill_holes(_close_frame_gaps(solid, max(int(opts.frame_gap_fraction * min(solid.shape)), 2)))
     # Enclosed dome: filled-in pixels that match the dome, in regions too big to be a pinhole,
     # ringed by an outline (not by the smooth shading round a highlight).
-    dome_like = (filled > 0) & (solid == 0) & (feats[:, :, 1] < 1.0) & (edges < opts.edge_probability)
+    dome_like = (filled > 0) & (solid == 0) & (smooth < 1.0) & (edges < opts.edge_probability)
     if scale <= SLIT_SCALE:
         # Decided at full resolution instead (below), where the rim is sharp and the cut exact:
         # measured on the 20 MP views, deciding here first loses boundary F.
@@ -200,7 +216,8 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     # the contrast next to it: a quarter-covered pixel at a leg's side passes, the blur halo
     # beside a dark body (a few percent of its contrast) does not. 8-bit OpenCV throughout:
     # at 20 MP every full-resolution pass counts.
-    local = cv2.convertScaleAbs(cv2.dilate(dist, np.ones((5, 5), np.uint8)), alpha=opts.edge_fraction)
+    reach = np.ones((2 * opts.edge_reach_px + 1,) * 2, np.uint8)
+    local = cv2.convertScaleAbs(cv2.dilate(dist, reach), alpha=opts.edge_fraction)
     weak = cv2.bitwise_and(cv2.compare(dist, t_low, cv2.CMP_GE), cv2.compare(dist, local, cv2.CMP_GE))
     weak = cv2.threshold(weak, 0, 1, cv2.THRESH_BINARY)[1]
     # Trust the outline's interior; decide its edge band (width of the downscaling) per pixel.
@@ -217,8 +234,8 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
             m &= 1 - _pockets(cv2.bitwise_and(m, 1 - wk), dist[box], opts.pocket_slope * t_low,
                               max(int(opts.min_hole_fraction * area), 4))
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
-    mask = _grow_into(weak, mask)
-    mask = _remove_specks(mask, max(int(opts.min_speck_fraction * area), 4))
+    mask, parts = _grow_into(weak, mask)
+    mask = _clean_parts(mask, parts, max(int(opts.min_speck_fraction * area), 4), rgb, bg.image, opts.rim_max_sine)
     mask = _fill_small_holes(mask, max(int(opts.min_hole_fraction * area), 4))
     # Enclosed dome of any size stays dome: inside the filled mask, every region whose pixels
     # match the dome (under the threshold) and that a steep rise rings (the rim rule of step 3)
@@ -258,6 +275,55 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     if bg.fraction < 0.3:
         warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
     return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode, membrane)
+
+
+def _clean_parts(mask: np.ndarray, parts, min_px: int, rgb: np.ndarray, dome: np.ndarray,
+                 max_sine: float) -> np.ndarray:
+    """``mask`` without specks (parts under ``min_px``, the largest part stays) and without the parts
+    that are the dome's rim in shadow (MaskOptions.rim_max_sine). ``parts`` is ``_grow_into``'s
+    labelling (labels, stats, which labels are in ``mask``): the mask's parts are those labels."""
+    labels, stats, alive = parts
+    if np.count_nonzero(alive) <= 1:
+        return mask
+    H, W = mask.shape
+    x, y, w, h, areas = (stats[:, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
+                                                cv2.CC_STAT_HEIGHT, cv2.CC_STAT_AREA))
+    largest = int(np.argmax(np.where(alive, areas, -1)))
+    drop = alive & (areas < min_px)
+    drop[largest] = False
+    at_edge = (x == 0) | (y == 0) | (x + w == W) | (y + h == H)
+    for i in np.flatnonzero(at_edge & alive & ~drop):
+        if i == largest or max_sine <= 0:
+            continue
+        box = (slice(y[i], y[i] + h[i]), slice(x[i], x[i] + w[i]))
+        ys, xs = np.nonzero(labels[box] == i)
+        # Its nearest pixel to the frame's centre, as a share of the corner's distance.
+        r = np.hypot((xs + x[i] + 0.5) / W * 2 - 1, (ys + y[i] + 0.5) / H * 2 - 1) / np.sqrt(2.0)
+        if r.min() < 0.5:
+            continue
+        c = rgb[box][ys, xs].astype(np.float32)
+        b = dome[box][ys, xs].astype(np.float32)
+        cb, cc, bb = np.einsum("ij,ij->i", c, b), np.einsum("ij,ij->i", c, c), np.einsum("ij,ij->i", b, b)
+        sine = np.sqrt(np.maximum(1.0 - cb * cb / np.maximum(cc * bb, 1.0), 0.0))
+        drop[i] = cc.mean() < bb.mean() and sine.mean() < max_sine
+    return _clear(mask, labels, stats, np.flatnonzero(drop))
+
+
+def _clear(mask: np.ndarray, labels: np.ndarray, stats: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """``mask`` with the components ``ids`` of ``labels`` cleared. Box by box while they are few: at
+    20 MP a lookup over the whole label image costs a second."""
+    if len(ids) == 0:
+        return mask
+    if len(ids) > 2000:
+        keep = np.ones(len(stats), np.uint8)
+        keep[ids] = 0
+        return cv2.bitwise_and(mask, keep[labels])
+    out = mask.copy()
+    for i in ids:
+        x, y, w, h = stats[i, :4]
+        sub = out[y:y + h, x:x + w]
+        sub[labels[y:y + h, x:x + w] == i] = 0
+    return out
 
 
 def _keep_large_parts(binary: np.ndarray, min_px: int) -> np.ndarray:
@@ -310,51 +376,44 @@ def _pockets(regions: np.ndarray, dist: np.ndarray, min_slope: float, min_px: in
 def _rim_slope(labels: np.ndarray, n: int, dist: np.ndarray, ring_px: int = 1) -> np.ndarray:
     """Per component of ``labels``: the mean slope of ``dist`` (Sobel, per pixel) on the ring round it."""
     k = 2 * ring_px + 1
-    grown = cv2.dilate(labels.astype(np.float32), np.ones((k, k), np.uint8)).astype(np.int32)
-    ring = (labels == 0) & (grown > 0)
-    ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False  # the stencil stays inside
+    ring = cv2.dilate((labels > 0).astype(np.uint8), np.ones((k, k), np.uint8)) & (labels == 0)
+    ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = 0  # the stencil stays inside
     ys, xs = np.nonzero(ring)
+    # Each ring pixel's owner: the largest label within reach (a dilation of the labels), gathered at
+    # the ring's pixels only: dilating the whole label image in float cost a second at 20 MP.
+    H, W = labels.shape
+    owner = np.zeros(len(ys), np.int32)
+    for dy in range(-ring_px, ring_px + 1):
+        for dx in range(-ring_px, ring_px + 1):
+            np.maximum(owner, labels[np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)], out=owner)
 
     def at(dy, dx):  # only the stencil's pixels, not the whole (20 MP) image, in float
         return dist[ys + dy, xs + dx].astype(np.float32)
 
     gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
     gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
-    owner = grown[ys, xs]
     total = np.bincount(owner, weights=np.hypot(gx, gy) / 8.0, minlength=n)
     return total / np.maximum(np.bincount(owner, minlength=n), 1)
 
 
-def _grow_into(weak: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Seed plus every 8-connected component of ``weak`` that touches it."""
+def _grow_into(weak: np.ndarray, seed: np.ndarray):
+    """Seed plus every 8-connected component of ``weak`` that touches it; and the labelling (labels,
+    stats, which labels are kept), whose kept labels are the result's parts."""
     both = cv2.bitwise_or(weak, seed)
-    n, labels = cv2.connectedComponents(both, connectivity=8, ltype=cv2.CV_32S)
-    touched = np.zeros(n, np.uint8)
-    touched[labels[seed > 0]] = 1
-    touched[0] = 0
-    return touched[labels]
-
-
-def _remove_specks(binary: np.ndarray, min_px: int) -> np.ndarray:
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-    if n <= 2:
-        return binary
-    areas = stats[:, cv2.CC_STAT_AREA]
-    keep = (areas >= min_px).astype(np.uint8)
-    keep[0] = 0
-    keep[1 + int(np.argmax(areas[1:]))] = 1
-    return keep[labels]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(both, connectivity=8, ltype=cv2.CV_32S)
+    touched = np.zeros(n, bool)
+    touched[labels[seed > 0]] = True
+    touched[0] = False
+    return _clear(both, labels, stats, np.flatnonzero(~touched[1:]) + 1), (labels, stats, touched)
 
 
 def _bbox(binary: np.ndarray, pad: int):
     """Slices of the box around the set pixels, ``pad`` wider on every side, or None."""
-    rows = np.flatnonzero(cv2.reduce(binary, 1, cv2.REDUCE_MAX).ravel())
-    cols = np.flatnonzero(cv2.reduce(binary, 0, cv2.REDUCE_MAX).ravel())
-    if not len(rows):
+    x, y, w, h = cv2.boundingRect(binary)  # 30 times faster than reducing rows and columns at 20 MP
+    if w == 0:
         return None
     H, W = binary.shape
-    return (slice(max(rows[0] - pad, 0), min(rows[-1] + pad + 1, H)),
-            slice(max(cols[0] - pad, 0), min(cols[-1] + pad + 1, W)))
+    return (slice(max(y - pad, 0), min(y + h + pad, H)), slice(max(x - pad, 0), min(x + w + pad, W)))
 
 
 def _fill_small_holes(binary: np.ndarray, max_px: int) -> np.ndarray:

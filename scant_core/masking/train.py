@@ -49,8 +49,10 @@ class TrainOptions:
     independent: int = 0  # views of the independent mask world (benchmarks/independent_masks.py) added
 
 
-def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None):
-    """One synthetic view: 8-bit RGB image, ground-truth mask and labels, label names, config."""
+def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None,
+                with_coverage: bool = False):
+    """One synthetic view: 8-bit RGB image, ground-truth mask and labels, label names, config; and,
+    ``with_coverage``, the share of each pixel the specimen covers as rendered (float32) last."""
     from ..synthetic import SyntheticCamera
 
     cfg = ScanConfig()
@@ -82,6 +84,8 @@ def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int
         lin = cv2.GaussianBlur(lin, (0, 0), blur)
     img = sc.expose(lin, rng)
     mask, _, labels = sc.coverage(pin, samples=2)
+    if with_coverage:
+        return img, mask, labels, sc.specimen.label_names, cfg, tr.alpha
     return img, mask, labels, sc.specimen.label_names, cfg
 
 
