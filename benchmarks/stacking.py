@@ -21,7 +21,8 @@ where halos live. A second table adds, on every stack, PSNR on the 20 %
 most textured pixels and on the rest (each against the plain baseline), the
 worst 32 x 32 block's RMS error and, on the independent stack
 (``--independent``, benchmarks/independent_stack.py: made without the
-synthetic scanner, with true transforms), the worst slice's corner error.
+synthetic scanner, with true transforms), the worst slice's corner error, of every slice and
+of the slices the EDOF is made of.
 ``--compare DIR`` runs another version's scant_core too (before/after rows).
 
     .venv/bin/python benchmarks/stacking.py --sizes 2mp:30                 # + the independent 2 MP x 10
@@ -408,9 +409,11 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
                                   "--record", str(rec), *extra], cwd=where)
         record = json.loads(rec.read_text())
         tr = [s["transform"] for s in record["slices"]]
+        kept = [s["transform"] if s["kept"] else None for s in record["slices"]]
         if (record.get("motion") or {}).get("chosen_by") == "auto":  # older versions record no choice
             label += f" -> {record['motion']['model']}"
-        rows.append({"tool": label, "wall": wall, "rss": rss, "out": out, "transforms": tr, "cpu": run_measured.cpu})
+        rows.append({"tool": label, "wall": wall, "rss": rss, "out": out, "transforms": tr, "kept_transforms": kept,
+                     "cpu": run_measured.cpu})
         _say(rows[-1])
     base, bw, bt = folder / "baseline.tif", folder / "baseline_warps.json", folder / "baseline_time.json"
     label = "plain baseline (ECC + argmax + pyramid)"
@@ -430,6 +433,8 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
             img = cv2.imread(str(r["out"]), cv2.IMREAD_COLOR)[:, :, ::-1]
             r.update(detail_scores(img, truth, valid, tex))
             r["corner_px"] = corner_errors(r.pop("transforms"), true_T, w, h)
+            if "kept_transforms" in r:  # the slices the EDOF is made of (the column above: every slice)
+                r["corner_kept_px"] = corner_errors(r.pop("kept_transforms"), true_T, w, h)
         r["size"] = size
     return rows
 
@@ -440,9 +445,10 @@ def print_detail_table(rows: list[dict]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title="focus stacking against the plain baseline, one run (PSNR dB; worst block: RMS, 8-bit levels)")
+    t = Table(title="focus stacking against the plain baseline, one run (PSNR dB; worst block: RMS, 8-bit levels; "
+                    "corner px: the worst slice's transform error at the frame's corners, every slice and kept ones)")
     for c in ("stack", "tool", "wall s", "CPU s", "vs floor", "vs baseline", "PSNR", "Δ", "textured 20 %", "Δ", "flat",
-              "Δ", "worst block", "corner px"):
+              "Δ", "worst block", "corner px", "kept"):
         t.add_column(c, justify="right" if c not in ("stack", "tool") else "left")
     by_size: dict[str, list[dict]] = {}
     for r in rows:
@@ -464,7 +470,8 @@ def print_detail_table(rows: list[dict]) -> None:
                       f"{r['psnr_tex']:.2f}" if "psnr_tex" in r else "", d("psnr_tex"),
                       f"{r['psnr_flat']:.2f}" if "psnr_flat" in r else "", d("psnr_flat"),
                       f"{r['worst_block']:.1f}" if "worst_block" in r else "",
-                      f"{r['corner_px']:.2f}" if r.get("corner_px") is not None else "")
+                      f"{r['corner_px']:.2f}" if r.get("corner_px") is not None else "",
+                      f"{r['corner_kept_px']:.2f}" if r.get("corner_kept_px") is not None else "")
     Console(width=200).print(t)
 
 

@@ -37,17 +37,29 @@ def _update(dp: np.ndarray, model: str) -> np.ndarray:
 
 def _gauss_newton(px: np.ndarray, py: np.ndarray, tm: np.ndarray, sd: np.ndarray, centre, warp: np.ndarray,
                   sample: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]], iterations: int,
-                  tol: float, model: str, extent) -> np.ndarray:
+                  tol: float, model: str, extent, robust: float = 0.0, uncertainty: dict | None = None) -> np.ndarray:
     """Inverse-compositional Gauss-Newton on template points (pixel coordinates ``px``, ``py``,
     values ``tm``, steepest-descent rows ``sd``), the fixed image read through ``sample`` (points
     -> values, inside). Coordinates are centred on ``centre``, which keeps the matrix well
     conditioned; ``extent`` (half width, half height) sets the corners the tolerance is
     checked at. The fixed image's gain and offset towards the template are refit every
-    iteration (ECC's invariance to exposure, as a least-squares fit)."""
+    iteration (ECC's invariance to exposure, as a least-squares fit).
+
+    ``robust`` > 0: iteratively reweighted, each point by Tukey's biweight of its residual at
+    ``robust`` times the residuals' robust spread (1.4826 x their median absolute value), so
+    that points whose appearance changes between the slices (an occlusion edge whose blur
+    grows, a line coming into focus) stop pulling the warp; 0: plain least squares.
+
+    ``uncertainty``: a dict that gets ``corner_sd``, the estimate's standard deviation at the
+    corners (pixels of these images) predicted from the residuals' variance and the Gauss-Newton
+    matrix (``_corner_sd``): what noise and texture allow, not the model's or the resampling's
+    error, so a lower bound."""
     H = (sd @ sd.T).astype(np.float64)  # only sets the step size: the fixed point is sd @ err = 0
     if np.linalg.cond(H) > 1e10:
         return warp
     Hi = np.linalg.inv(H)
+    every = max(1, len(px) // 20000)  # the residuals' spread from a subsample: a median of 20k is plenty
+    var = None  # the residuals' variance, for ``uncertainty``
     cx, cy = centre
     C = np.array([[1.0, 0.0, cx], [0.0, 1.0, cy], [0.0, 0.0, 1.0]])  # centred -> pixel indices
     Ci = np.linalg.inv(C)
@@ -77,11 +89,42 @@ def _gauss_newton(px: np.ndarray, py: np.ndarray, tm: np.ndarray, sd: np.ndarray
         err *= a
         err += b * v
         err -= mv
-        D = _update(Hi @ (sd @ err).astype(np.float64), model)
+        if uncertainty is not None:  # in the fixed image's units (over its gain to the template)
+            var = float(err @ err) / max(n - sd.shape[0] - 2, 1.0) / max(a * a, 1e-12)
+        if robust > 0:
+            spread = 1.4826 * float(np.median(np.abs(err[::every][v[::every] > 0]))) + 1e-12
+            u = np.minimum(np.abs(err) / np.float32(robust * spread), 1.0)
+            wt = (1.0 - u * u) ** 2  # Tukey's biweight: 0 beyond robust x spread
+            wt *= v
+            wsd = sd * wt
+            Hw = (wsd @ sd.T).astype(np.float64)
+            if np.linalg.cond(Hw) > 1e10:
+                break
+            D = _update(np.linalg.solve(Hw, (wsd @ err).astype(np.float64)), model)
+        else:
+            D = _update(Hi @ (sd @ err).astype(np.float64), model)
         Wc = Wc @ np.linalg.inv(D)
         if np.abs((D - np.eye(3)) @ corners).max() < tol:
             break
+    if uncertainty is not None and var is not None:
+        # The residuals of the last iteration, whose update was below the tolerance: the result's.
+        uncertainty["corner_sd"] = _corner_sd(var, H, model, extent)
     return (C @ Wc @ Ci)[:2]
+
+
+def _corner_sd(var: float, H: np.ndarray, model: str, extent) -> float:
+    """The worst corner's predicted standard deviation (px) of a warp fitted by Gauss-Newton: the
+    residual variance ``var`` times the inverse of the Gauss-Newton matrix ``H``, carried to the
+    corners (``extent``: half width and height, centred coordinates) through the warp's
+    parameters."""
+    cov = var * np.linalg.inv(H)
+    ex, ey = extent
+    worst = 0.0
+    for X, Y in ((ex, ey), (-ex, ey), (ex, -ey), (-ex, -ey)):
+        J = np.array([[X, -Y, 1, 0], [Y, X, 0, 1]], float) if model == "similarity" else \
+            np.array([[X, Y, 1, 0, 0, 0], [0, 0, 0, X, Y, 1]], float)
+        worst = max(worst, float(np.sqrt(np.trace(J @ cov @ J.T))))
+    return worst
 
 
 def _remap_points(img: np.ndarray, ux: np.ndarray, uy: np.ndarray,
@@ -109,7 +152,7 @@ def _strongest(mag: np.ndarray, keep: float) -> np.ndarray:
 
 
 def _align_level(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray, iterations: int,
-                 tol: float, keep: float = 0.2, model: str = "affine") -> np.ndarray:
+                 tol: float, keep: float = 0.2, model: str = "affine", uncertainty: dict | None = None) -> np.ndarray:
     """One level of ``estimate_transform``: inverse-compositional Gauss-Newton on the warp.
 
     The template is ``moving``: its gradients, steepest-descent rows and Gauss-Newton matrix are
@@ -131,18 +174,21 @@ def _align_level(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray, iterat
     Y = (ys - cy).astype(np.float32)
     sd = _steepest_descent(gx.reshape(-1)[sel], gy.reshape(-1)[sel], X, Y, model)
     return _gauss_newton(xs.astype(np.float32), ys.astype(np.float32), moving.reshape(-1)[sel], sd, (cx, cy),
-                         warp, lambda ux, uy: _remap_points(fixed, ux, uy), iterations, tol, model, (cx, cy))
+                         warp, lambda ux, uy: _remap_points(fixed, ux, uy), iterations, tol, model, (cx, cy),
+                         uncertainty=uncertainty)
 
 
 def estimate_transform(moving: np.ndarray, fixed: np.ndarray, levels: int = 3,
-                       init: np.ndarray | None = None, model: str = "affine") -> np.ndarray:
+                       init: np.ndarray | None = None, model: str = "affine",
+                       uncertainty: dict | None = None) -> np.ndarray:
     """Affine 2x3 mapping ``moving`` pixel coordinates onto ``fixed`` (grey float32), coarse to fine.
 
     Gauss-Newton in inverse-compositional form (Baker and Matthews), with the fixed image's
     gain and offset fitted as it goes, so exposure differences do not matter; each level starts
     from the coarser one (or, with ``init``, from that). It converges to the same transform as
     OpenCV's ECC (within 0.02 px at the corners of a 1400 px pair), which rebuilds its Jacobian
-    every iteration: 50 ms an iteration at 1400 px, against about 4 here.
+    every iteration: 50 ms an iteration at 1400 px, against about 4 here. ``uncertainty``: see
+    ``_gauss_newton`` (the finest level's, in ``moving``'s pixels).
     """
     warp = np.eye(2, 3) if init is None else np.asarray(init, np.float64)
     pyr_m, pyr_f = [moving], [fixed]
@@ -154,7 +200,8 @@ def estimate_transform(moving: np.ndarray, fixed: np.ndarray, levels: int = 3,
     n = len(pyr_m)
     warp = scale_affine(warp, 2.0 ** (n - 1))  # into the coarsest level's pixels
     for lvl in range(n - 1, -1, -1):
-        warp = _align_level(pyr_m[lvl], pyr_f[lvl], warp, 15, 0.01 if lvl == 0 else 0.03, model=model)
+        warp = _align_level(pyr_m[lvl], pyr_f[lvl], warp, 15, 0.01 if lvl == 0 else 0.03, model=model,
+                            uncertainty=uncertainty if lvl == 0 else None)
         if lvl:
             warp = scale_affine(warp, 0.5)  # into the next finer level's pixels
     return warp
@@ -201,7 +248,8 @@ def refinement_windows(detail: np.ndarray, scale: float, shape, grid=(10, 7), wi
 
 def refine_full_resolution(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarray, windows, window: int,
                            sigma: float, model: str = "similarity", keep: float = 0.3,
-                           iterations: int = 8, prefilter: float = 1.0) -> np.ndarray:
+                           iterations: int = 8, prefilter: float = 1.0, robust: float = 0.0,
+                           uncertainty: dict | None = None) -> np.ndarray:
     """``warp`` (2 x 3, ``moving`` -> ``fixed`` full-resolution pixels) refined at full resolution.
 
     The alignment images are at most ``align_width`` px wide, so at 20 MP one of their pixels is
@@ -217,6 +265,10 @@ def refine_full_resolution(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarr
     interpolation pulls sub-pixel shifts towards whole pixels, and bicubic on sharp detail rings
     (24-slice stack, alignment images at half size: worst corner 0.33 px unsmoothed, 0.66 px
     bicubic, 0.14 px smoothed by 1 px).
+
+    ``robust``: Tukey weights (see ``_gauss_newton``); off by default, since on the 20 MP x 30
+    independent stack (c = 3) they made the kept slices' steps noisier (0.34 against 0.18 px at
+    the corners, 1.1 dB lower). ``uncertainty``: the fit's predicted corner deviation (px).
     """
     h, w = moving.shape[:2]
     if not len(windows):
@@ -290,7 +342,32 @@ def refine_full_resolution(moving: np.ndarray, fixed: np.ndarray, warp: np.ndarr
         return iw, v
 
     return _gauss_newton(px, py, tm, sd, (cx, cy), np.asarray(warp, np.float64), sample, iterations, 0.002, model,
-                         (cx, cy))
+                         (cx, cy), robust, uncertainty)
+
+
+# What the predicted standard deviations miss, measured on the 20 MP x 30 independent stack
+# (benchmarks/independent_stack.py; true steps known): the refinement's errors at the corners run
+# about 2.5 times its predicted deviation, and the reduced images' estimate keeps an error of
+# about 0.025 of their pixels (0.1 px at 20 MP) however well it fits.
+REFINED_SD_FACTOR = 2.5
+COARSE_FLOOR = 0.025  # alignment-image pixels
+
+
+def weigh_refinement(coarse: np.ndarray, coarse_sd: float | None, refined: np.ndarray, refined_sd: float | None,
+                     scale: float) -> np.ndarray:
+    """A step (3 x 3, full-resolution pixels) from its two estimates: ``coarse`` from the alignment
+    images (reduced by ``scale``) and ``refined`` at full resolution, averaged with weights from
+    their variances at the corners (``*_sd``: the predicted deviations, full-resolution px, see
+    ``_gauss_newton``; widened by REFINED_SD_FACTOR and COARSE_FLOOR). Where a slice has its
+    detail in focus the refinement mostly takes over (on the 20 MP stack a weight of 0.65-1, 0.9
+    in the median); where it has little (the ends of a stack: 0.3-0.4), its windows hold mostly
+    blur and fit worse than the whole reduced frame. Without both deviations: the refinement."""
+    if coarse_sd is None or refined_sd is None:
+        return refined
+    var_c = coarse_sd ** 2 + (COARSE_FLOOR / scale) ** 2
+    var_r = (REFINED_SD_FACTOR * refined_sd) ** 2
+    w = var_c / (var_c + var_r)
+    return w * refined + (1.0 - w) * coarse  # similarity (or affine) matrices: their mean is one too
 
 
 def centre_scaling(scale: float, shape) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 from ..project import ProjectError, read_image
 from .alignment import (affine3, align_scale, centre_scaling, choose_motion, estimate_transform, exposure_gain,
                         full_rect, largest_common_rect, rail_compose, refine_full_resolution, refinement_windows,
-                        scale_affine)
+                        scale_affine, weigh_refinement)
 from .blend import blend
 from .energy import energy_in_reference, energy_scale
 from .index import clean_index
@@ -171,17 +171,25 @@ class FocusStacker:
                             # Steps along a rail are alike: the previous one on this side starts
                             # the next, which then needs no coarse search.
                             prev = last_step.get(step)
+                            refine = opt.align_refine and scale <= 0.5
+                            unc_coarse: dict = {}
                             w_small = estimate_transform(detail, details[p], levels=3 if prev is None else 1,
-                                                         init=prev, model=opt.align_model)
+                                                         init=prev, model=opt.align_model,
+                                                         uncertainty=unc_coarse if refine else None)
                             T_step = affine3(scale_affine(w_small, scale))
-                            if opt.align_refine and scale <= 0.5:
+                            if refine:
                                 # The high-pass at 3 full-resolution px: the finest detail, what
                                 # is in focus (3 or 6 px: 0.12 or 0.11 px at the corners on the
                                 # 24-slice test stack; the reduced images alone: 1.2 px).
                                 sigma = opt.align_highpass_sigma
                                 win = refinement_windows(detail, scale, full, grid=_GRID, window=_WINDOW)
-                                T_step = affine3(refine_full_resolution(p1["grey"], greys[p], T_step[:2], win,
-                                                                        _WINDOW, sigma, opt.align_model))
+                                unc_fine: dict = {}
+                                T_fine = affine3(refine_full_resolution(p1["grey"], greys[p], T_step[:2], win,
+                                                                        _WINDOW, sigma, opt.align_model,
+                                                                        uncertainty=unc_fine))
+                                sd_c = unc_coarse.get("corner_sd")
+                                T_step = weigh_refinement(T_step, None if sd_c is None else sd_c / scale, T_fine,
+                                                          unc_fine.get("corner_sd"), scale)
                                 w_small = scale_affine(T_step[:2], 1.0 / scale)
                             last_step[step] = w_small
                         else:
