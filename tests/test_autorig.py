@@ -60,11 +60,12 @@ def test_scant_rig_writes_rig_json_and_a_blend_that_reloads_with_the_armature(ri
 def test_auto_rig_meets_the_part_and_joint_scores_on_the_reconstructed_model(rigged):
     """`scant evaluate` scores the rig: six legs and two antennae, part IoU and joint error.
 
-    Issue target: every part's IoU >= 0.85 and every joint within 5 % of the length. Reached by most
-    parts and joints (median); not by the worst: a hind leg's femur and tibia, whose knee the
-    reconstruction fuses with the wing above it (IoU about 0.15 at worst), and tarsus tips the model
-    does not reach (up to about 19 % of the length). The asserts hold the bounds measured on this model
-    (docs/autorig.md lists them for more models)."""
+    Issue target: every part's IoU >= 0.85 and every joint within 5 % of the length. Reached by the
+    median part and by every joint on this model (the hind femur's root since the limbs are traced
+    around the abdomen, the tarsus tips since a tip cut short takes its mirror partner's length); not
+    by the worst parts: a hind leg's femur and tibia, whose knee the reconstruction fuses with the
+    wing above it and fills in between with a fin (IoU 0.3 to 0.4). The asserts hold the bounds
+    measured on this model (docs/autorig.md lists them for more models)."""
     if not (rigged / "model" / "rig.json").exists():
         assert scant(["rig", str(rigged), "--no-blend"]) == 0
     assert scant(["evaluate", str(rigged)]) == 0
@@ -75,11 +76,14 @@ def test_auto_rig_meets_the_part_and_joint_scores_on_the_reconstructed_model(rig
     assert np.median(list(ious.values())) >= 0.85
     assert min(ious["head"], ious["abdomen"]) >= 0.8 and ious["thorax"] >= 0.55
     assert all(ious[k] >= 0.8 for k in ious if k.startswith("antenna_"))
-    assert r["part_iou_min"] >= 0.1
+    assert r["part_iou_min"] >= 0.25
     errors = [j["pct"] for j in r["joints"].values()]
-    assert r["joint_error_pct_median"] <= 5.0
+    assert r["joint_error_pct_median"] <= 2.5
     assert max(r["joints"][b]["pct"] for b in ("thorax", "head", "abdomen")) <= 5.0  # neck and waist
-    assert r["joint_error_pct_max"] == max(errors) <= 25.0
+    length = r["specimen_length_mm"]
+    for leg in (f"leg_{p}_{s}" for p in ("front", "middle", "hind") for s in ("left", "right")):
+        assert 100 * r["joints"][f"{leg}_femur"]["head_mm"] / length <= 5.0  # the root, hind legs' too
+    assert r["joint_error_pct_max"] == max(errors) <= 6.0
 
 
 def test_posing_a_leg_then_measuring_gives_the_posed_length(rigged):
@@ -171,3 +175,71 @@ def test_scant_rig_without_a_model_names_the_file_and_what_to_do(tmp_path, capsy
     assert scant(["rig", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "specimen.ply" in err and "scant reconstruct" in err
+
+
+def test_a_tip_the_reconstruction_cut_short_is_lengthened_to_its_mirror_partners_length():
+    """Bilateral symmetry, not an assumed proportion: the shorter tarsus (less than 0.85 of its
+    partner's) is lengthened along its own direction to the partner's length, where the two legs
+    reach as far (femur and tibia); a pair of similar length, a pair whose femur and tibia differ (one
+    traced wrongly), or a bone without a partner is left as it was."""
+    from scant_core.postprocess.autorig import _complete_tips_by_symmetry
+    from scant_core.postprocess.rig import Bone
+
+    def leg(name, y, tarsus_tail, tibia_mm=5.0):
+        s = np.sign(y)
+        return [Bone(f"{name}_femur", (0.0, y, 0.0), (0.0, y + s * 4.0, 0.0)),
+                Bone(f"{name}_tibia", (0.0, y + s * 4.0, 0.0), (0.0, y + s * (4.0 + tibia_mm), 0.0)),
+                Bone(f"{name}_tarsus", (0.0, y + s * (4.0 + tibia_mm), 0.0), tarsus_tail)]
+
+    bones = [*leg("leg_front_left", 1.0, (3.0, 14.0, 0.0)),  # tarsus 5 mm
+             *leg("leg_front_right", -1.0, (0.6, -10.8, 0.0)),  # 1 mm: lost its end
+             *leg("leg_middle_left", 1.0, (0.0, 14.0, 0.0)),  # 4 mm
+             *leg("leg_middle_right", -1.0, (0.0, -13.6, 0.0)),  # 3.6 mm: within 0.85 of it
+             *leg("leg_hind_left", 1.0, (0.0, 15.0, 0.0)),  # 5 mm
+             *leg("leg_hind_right", -1.0, (0.0, -11.0, 0.0), tibia_mm=2.0),  # 1 mm, but femur and tibia reach 6 mm, not 9
+             Bone("antenna_left_flagellum", (0.0, 1.0, 5.0), (0.0, 2.0, 5.0))]  # no partner
+    before = list(bones)
+    assert _complete_tips_by_symmetry(bones) == ["leg_front_right_tarsus"]
+    fixed = bones[5]
+    assert fixed.head == before[5].head
+    assert np.linalg.norm(np.subtract(fixed.tail, fixed.head)) == pytest.approx(5.0)
+    u = np.subtract(before[5].tail, before[5].head)
+    assert np.cross(np.subtract(fixed.tail, fixed.head), u) == pytest.approx(0.0, abs=1e-9)  # same direction
+    assert bones[:5] == before[:5] and bones[6:] == before[6:]
+
+
+def test_tube_owner_gives_a_point_to_the_segment_it_lies_deepest_in():
+    from scant_core.postprocess.autorig_voxels import tube_owner
+
+    heads = np.array([[0.0, 0, 0], [0.0, 0, 0]])
+    tails = np.array([[10.0, 0, 0], [0.0, 10, 0]])
+    pts = np.array([[5.0, 0.2, 0], [0.2, 5.0, 0], [0.3, 0.3, 0], [5.0, 5.0, 0], [10.4, 0, 0], [11.0, 0, 0]])
+    owner = tube_owner(pts, heads, tails, np.array([0.5, 1.0]))
+    # near the first; near the second; in both (deeper, relative to its radius, in the wider one);
+    # in neither; within the first's rounded end; beyond it
+    assert owner.tolist() == [0, 1, 1, -1, 0, -1]
+
+
+def test_a_column_that_crosses_the_surface_an_odd_number_of_times_is_no_spike():
+    """Inside by ray parity: a ray that meets the surface an odd number of times (an edge grazed, a
+    hole) would fill its column to the top of the grid, a spike a limb's tip can run into. Here a cup
+    (a box without its lid) stands beside a tall closed box that sets the grid's height."""
+    import trimesh
+
+    from scant_core.postprocess.autorig_voxels import voxelise
+
+    tall = trimesh.creation.box(extents=(2.0, 2.0, 10.0))
+    tall.apply_translation((-3.0, 0.0, 5.0))
+    cup = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    cup.apply_translation((3.0, 0.0, 1.0))
+    lid = np.flatnonzero(cup.face_normals[:, 2] > 0.9)
+    cup.update_faces(np.setdiff1d(np.arange(len(cup.faces)), lid))
+    mesh = trimesh.util.concatenate([tall, cup])
+    pitch = 0.25
+    grid, origin = voxelise(np.asarray(mesh.vertices), np.asarray(mesh.faces), pitch)
+    centres = origin + np.argwhere(grid) * pitch
+    over_cup = centres[(centres[:, 0] > 1.5) & (centres[:, 2] > 2.0 + pitch)]
+    assert len(over_cup) == 0  # nothing above the cup's rim
+    in_tall = centres[np.abs(centres[:, 0] + 3.0) < 0.9]
+    assert in_tall[:, 2].max() > 9.5
+    assert len(in_tall) > 0.8 * (2 / pitch) ** 2 * (10 / pitch)  # the closed box is still filled

@@ -17,13 +17,13 @@ work as with joints from the ground truth. Every face takes the part of the voxe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
 from .autorig_voxels import (Branch, breakpoints, components, deepest_narrowing, extend_over_gaps, opening,
-                             plate_voxels, smooth_path, trace_limbs, voxelise)
+                             plate_voxels, smooth_path, trace_limbs, tube_owner, voxelise)
 from .rig import Bone
 
 LEG_SEGMENTS = ("femur", "tibia", "tarsus")
@@ -48,6 +48,7 @@ class AutoRig:
     axis: dict  # body frame: origin, forward, dorsal, left (unit vectors), length_mm
     branches: list[Branch]
     pitch_mm: float
+    extrapolated: list[str] = field(default_factory=list)  # tips lengthened by symmetry (no model there)
 
     @property
     def legs(self) -> int:
@@ -79,6 +80,7 @@ class AutoRig:
             "legs": self.legs,
             "antennae": self.antennae,
             "axis": {k: (np.asarray(v).tolist() if not isinstance(v, float) else v) for k, v in self.axis.items()},
+            "extrapolated": list(self.extrapolated),
             "bones": [{"name": b.name, "head": list(map(float, b.head)), "tail": list(map(float, b.tail)),
                        "parent": b.parent} for b in self.bones],
             "parts": self.report(area),
@@ -141,17 +143,19 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
         # A wing, not a flat patch of the surface: at least (4 % of the extent)^2 counted one voxel thick.
         big = np.flatnonzero(psize * h ** 2 >= (0.04 * extent) ** 2) + 1
         plate = np.isin(pl, big)
-    # Two passes: the first finds the body's ends, neck and waist; the second traces the limbs
+    # Three passes: the first finds the body's ends, neck and waist; the second traces the limbs
     # again to the head and thorax only (legs and antennae start there; a hind leg whose knee touches
-    # a wing would otherwise run down the wing to the abdomen).
+    # a wing would otherwise run down the wing to the abdomen); the third as the second with the
+    # abdomen dear to cross, kept unless it finds fewer limbs.
     forward0, tb0 = forward, tb
-    sources = body
-    for second in (False, True):
+    sources, avoid = body, None
+    for trace in range(3):
         forward, tb = forward0, tb0
         branches: list[Branch] = []
         for vox in components(plate):
             branches.append(Branch("plate", mm(vox[:1]), np.zeros(1), vox))
-        branches += trace_limbs(solid, body, sources, plate, edt, h, mm, min_len=0.12 * float(np.ptp(tb)))
+        branches += trace_limbs(solid, body, sources, plate, edt, h, mm, min_len=0.12 * float(np.ptp(tb)),
+                                avoid=avoid)
 
         # Pin: a straight branch along the mounting axis (the specimen frame's Z through the origin).
         for b in branches:
@@ -208,10 +212,23 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
         neck_t = deepest_narrowing(prof, mids, mid_t, tb.max())
         waist_t = deepest_narrowing(prof, mids, tb.min(), min(mid_t, neck_t - 2 * h))
 
-        if not second:
+        # Limbs found, as named below: at most three legs a side.
+        on_left = sum((b.path[-1] - centre) @ left > 0 for b in legs)
+        found = min(3, on_left) + min(3, len(legs) - on_left) + len(antennae)
+        if trace == 0:
             front = np.zeros(solid.shape, bool)
             front[tuple(bv[tb > waist_t].T)] = True
             sources = body & front if front.any() else body
+            abdomen = body & ~front if front.any() else None
+        elif trace == 1:
+            kept = (found, branches, legs, antennae, forward, tb, dorsal, left, neck_t, waist_t)
+            if abdomen is None:
+                break
+            avoid = abdomen
+        elif found < kept[0]:
+            # Kept off the abdomen, the paths lost limbs (a visual-hull-like model that fuses the
+            # hind legs with the abdomen): the pass that crossed it freely stands.
+            _, branches, legs, antennae, forward, tb, dorsal, left, neck_t, waist_t = kept
 
     def axis_point(t):
         sel = np.abs(tb - t) < 1.5 * h
@@ -252,6 +269,7 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
     for b in sorted([b for b in branches if b.kind in ("leg", "antenna")], key=lambda b: -b.length_mm):
         extend_over_gaps(b, pieces, mm, h, reach_mm=0.08 * float(np.ptp(tb)))
 
+    seg_radius: dict[str, float] = {}
     for b in [b for b in branches if b.kind in ("leg", "antenna")]:
         segs = LEG_SEGMENTS if b.kind == "leg" else ANTENNA_SEGMENTS
         parent = "thorax" if b.kind == "leg" else "head"
@@ -265,9 +283,15 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
             u = pts[1] - pts[0]
             pts[0] = pts[0] - 1.5 * r_body * u / (np.linalg.norm(u) + 1e-12)
         b.joints = pts
+        # Each segment's own thickness, for the tube it claims below: a low quantile of the centre
+        # line's depth, since where a limb is fused with a wing or the body the depth there is theirs.
+        for k, seg in enumerate(segs):
+            seg_radius[f"{b.name}_{seg}"] = float(np.quantile(b.radius[cuts[k]:cuts[k + 1] + 1], 0.3))
         for k, seg in enumerate(segs):
             bones.append(Bone(f"{b.name}_{seg}", tuple(pts[k]), tuple(pts[k + 1]),
                               parent if k == 0 else f"{b.name}_{segs[k - 1]}"))
+
+    extrapolated = _complete_tips_by_symmetry(bones)
 
     # Every voxel's part: body by the neck and waist planes, branches by their nearest segment.
     part_names = list(BODY)
@@ -306,6 +330,25 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
             _, j = tree.query(mm(b.voxels))
             vox_part[tuple(b.voxels.T)] = seg_ids[j]
 
+    # Each limb segment as a tube about its bone (the segment's radius and a voxel and a half for the
+    # surface voxels): a limb that touches a wing or lies along the body is such a tube inside the
+    # plate or body voxels, so the voxels within a tube are that segment's, whatever label they had
+    # (the head's excepted: a scape's root there is too short to tell). A limb's voxels more than two
+    # voxels outside all its tubes are what its centre line dragged along (a wing's edge, a
+    # reconstruction's fin between femur and wing): they are left to the nearest part below.
+    limb_bones = [bn for bn in bones if bn.name in seg_radius]
+    if limb_bones:
+        heads, tails = np.array([bn.head for bn in limb_bones]), np.array([bn.tail for bn in limb_bones])
+        radii = np.array([seg_radius[bn.name] + 1.5 * h for bn in limb_bones])
+        limb_ids = np.array([part_names.index(bn.name) for bn in limb_bones])
+        cand = np.argwhere(np.isin(vox_part, limb_ids))
+        outside = tube_owner(mm(cand), heads, tails, radii + 2 * h) < 0
+        vox_part[tuple(cand[outside].T)] = -1
+        cand = np.argwhere((vox_part >= 0) & (vox_part != part_names.index("head")))
+        k = tube_owner(mm(cand), heads, tails, radii)
+        hit = k >= 0
+        vox_part[tuple(cand[hit].T)] = limb_ids[k[hit]]
+
     # Faces and vertices take the part of the nearest labelled voxel.
     labelled = np.argwhere(vox_part >= 0)
     near_tree = cKDTree(labelled)
@@ -319,7 +362,50 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
     vertex_bone = np.array([bone_index[part_bone[part_names[p]]] for p in lookup(v)], np.int64)
     axis = {"origin": centre, "forward": forward, "dorsal": dorsal, "left": left,
             "length_mm": float(tb.max() - tb.min())}
-    return AutoRig(bones, part_names, face_part.astype(np.int64), vertex_bone, part_bone, axis, branches, h)
+    return AutoRig(bones, part_names, face_part.astype(np.int64), vertex_bone, part_bone, axis, branches, h,
+                   extrapolated)
+
+
+def _complete_tips_by_symmetry(bones: list[Bone], shorter: float = 0.85) -> list[str]:
+    """Lengthen a tarsus or flagellum that the reconstruction cut short to its mirror partner's length.
+
+    The last segments are 0.04 to 0.06 mm thick at the tip: the reconstruction often breaks or loses
+    their ends, and a centre line can only end where the model does. An insect is bilaterally
+    symmetric, so where one side's last segment is shorter than ``shorter`` times the other side's,
+    its tail is moved along its own direction to the partner's length; only where the two limbs
+    reach as far to that segment (femur and tibia together, or the scape) to the same ratio, since a
+    limb traced wrongly on one side (a tibia cut short, a tip run into a spike) is no mirror to copy.
+    Nothing but the model is read (no assumed proportions); the bones so lengthened are returned
+    (``rig.json``'s ``extrapolated``), and where both sides lost their tips, neither is changed."""
+    index = {b.name: i for i, b in enumerate(bones)}
+
+    def length_of(name):
+        b = bones[index[name]]
+        return float(np.linalg.norm(np.subtract(b.tail, b.head)))
+
+    out = []
+    for name in list(index):
+        if not (name.endswith(("_tarsus", "_flagellum")) and "_left_" in name):
+            continue
+        mate = name.replace("_left_", "_right_")
+        if mate not in index:
+            continue
+        stem = name.rsplit("_", 1)[0]
+        others = [f"{stem}_{seg}" for seg in (("femur", "tibia") if name.endswith("_tarsus") else ("scape",))]
+        if not all(o in index and o.replace("_left_", "_right_") in index for o in others):
+            continue
+        reach = [sum(length_of(o) for o in others), sum(length_of(o.replace("_left_", "_right_")) for o in others)]
+        if min(reach) < shorter * max(reach):
+            continue
+        pair = [bones[index[name]], bones[index[mate]]]
+        length = [float(np.linalg.norm(np.subtract(b.tail, b.head))) for b in pair]
+        k = int(np.argmin(length))
+        if length[k] < shorter * length[1 - k] and length[k] > 1e-9:
+            b = pair[k]
+            u = np.subtract(b.tail, b.head) / length[k]
+            bones[index[b.name]] = Bone(b.name, b.head, tuple(np.asarray(b.head) + length[1 - k] * u), b.parent)
+            out.append(b.name)
+    return out
 
 
 def _dorsal(centre: np.ndarray, forward: np.ndarray) -> np.ndarray:

@@ -52,6 +52,18 @@ def voxelise(vertices: np.ndarray, faces: np.ndarray, pitch: float) -> tuple[np.
     k = np.clip(np.ceil((loc[:, 2] - lo[2]) / pitch - 0.5).astype(np.int64), 0, shape[2] - 1)
     np.add.at(crossings, (i.ravel()[ray], j.ravel()[ray], k), 1)
     inside = (np.cumsum(crossings, axis=2) % 2) == 1
+    # A ray that grazes an edge counts a crossing once too often or too few: its column is then
+    # inside all the way up (a one-voxel spike out of the model that a limb's tip can run into).
+    # On a closed surface every column crosses it an even number of times; an odd column takes the
+    # majority of its neighbour columns instead.
+    odd = (crossings.sum(axis=2) % 2) == 1
+    if odd.any():
+        ring = np.ones((3, 3, 1), np.int32)
+        ring[1, 1, 0] = 0
+        good = np.broadcast_to(~odd[:, :, None], shape)
+        votes = ndimage.convolve((inside & good).astype(np.int32), ring, mode="constant")
+        voters = ndimage.convolve(good.astype(np.int32), ring, mode="constant")
+        inside[odd] = (2 * votes >= np.maximum(voters, 1))[odd]
     grid |= inside
     return grid, lo + 0.5 * pitch
 
@@ -195,7 +207,7 @@ def extend_over_gaps(b: Branch, pieces: list[np.ndarray], mm, h: float, reach_mm
         b.voxels = np.vstack([b.voxels, vox])
 
 
-def trace_limbs(solid, body, sources, plate, edt, h, mm, min_len: float) -> list[Branch]:
+def trace_limbs(solid, body, sources, plate, edt, h, mm, min_len: float, avoid=None) -> list[Branch]:
     """Legs, antennae and the pin as the longest paths out of the body (TEASAR-like centre lines).
 
     One shortest-path search from the ``sources`` voxels of the body through the solid, each step's cost raised near
@@ -204,7 +216,9 @@ def trace_limbs(solid, body, sources, plate, edt, h, mm, min_len: float) -> list
     branch; the voxels around that path are claimed, and the next farthest unclaimed voxel is the
     next tip. A path that runs into a branch already found, or is short, is a bump, not a branch.
     Unlike thinning, this still finds a leg that the reconstruction has fused to the body or a wing
-    along part of its length."""
+    along part of its length. ``avoid``: voxels a path may cross only at a high price (the abdomen,
+    once the waist is known: a hind leg fused to its flank would otherwise leave the body there, far
+    from its root on the thorax)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
     from scipy.spatial import cKDTree
@@ -215,6 +229,8 @@ def trace_limbs(solid, body, sources, plate, edt, h, mm, min_len: float) -> list
     lut[tuple(ijk.T)] = np.arange(n)
     r = edt[tuple(ijk.T)]
     penalty = 1.0 + 2.0 * h / np.maximum(r, h) + 2.0 * plate[tuple(ijk.T)]
+    if avoid is not None:
+        penalty = penalty + 8.0 * avoid[tuple(ijk.T)]
     rows, cols, wts = [], [], []
     for off in np.argwhere(np.ones((3, 3, 3))) - 1:
         if tuple(off) <= (0, 0, 0):  # each neighbour pair once
@@ -263,6 +279,20 @@ def trace_limbs(solid, body, sources, plate, edt, h, mm, min_len: float) -> list
         owner[path] = owner[near] = len(branches)
         branches.append(Branch("limb", pts, r[path], ijk[np.union1d(path, near)]))
     return branches
+
+
+def tube_owner(points: np.ndarray, heads: np.ndarray, tails: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """For each point, the segment (``heads[k]`` to ``tails[k]``) whose tube of ``radii[k]`` holds it,
+    the one it lies deepest in (least distance over radius) where tubes overlap; -1 in none."""
+    best = np.full(len(points), np.inf)
+    owner = -np.ones(len(points), np.int64)
+    for k, (a, b, r) in enumerate(zip(heads, tails, radii)):
+        ab = b - a
+        t = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        depth = np.linalg.norm(points - a - t[:, None] * ab, axis=1) / r
+        take = (depth <= 1.0) & (depth < best)
+        best[take], owner[take] = depth[take], k
+    return owner
 
 
 def deepest_narrowing(profile: np.ndarray, t: np.ndarray, lo: float, hi: float) -> float:
