@@ -30,12 +30,16 @@ demo: $(STAMP)
 demo-quick: $(STAMP)
 	$(BIN)/scant demo --quick --out $(DEMO_OUT) --overwrite
 
+# Two pytest-xdist workers (CI's two cores); each test module stays on one worker (its fixtures are
+# made once; tests/conftest.py). `make test TEST_WORKERS=0` runs the suite in one process.
+TEST_WORKERS ?= 2
+PYTEST_WORKERS = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
 # The slow, benchmark-sized tests as well.
 test-all: $(STAMP)
-	SCANT_SLOW=1 $(BIN)/python -m pytest -q
+	SCANT_SLOW=1 $(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
 # The Blender extension zips (add-on + scant_core + dependency wheels), one per platform, in dist/:
 # scant-0.1.0-linux_x64.zip, -windows_x64.zip, -macos_arm64.zip, each checked by Blender's extension

@@ -28,6 +28,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 import zipfile
 from dataclasses import dataclass, field
@@ -269,14 +270,15 @@ def build_zips(stage: Path, out: Path, platforms: list[str]) -> dict[str, Path]:
 
 def build(out: Path, deps: bool = True, platforms: list[str] | None = None) -> dict[str, Path]:
     platforms = list(platforms or PLATFORMS)
-    stage = ROOT / "build" / "addon" / "scant"
-    if stage.exists():
-        shutil.rmtree(stage)
-    shutil.copytree(ROOT / "blender_addon", stage, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "wheels"))
-    wheels = _wheels(stage, deps, platforms)
-    text = (stage / "blender_manifest.toml").read_text()
-    (stage / "blender_manifest.toml").write_text(manifest_with(text, platforms, wheels))
-    return build_zips(stage, out, platforms)
+    # A staging folder of its own (not one fixed place under build/): two builds at once (a test and
+    # `make addon`, or two test workers) never empty each other's.
+    with tempfile.TemporaryDirectory(prefix="scant-addon-") as tmp:
+        stage = Path(tmp) / "scant"
+        shutil.copytree(ROOT / "blender_addon", stage, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "wheels"))
+        wheels = _wheels(stage, deps, platforms)
+        text = (stage / "blender_manifest.toml").read_text()
+        (stage / "blender_manifest.toml").write_text(manifest_with(text, platforms, wheels))
+        return build_zips(stage, out, platforms)
 
 
 def main(argv=None) -> int:

@@ -54,7 +54,8 @@ def cmd_rig(args) -> int:
     record = {"model": model.name, **rig.to_json(area)}
     rig_json = paths.model_dir / "rig.json"
     write_json(rig_json, record)
-    result = {"rig": str(rig_json), "legs": rig.legs, "antennae": rig.antennae, "bones": len(rig.bones)}
+    result = {"rig": str(rig_json), "legs": rig.legs, "antennae": rig.antennae, "bones": len(rig.bones),
+              "extrapolated": list(rig.extrapolated)}
     if not args.no_blend:
         blend = paths.model_file("blend")
         try:
@@ -75,6 +76,9 @@ def cmd_rig(args) -> int:
     console.print(f"{rig.legs} of 6 legs and {rig.antennae} of 2 antennae found; {len(rig.bones)} bones"
                   + (f"; {paths.relative(paths.model_file('blend'))} saved" if not args.no_blend else ""),
                   highlight=False)
+    if rig.extrapolated:  # no model there: the user should know which tips are the mirror side's length
+        console.print(f"lengthened to their mirror partner's length (the model lost their tips): "
+                      f"{', '.join(rig.extrapolated)}", highlight=False)
     return 0
 
 
