@@ -19,7 +19,10 @@ membrane's pixels, truth ``wing`` >= 0.5, in the mask) and membrane IoU (of scan
 wings are opaque); seconds per image.
 
     .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--chroma-views 4] [--project-views 6] [--size 1280x960]
-        [--seed 1000] [--per-view] [--breakdown] [--project-half-coverage N]
+        [--seed 1000] [--per-view] [--breakdown] [--project-half-coverage N] [--methods scant,Otsu]
+
+scant is given each view's camera tone curve (MaskOptions.gamma: the project world's views are
+encoded linear ** gamma, 0.45-1; the independent world is drawn in linear light).
 
 ``--breakdown`` adds, per view, scant's wrong pixels by kind: extra pixels in enclosed background,
 within 1.5 px of the true outline, 1.5-8 px from it (hairs, junctions), farther (dark corners, dust),
@@ -93,24 +96,30 @@ def scores(pred, truth, thin, truth_area, length, wing=None, membrane=None, has_
 
 
 METHODS = {
-    "scant": mask_image,  # the MaskResult: its mask and its membrane label
+    # Each takes the image and its camera's tone curve (ScanConfig.camera.gamma; 1 on the independent world).
+    "scant": lambda img, g: mask_image(img, MaskOptions(gamma=g)),  # the MaskResult: mask and membrane label
     # The same without the membrane step (issue 19: membranes kept whole and labelled apart).
-    "scant without the membrane step": lambda img: mask_image(img, MaskOptions(membrane=None)).mask,
+    "scant without the membrane step": lambda img, g: mask_image(img, MaskOptions(gamma=g, membrane=None)).mask,
     # What mask_image did before issue 19's masking fixes: a quarter of the local contrast, and
     # holes under min_hole_fraction filled whatever their colour.
     "scant before (edge_fraction 0.25, holes by size)":
-        lambda img: mask_image(img, MaskOptions(edge_fraction=0.25, enclosed_min_px=0)).mask,
-    # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5; the default 0.3 keeps the
-    # project world's IoU, whose truth is every pixel any ray hits): docs/masking.md, "Outline width".
-    "scant, outline at half coverage (edge_fraction 0.5)": lambda img: mask_image(img, MaskOptions(edge_fraction=0.5)),
+        lambda img, g: mask_image(img, MaskOptions(edge_fraction=0.25, enclosed_min_px=0)).mask,
+    # The share of the contrast taken on the encoded values, the camera's tone curve ignored (as before
+    # 2026-12-22; the same on the independent world, drawn in linear light).
+    "scant, tone curve ignored": lambda img, g: mask_image(img).mask,
+    # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5, in linear light; the default
+    # 0.3 keeps the project world's IoU, whose truth is every pixel any ray hits): docs/masking.md.
+    "scant, outline at half coverage (edge_fraction 0.5)":
+        lambda img, g: mask_image(img, MaskOptions(gamma=g, edge_fraction=0.5)),
+    "scant, half coverage, tone curve ignored": lambda img, g: mask_image(img, MaskOptions(edge_fraction=0.5)).mask,
     # The same without the dome-rim rule (MaskOptions.rim_max_sine): dark frame corners as before.
-    "scant without the rim rule": lambda img: mask_image(img, MaskOptions(rim_max_sine=0.0)).mask,
+    "scant without the rim rule": lambda img, g: mask_image(img, MaskOptions(gamma=g, rim_max_sine=0.0)).mask,
     # The same pipeline with the learned edge forest for the outline (the default thresholds the distance).
-    "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
+    "scant with the edge forest": lambda img, g: mask_image(img, MaskOptions(gamma=g, detector="forest")).mask,
     # The background model forced to the dome's (the default is auto: chroma on a saturated screen).
-    "scant, background: dome": lambda img: mask_image(img, MaskOptions(background="dome")).mask,
-    "Otsu on dome distance": otsu_mask,
-    "GrabCut from Otsu": grabcut_mask,
+    "scant, background: dome": lambda img, g: mask_image(img, MaskOptions(gamma=g, background="dome")).mask,
+    "Otsu on dome distance": lambda img, g: otsu_mask(img),
+    "GrabCut from Otsu": lambda img, g: grabcut_mask(img),
 }
 
 
@@ -119,7 +128,7 @@ def independent_world(n: int, size, variant: str | None = None, first_seed: int 
     for i in range(n):
         v = make_view(first_seed + i, size, variant)
         out.append((v.image, v.truth, thin_mask(v.labels, v.label_names), float(v.coverage.sum()), v.variant,
-                    v.wing >= 0.5))
+                    v.wing >= 0.5, 1.0))  # drawn in linear light
     return out
 
 
@@ -131,10 +140,11 @@ def project_world(n: int, size, half_coverage: bool = False):
     rng = np.random.default_rng(BENCH_SEED)
     out = []
     for i in range(n):
-        img, mask, labels, names, _, cov = random_view(rng, i, BENCH_SEED, size, with_coverage=True)
+        img, mask, labels, names, cfg, cov = random_view(rng, i, BENCH_SEED, size, with_coverage=True)
         truth = cov >= 0.5 if half_coverage else mask > 0
         area = float(cov.sum()) if half_coverage else float(truth.sum())
-        out.append((img, truth, thin_mask(labels, names), area, "project", None))
+        # Each view's camera encodes linear ** gamma (0.45-1); scan.yaml says so, and so does it here.
+        out.append((img, truth, thin_mask(labels, names), area, "project", None, cfg.camera.gamma))
     return out
 
 
@@ -143,7 +153,7 @@ def breakdown(views, method) -> str:
     lines = ["", "| view | IoU | extra: enclosed bg | extra: <= 1.5 px | extra: 1.5-8 px | extra: farther | missed |",
              "|---|---|---|---|---|---|---|"]
     for k, (img, truth, *rest) in enumerate(views):
-        m = method(img)
+        m = method(img, rest[-1])
         pred = (m.mask if hasattr(m, "mask") else m) > 0
         extra = pred & ~truth
         enc = enclosed_background(truth, 0.0)
@@ -159,9 +169,9 @@ def run(views, methods):
     rows = {}
     for name, fn in methods.items():
         per, times = [], []
-        for img, truth, thin, area, _, wing in views:
+        for img, truth, thin, area, _, wing, gamma in views:
             t0 = time.perf_counter()
-            m = fn(img)
+            m = fn(img, gamma)
             times.append(time.perf_counter() - t0)
             label = hasattr(m, "mask")  # a MaskResult, with the membrane label
             m, membrane = (m.mask, m.membrane) if label else (m, None)
@@ -202,7 +212,11 @@ def main() -> int:
     ap.add_argument("--breakdown", action="store_true", help="scant's wrong pixels by kind, per view")
     ap.add_argument("--seed", type=int, default=1000, help="the independent world's first seed (a second set, "
                     "never tuned on: 7000)")
+    ap.add_argument("--methods", default="", help="only the methods whose names contain one of these "
+                    "comma-separated words (quick runs)")
     args = ap.parse_args()
+    words = [w for w in args.methods.split(",") if w]
+    methods = {k: f for k, f in METHODS.items() if not words or any(w in k for w in words)}
     size = tuple(int(v) for v in args.size.split("x"))
     psize = tuple(int(v) for v in args.project_size.split("x"))
     mask_image(np.full((64, 64, 3), 200, np.uint8))  # load the forest outside the timing
@@ -220,7 +234,7 @@ def main() -> int:
                        f"views at {psize[0]} x {psize[1]}", project_world(args.project_half_coverage, psize, True)))
     print(f"rendered in {time.perf_counter() - t0:.0f} s", flush=True)
     for title, views in worlds:
-        rows = run(views, METHODS)
+        rows = run(views, methods)
         print()
         print(markdown(title + ":", rows))
         if args.breakdown:

@@ -210,3 +210,19 @@ def test_a_pin_highlight_the_colour_of_the_dome_stays_while_a_pocket_of_dome_goe
     for off in (MaskOptions(pocket_slope=0.0), MaskOptions(frame_gap_fraction=0.0)):
         plain = mask_image(img, off).mask > 0
         assert plain[stripe].mean() < 0.5, (off, plain[stripe].mean())
+
+
+def test_on_a_frame_four_times_softer_the_pocket_still_goes_and_the_highlight_stays():
+    """The scene above drawn at 600 x 800 and enlarged 4x (edges four times wider, as on the 20 MP
+    benchmark view): the rim's slope per pixel is a quarter, so the rim rule scales it by the image's
+    measured edge sharpness (MaskOptions.pocket_sharpness). The highlight's shading softens alike
+    and stays; without the scaling the pocket of dome is filled."""
+    small, stripe, pocket = _pinned_body(600, 800)
+    img = cv2.resize(small, (3200, 2400), interpolation=cv2.INTER_CUBIC)
+    big = lambda m: cv2.resize(m.astype(np.uint8), (3200, 2400), interpolation=cv2.INTER_NEAREST) > 0  # noqa: E731
+    stripe, pocket = big(stripe), big(cv2.erode(pocket.astype(np.uint8), np.ones((3, 3), np.uint8)))
+    mask = mask_image(img).mask > 0
+    assert mask[stripe].mean() > 0.99, mask[stripe].mean()
+    assert (~mask[pocket]).mean() > 0.99, (~mask[pocket]).mean()
+    per_pixel = mask_image(img, MaskOptions(pocket_sharpness=0.0)).mask > 0
+    assert (~per_pixel[pocket]).mean() < 0.5, (~per_pixel[pocket]).mean()

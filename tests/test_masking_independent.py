@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scant_core.masking import MaskOptions, mask_image
+from scant_core.masking import MaskOptions, fit_background, mask_image
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -233,3 +233,57 @@ def test_outline_at_half_coverage_is_within_a_third_of_a_pixel(views):
         assert recall(m, thin_mask(v.labels, v.label_names) & v.truth) > 0.95, v.seed
     assert max(abs(b) for b in half) < 0.35, half
     assert np.mean(np.abs(half)) < np.mean(np.abs(default)), (half, default)
+
+
+def _encoded_dark_specimen(gamma: float, seed: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A dark body with legs on a bright dome, mixed by coverage in linear light (4x), blurred,
+    then encoded as a camera with ``gamma`` would (linear ** gamma), with noise: image, coverage, truth."""
+    rng = np.random.default_rng(seed)
+    h, w, ss = 240, 320, 4
+    shape = np.zeros((h * ss, w * ss), np.uint8)
+    cv2.ellipse(shape, (w * ss // 2, h * ss // 2), (90 * ss, 45 * ss), 10, 0, 360, 1, -1)
+    for k in range(6):
+        x = (100 + 24 * k) * ss
+        cv2.line(shape, (x, h * ss // 2), (x + (k - 2) * 12 * ss, (20 if k % 2 else h - 20) * ss), 1, 3 * ss)
+    cover = cv2.resize(shape.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    dome, body = np.array([0.80, 0.78, 0.74], np.float32), np.array([0.05, 0.035, 0.02], np.float32)
+    linear = cover[..., None] * body + (1 - cover[..., None]) * dome
+    linear = cv2.GaussianBlur(linear, (0, 0), 0.7)
+    encoded = 255.0 * np.clip(linear, 0, 1) ** gamma + rng.normal(0, 1.5, linear.shape)
+    return np.clip(np.rint(encoded), 0, 255).astype(np.uint8), cover, cover >= 0.5
+
+
+def test_the_linear_distance_measures_coverage_whatever_the_tone_curve():
+    """Encoded as a camera with gamma 0.55 would, a half-covered pixel of a dark leg shows only about
+    a third of the leg's encoded contrast (so a share of the encoded contrast is not a coverage);
+    in linear light (background.linear_distance, MaskOptions.gamma) it shows half, as on a linear camera."""
+    from scant_core.masking.background import linear_distance, relative_distance
+
+    for gamma in (0.55, 1.0):
+        img, cover, _ = _encoded_dark_specimen(gamma)
+        dome = fit_background(img)
+        half = (cover > 0.4) & (cover < 0.6)
+        shares = {}
+        for name, d in (("encoded", relative_distance(img, dome)), ("linear", linear_distance(img, dome.image, gamma))):
+            d = d.astype(np.float32)
+            shares[name] = float(np.median((d / np.maximum(cv2.dilate(d, np.ones((5, 5), np.uint8)), 1.0))[half]))
+        assert abs(shares["linear"] - 0.5) < 0.05, (gamma, shares)
+        if gamma < 1:
+            assert shares["encoded"] < 0.42, shares
+        else:
+            assert abs(shares["encoded"] - shares["linear"]) < 0.01, shares
+    # The mask's outline follows: a smaller share in linear light keeps more of the edge (not less).
+    img, cover, truth = _encoded_dark_specimen(0.55)
+    length, area = outline_length(truth), float(cover.sum())
+    plain = outline_bias(mask_image(img, MaskOptions(edge_fraction=0.3)).mask > 0, area, length)
+    undone = outline_bias(mask_image(img, MaskOptions(edge_fraction=0.3, gamma=0.55)).mask > 0, area, length)
+    assert undone > plain + 0.1, (undone, plain)
+
+
+def test_mask_options_take_the_tone_curve_from_the_camera_section():
+    from scant_core.config import ScanConfig
+
+    cfg = ScanConfig()
+    assert MaskOptions.from_config(cfg.masking).gamma == 1.0
+    cfg.camera.gamma = 0.6
+    assert MaskOptions.from_config(cfg.masking, cfg.camera).gamma == 0.6

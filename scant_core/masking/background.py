@@ -184,3 +184,20 @@ def chroma_noise(rgb8: np.ndarray, bg: Background) -> float:
     sample = Background(bg.image[sub], bg.luminance[sub], bg.noise, bg.fraction, bg.inliers_small)
     d = chroma_distance(np.ascontiguousarray(rgb8[sub]), sample)
     return float(np.percentile(d[sel], 99.9)) / 255.0
+
+
+def linear_lut(gamma: float) -> np.ndarray:
+    """8-bit lookup from a camera's encoded values (``linear ** gamma``, ScanConfig.camera.gamma) back
+    to linear light, 8 bits: coverage mixes light, not encoded values."""
+    return np.clip(np.rint(255.0 * (np.arange(256) / 255.0) ** (1.0 / gamma)), 0, 255).astype(np.uint8)
+
+
+def linear_distance(rgb8: np.ndarray, dome8: np.ndarray, gamma: float) -> np.ndarray:
+    """:func:`relative_distance` in linear light (uint8, 255 = 1.0): linear in a pixel's coverage,
+    ``I = a F + (1 - a) B``, whatever the camera's tone curve. ``gamma`` 1: the encoded distance."""
+    lut = linear_lut(gamma)
+    img, dome = cv2.LUT(rgb8, lut), cv2.LUT(dome8, lut)
+    diff = cv2.absdiff(img, dome)
+    d = cv2.max(cv2.max(diff[:, :, 0], diff[:, :, 1]), diff[:, :, 2])
+    lum = cv2.max(cv2.cvtColor(dome, cv2.COLOR_RGB2GRAY), 1)
+    return cv2.divide(d, lum, scale=255.0)

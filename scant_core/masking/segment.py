@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from .background import (CHROMA_SATURATION, Background, background_saturation, chroma_distance, chroma_noise,
-                         fit_background, relative_distance)
+                         fit_background, linear_distance, relative_distance)
 from .edges import EdgeForest, distance_features, edge_features, structured_edges
 from .membrane import MembraneOptions, membrane_cells, membrane_full
 
@@ -49,16 +49,24 @@ class MaskOptions:
     min_hole_fraction: float = 2e-5
     work_px: int = 1280
     edge_probability: float = 0.5
-    # Share of the neighbouring contrast an outline pixel must reach. The distance is linear in a
-    # pixel's coverage (I = a F + (1 - a) B), so 0.5 is the half-coverage point: on the independent
-    # mask world outlines +0.17 px, IoU 0.982; 0.3 there +0.5 px, IoU 0.961. 0.3 stays the default
-    # because today's synthetic world drops with 0.5 (IoU 0.9877 -> 0.9719; docs/masking.md).
+    # Share of the neighbouring contrast an outline pixel must reach, in linear light (``gamma``),
+    # where the distance is linear in a pixel's coverage (I = a F + (1 - a) B): the share is the
+    # coverage the outline keeps. 0.5 is the half-coverage point (the independent mask world's truth:
+    # IoU 0.982); today's synthetic world's truth is every pixel any of 2 x 2 rays hits (coverage
+    # >= 1/4), and drops with 0.5 (docs/masking.md, "Why the two worlds wanted different shares").
     edge_fraction: float = 0.3
+    # The camera's tone curve: encoded = linear ** gamma (ScanConfig.camera.gamma; 1 = linear). At
+    # gamma 0.55 a half-covered pixel of a dark leg shows only a third of the leg's encoded contrast.
+    gamma: float = 1.0
     edge_reach_px: int = 2  # the neighbourhood's radius for that contrast
     # Dome seen through the specimen is ringed by its outline, a step of at least the threshold
     # within a pixel or two; a highlight that happens to match the dome's colour (a polished pin)
     # is ringed by smooth shading. The ring's mean slope, in thresholds per pixel, that separates them.
     pocket_slope: float = 1.0
+    # ... per pixel of an edge this sharp (the outline's median rise per pixel, as a share of its
+    # contrast); softer images (an enlarged or defocused frame) get a proportionally gentler slope:
+    # highlights and rims soften alike. 0: per pixel whatever the image (docs/masking.md).
+    pocket_sharpness: float = 0.33
     # Dome-matching regions inside the mask with a steep rim are background from this many pixels
     # up (0: only those of min_hole_fraction, as before).
     enclosed_min_px: int = 2
@@ -77,12 +85,13 @@ class MaskOptions:
     membrane: MembraneOptions | None = field(default_factory=MembraneOptions)
 
     @classmethod
-    def from_config(cls, masking) -> "MaskOptions":
+    def from_config(cls, masking, camera=None) -> "MaskOptions":
+        """From scan.yaml's masking section; ``camera`` (its camera section) gives the tone curve."""
         return cls(detector=masking.detector, structured_model=masking.structured_model, background=masking.background,
                    clahe_clip=masking.clahe_clip, clahe_tiles=masking.clahe_tiles,
                    threshold=None if masking.threshold == "auto" else float(masking.threshold),
                    min_speck_fraction=masking.min_speck_fraction, min_hole_fraction=masking.min_hole_fraction,
-                   work_px=masking.work_px)
+                   work_px=masking.work_px, gamma=1.0 if camera is None else float(camera.gamma))
 
 
 @dataclass
@@ -217,21 +226,31 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     # beside a dark body (a few percent of its contrast) does not. 8-bit OpenCV throughout:
     # at 20 MP every full-resolution pass counts.
     reach = np.ones((2 * opts.edge_reach_px + 1,) * 2, np.uint8)
-    local = cv2.convertScaleAbs(cv2.dilate(dist, reach), alpha=opts.edge_fraction)
-    weak = cv2.bitwise_and(cv2.compare(dist, t_low, cv2.CMP_GE), cv2.compare(dist, local, cv2.CMP_GE))
+    # The contrast and the share in linear light, where they measure coverage (the threshold stays
+    # on the encoded distance, which the dome's noise was measured on).
+    # (A screen's chroma distance ignores brightness: no tone curve to undo.)
+    linear = mode == "dome" and opts.gamma != 1.0
+    lin = linear_distance(rgb, bg.image, opts.gamma) if linear else dist
+    local = cv2.convertScaleAbs(cv2.dilate(lin, reach), alpha=opts.edge_fraction)
+    weak = cv2.bitwise_and(cv2.compare(dist, t_low, cv2.CMP_GE), cv2.compare(lin, local, cv2.CMP_GE))
     weak = cv2.threshold(weak, 0, 1, cv2.THRESH_BINARY)[1]
     # Trust the outline's interior; decide its edge band (width of the downscaling) per pixel.
     r = int(np.ceil(1.0 / scale)) + 1
     inner = cv2.erode(core, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
     mask = cv2.bitwise_or(inner, cv2.bitwise_and(weak, cv2.dilate(core, np.ones((3, 3), np.uint8))))
     area = H * W
+    pocket_slope = opts.pocket_slope * t_low
+    if opts.pocket_sharpness > 0:
+        sharpness = edge_sharpness(mask, dist, t_low)
+        if sharpness is not None:
+            pocket_slope *= min(1.0, sharpness / opts.pocket_sharpness)
     if scale <= SLIT_SCALE:
         # Slits of dome a pixel wide at the working resolution (between a wing and the body) are
         # several pixels wide here: dome-like regions inside the outline go, as at step 3.
         box = _bbox(mask, 2)
         if box is not None:
             m, wk = mask[box], weak[box]
-            m &= 1 - _pockets(cv2.bitwise_and(m, 1 - wk), dist[box], opts.pocket_slope * t_low,
+            m &= 1 - _pockets(cv2.bitwise_and(m, 1 - wk), dist[box], pocket_slope,
                               max(int(opts.min_hole_fraction * area), 4))
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
     mask, parts = _grow_into(weak, mask)
@@ -248,7 +267,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         dome_px = cv2.bitwise_and(m, cv2.threshold(d, t_low - 1, 1, cv2.THRESH_BINARY_INV)[1])
         # At least three pixels across somewhere: a slit of a pixel or two is a highlight along a
         # pin or leg as often as dome (and blur decides those pixels anyway).
-        pockets = _pockets(dome_px, d, opts.pocket_slope * t_low, opts.enclosed_min_px)
+        pockets = _pockets(dome_px, d, pocket_slope, opts.enclosed_min_px)
         if pockets.any():
             n, labels = cv2.connectedComponents(pockets, connectivity=4, ltype=cv2.CV_32S)
             wide = np.zeros(n, np.uint8)
@@ -275,6 +294,37 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     if bg.fraction < 0.3:
         warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
     return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode, membrane)
+
+
+def edge_sharpness(mask: np.ndarray, dist: np.ndarray, t_low: int, reach: int = 3) -> float | None:
+    """How sharp the image's edges are: the median, over the outline pixels of ``mask`` (0/1) next
+    to a clear contrast (the largest ``dist`` within ``reach`` px at least 4 thresholds), of the
+    distance's slope (Sobel, per pixel) as a share of that contrast. Measured 0.34-0.47 on camera-
+    sharp images (blur 0.5-0.9 px), 0.16 on one enlarged 4x (the stencil's own width caps the sharp
+    end, so not a quarter). None without such pixels."""
+    box = _bbox(mask, reach + 1)
+    if box is None:
+        return None
+    m, d = mask[box], dist[box]
+    edge = cv2.bitwise_and(m, 1 - cv2.erode(m, np.ones((3, 3), np.uint8)))
+    edge[:reach, :], edge[-reach:, :], edge[:, :reach], edge[:, -reach:] = 0, 0, 0, 0  # stencils inside
+    ys, xs = np.nonzero(edge)
+    if len(ys) < 20:
+        return None
+
+    def at(dy, dx):  # at the outline's pixels only (at 20 MP a few hundred thousand of millions)
+        return d[ys + dy, xs + dx].astype(np.float32)
+
+    contrast = np.zeros(len(ys), np.float32)
+    for dy in range(-reach, reach + 1):
+        for dx in range(-reach, reach + 1):
+            np.maximum(contrast, at(dy, dx), out=contrast)
+    gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
+    gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
+    clear = contrast >= 4 * t_low
+    if clear.sum() < 20:
+        return None
+    return float(np.median(np.hypot(gx, gy)[clear] / 8.0 / contrast[clear]))
 
 
 def _clean_parts(mask: np.ndarray, parts, min_px: int, rgb: np.ndarray, dome: np.ndarray,
