@@ -122,5 +122,7 @@ def test_a_truncated_raw_slice_is_named_and_left_out_and_the_rest_stacks(raw_sta
     with pytest.raises(ProjectError, match=r"IMG_9999.DNG: cannot be decoded by rawpy"):
         read_image(broken)
     assert scant(["stack", str(paths[0]), str(broken), str(paths[2]), "-o", str(tmp_path / "e.tif"), "--keep-all"]) == 0
-    out = " ".join(capfd.readouterr().err.split())  # the console is stderr; rich wraps long lines
-    assert "not used:" in out and "IMG_9999.DNG: cannot be decoded by rawpy" in out and "2 of 3 slices" in out
+    # The console is stderr; rich wraps long lines, and folds a long path anywhere (a worker's tmp path
+    # is longer): compared without any whitespace.
+    out = "".join(capfd.readouterr().err.split())
+    assert "notused:" in out and "IMG_9999.DNG:cannotbedecodedbyrawpy" in out and "2of3slices" in out
