@@ -105,7 +105,7 @@ def cmd_animate(args) -> int:
 def add_parsers(sub) -> None:
     a = sub.add_parser("animate", help="move the rigged specimen by joint angles, keypoints or a gait and render "
                        "it to an MP4 / GIF (and a glTF with the animation)")
-    a.add_argument("project", help="the project: its model/ is rigged (a synthetic project's true joints by default)")
+    a.add_argument("project", help="the project: its model/ is rigged (by `scant rig` by default; see --rig)")
     src = a.add_mutually_exclusive_group(required=True)
     src.add_argument("--angles", help="joint-angle CSV: time (s), then <bone>.x/.y/.z (degrees) and optional "
                      "<root>.loc_x/_y/_z (mm)")
