@@ -35,7 +35,8 @@ class VIEW3D_PT_scant_model(_ScantPanel, bpy.types.Panel):
         box.operator("scant.wing_plane")
         box = layout.box()
         box.label(text="Rig")
-        box.prop(s, "use_ground_truth")
+        # The checkbox says what it is for: a real scan has no truth (Rig Specimen then rigs from the shape).
+        box.prop(s, "use_ground_truth", text="Synthetic ground truth (tests, benchmarks)")
         box.operator("scant.rig_specimen")
         row = box.row(align=True)
         row.prop(s, "bone", text="")
