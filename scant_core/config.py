@@ -229,6 +229,13 @@ class MaskingOptions(_Model):
     min_hole_fraction: Annotated[float, Field(ge=0, le=0.1)] = 2e-5
     work_px: Annotated[int, Field(ge=256, le=8192)] = Field(
         1280, description="Long side at which the outline is traced; the mask itself is full resolution.")
+    edge_fraction: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.3, description="Share of the neighbouring contrast an outline pixel must reach: 0.5 puts the outline "
+        "at half coverage (best on linear images of sharp outlines, docs/masking.md); 0.3 keeps a quarter-covered "
+        "pixel at a leg's side.")
+    rim_max_sine: Annotated[float, Field(ge=0, le=1)] = Field(
+        0.03, description="A part at the frame's edge, apart from the specimen, darker than the dome and of its "
+        "colour within this (sine of the colour angle) is the dome's rim in shadow, not specimen; 0: off.")
     jpeg_quality: Annotated[int, Field(ge=50, le=100)] = 95
 
     @model_validator(mode="before")

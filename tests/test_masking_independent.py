@@ -287,3 +287,17 @@ def test_mask_options_take_the_tone_curve_from_the_camera_section():
     assert MaskOptions.from_config(cfg.masking).gamma == 1.0
     cfg.camera.gamma = 0.6
     assert MaskOptions.from_config(cfg.masking, cfg.camera).gamma == 0.6
+
+
+def test_the_outline_share_and_the_rim_rule_come_from_the_masking_section(tmp_path):
+    import pydantic
+
+    from scant_core.config import ScanConfig
+
+    cfg = ScanConfig()
+    assert MaskOptions.from_config(cfg.masking) == MaskOptions()  # the file's defaults are the library's
+    cfg.masking.edge_fraction, cfg.masking.rim_max_sine = 0.5, 0.0
+    opts = MaskOptions.from_config(cfg.masking)
+    assert opts.edge_fraction == 0.5 and opts.rim_max_sine == 0.0
+    with pytest.raises(pydantic.ValidationError, match="edge_fraction"):
+        ScanConfig.model_validate({"masking": {"edge_fraction": 1.5}})

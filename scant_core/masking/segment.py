@@ -91,7 +91,8 @@ class MaskOptions:
                    clahe_clip=masking.clahe_clip, clahe_tiles=masking.clahe_tiles,
                    threshold=None if masking.threshold == "auto" else float(masking.threshold),
                    min_speck_fraction=masking.min_speck_fraction, min_hole_fraction=masking.min_hole_fraction,
-                   work_px=masking.work_px, gamma=1.0 if camera is None else float(camera.gamma))
+                   work_px=masking.work_px, edge_fraction=masking.edge_fraction, rim_max_sine=masking.rim_max_sine,
+                   gamma=1.0 if camera is None else float(camera.gamma))
 
 
 @dataclass
