@@ -63,10 +63,7 @@ class SCANT_OT_import_project(ScantOperator, bpy.types.Operator):
         if cams and not s.view:
             s.view = cams[0]["scant_view"]
         obj["scant_specimen"] = info["name"]
-        for o in context.view_layer.objects:
-            o.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        scene.select_only(obj, context.view_layer)
         return (f"imported {info['name']}: {obj.name} ({len(obj.data.vertices)} vertices, mm) and "
                 f"{len(cams)} cameras")
 

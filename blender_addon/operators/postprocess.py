@@ -85,10 +85,7 @@ class SCANT_OT_import_scan(ScantOperator, bpy.types.Operator):
         project = _project(s)
         obj = scene.import_model(project)
         cams = scene.import_cameras(project)
-        for o in context.view_layer.objects:
-            o.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        scene.select_only(obj, context.view_layer)
         if cams and not s.view:
             s.view = cams[0]["scant_view"]
         return f"imported {obj.name} ({len(obj.data.vertices)} vertices) and {len(cams)} cameras"
@@ -260,10 +257,7 @@ def rig_specimen_job(context, use_ground_truth: bool = False, pitch_mm: float = 
         rig.drop_automatic_rig(obj)  # re-rigging replaces the earlier automatic rig
         armature = rig.build_armature(bones)
         counts = rig.bind_rigid(obj, armature, bones, index)
-        for o in bpy.context.view_layer.objects:
-            o.select_set(False)
-        obj.select_set(True)
-        bpy.context.view_layer.objects.active = obj
+        scene.select_only(obj)
         return (f"{armature.name}: {len(counts)} bones from the synthetic ground truth's joints "
                 "(benchmarks and tests; a real scan: untick 'Synthetic ground truth')")
 

@@ -9,7 +9,7 @@ import bpy
 import numpy as np
 
 from .. import jobs
-from ..postprocess import mesh, rig
+from ..postprocess import mesh, rig, scene
 from .base import BackgroundOperator, ScantOperator, disabled, poll_mesh, poll_no_job
 
 
@@ -65,10 +65,7 @@ def apply_auto_rig(obj, result, n_triangles: int) -> str:
         attr = obj.data.attributes.get("scant_part") or obj.data.attributes.new("scant_part", "INT", "FACE")
         attr.data.foreach_set("value", result.face_part.astype(np.int32))
         obj["scant_parts"] = result.part_names
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    obj.select_set(True)
-    bpy.context.view_layer.objects.active = obj
+    scene.select_only(obj)
     return (f"{arm.name}: {result.legs} of 6 legs, {result.antennae} of 2 antennae, {len(result.bones)} bones; "
             "move a joint in Edit Mode, then Rebind")
 

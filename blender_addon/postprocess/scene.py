@@ -25,6 +25,15 @@ from .mesh import PostprocessError
 CAMERA_COLLECTION = "scan cameras"
 
 
+def select_only(obj, view_layer=None) -> None:
+    """Make ``obj`` the one selected and active object (what an operator leaves after making it)."""
+    view_layer = view_layer or bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(False)
+    obj.select_set(True)
+    view_layer.objects.active = obj
+
+
 def use_millimetres(scene) -> None:
     us = scene.unit_settings
     us.system = "METRIC"
