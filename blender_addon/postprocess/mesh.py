@@ -294,25 +294,15 @@ def _split_at_radius(bm, pin, cut) -> int:
     deleted by their centres end at the cut's radius rather than at whichever triangle edge lies
     beyond it: a long sliver reaching out of the cylinder would otherwise take body surface with
     it (12 µm of the synthetic thorax with manifold3d 4's triangulation). Returns faces split."""
-    R, a = cut.radius, pin.axis_direction
     bm.verts.index_update()
     edges = list(bm.edges)
     if not edges:
         return 0
+    from scant_core.postprocess.pin_cut import cylinder_crossings
+
     co = np.array([v.co for v in bm.verts])
     ends = np.array([(e.verts[0].index, e.verts[1].index) for e in edges])
-    beyond = (cut.signed(pin, co) >= -1e-6)[ends].all(axis=1)
-    # |radial(p + t (q - p))| = R, a quadratic in t on the components across the axis; an edge with
-    # one end inside the cylinder and one outside has exactly one root in (0, 1).
-    p, q = co[ends[:, 0]] - pin.axis_point, co[ends[:, 1]] - pin.axis_point
-    u, d = p - np.outer(p @ a, a), q - p
-    w = d - np.outer(d @ a, a)
-    A, B, C = (w * w).sum(1), 2 * (u * w).sum(1), (u * u).sum(1) - R * R
-    straddles = beyond & (A > 1e-18) & (C * (((u + w) ** 2).sum(1) - R * R) < 0)
-    root = np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(C < 0, (-B + root) / (2 * A), (-B - root) / (2 * A))  # inside end first: the larger root
-    keep = straddles & (t > 1e-4) & (t < 1 - 1e-4)
+    keep, t = cylinder_crossings(co, ends, pin, cut)
     crossing = [(edges[i], float(t[i])) for i in np.flatnonzero(keep)]
     touched: dict = {}
     for e, t in crossing:

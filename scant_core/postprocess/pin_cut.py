@@ -285,6 +285,25 @@ def _fill_cut(m: MeshArrays, pin: PinModel) -> tuple[MeshArrays, int, list]:
     return MeshArrays(vertices, np.vstack([m.faces, np.array(faces)]), point, corner, face, source), filled, left
 
 
+def cylinder_crossings(vertices: np.ndarray, edges: np.ndarray, pin, cut) -> tuple[np.ndarray, np.ndarray]:
+    """For each edge (E x 2 vertex indices) wholly beyond ``cut``: whether it crosses the cut's cylinder
+    round the pin's axis, and where (the fraction t from its first vertex). |radial(p + t (q - p))| = R
+    is a quadratic in t on the components across the axis; an edge with one end inside the cylinder
+    and one outside has exactly one root in (0, 1) (the larger when the first end is inside). The array
+    cut and the add-on's bmesh cut both split there."""
+    R, a = cut.radius, pin.axis_direction
+    beyond = (cut.signed(pin, vertices) >= -1e-6)[edges].all(axis=1)
+    p, q = vertices[edges[:, 0]] - pin.axis_point, vertices[edges[:, 1]] - pin.axis_point
+    u, d = p - np.outer(p @ a, a), q - p
+    w = d - np.outer(d @ a, a)
+    A, B, C = (w * w).sum(1), 2 * (u * w).sum(1), (u * u).sum(1) - R * R
+    straddles = beyond & (A > 1e-18) & (C * (((u + w) ** 2).sum(1) - R * R) < 0)
+    root = np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(C < 0, (-B + root) / (2 * A), (-B - root) / (2 * A))
+    return straddles & (t > 1e-4) & (t < 1 - 1e-4), t
+
+
 def cut_pin_arrays(mesh: MeshArrays, pin: PinModel, fill: bool = True) -> PinCutResult:
     """Cut ``pin`` (:func:`find_pin`'s model of this mesh) flush with the body, delete all of it beyond
     the cuts, and (``fill``) close each cut with a fan flush with the body. Numpy only: runs on a worker.
@@ -307,17 +326,7 @@ def cut_pin_arrays(mesh: MeshArrays, pin: PinModel, fill: bool = True) -> PinCut
         # Along the cut's cylinder, beyond it: |radial(p + t (q - p))| = R, one root in (0, 1) where
         # one end is inside and one outside.
         edges, fe = _unique_edges(m.faces)
-        R, a = cut.radius, pin.axis_direction
-        beyond = (cut.signed(pin, m.vertices) >= -1e-6)[edges].all(axis=1)
-        p, q = m.vertices[edges[:, 0]] - pin.axis_point, m.vertices[edges[:, 1]] - pin.axis_point
-        u, dd = p - np.outer(p @ a, a), q - p
-        w = dd - np.outer(dd @ a, a)
-        A, B, C = (w * w).sum(1), 2 * (u * w).sum(1), (u * u).sum(1) - R * R
-        straddles = beyond & (A > 1e-18) & (C * (((u + w) ** 2).sum(1) - R * R) < 0)
-        root = np.sqrt(np.maximum(B * B - 4 * A * C, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(C < 0, (-B + root) / (2 * A), (-B - root) / (2 * A))
-        ok = straddles & (t > 1e-4) & (t < 1 - 1e-4)
+        ok, t = cylinder_crossings(m.vertices, edges, pin, cut)
         m = _split_edges(m, np.where(ok, t, np.inf), edges, fe)
     split_vertices = m.vertices
     centres = m.vertices[m.faces].mean(axis=1)
