@@ -142,19 +142,35 @@ def true_transforms(n: int, w: int, h: int, rng: np.random.Generator, magnificat
     return out
 
 
-def make_stack(width: int, height: int, n: int, seed: int = 0, *, magnification: float = 0.05,
-               walk_px: float = 0.35, max_blur: float | None = None, levels: int = 14,
-               noise: float = 1.5, occlusion: bool = True) -> IndependentStack:
-    """The stack (see the module's docstring). ``max_blur``: the blur sigma (px) between depth 0
-    and 1 (default 0.8 % of the width); ``noise``: sensor noise sigma in 8-bit levels."""
-    rng = np.random.default_rng(seed)
+def _world(width: int, height: int, n: int, rng: np.random.Generator, magnification: float, walk_px: float,
+           levels: int):
+    """The true transforms, the world's margin round slice 0's frame, its texture and depth map,
+    drawn from ``rng`` in this order (``make_stack`` and ``stack_depth`` share it)."""
     T = true_transforms(n, width, height, rng, magnification, walk_px)
     corners = np.array([[0, 0, 1], [width - 1, 0, 1], [0, height - 1, 1], [width - 1, height - 1, 1]], float).T
     reach = max(float(np.abs(t @ corners - corners[:2]).max()) for t in T)
     m = int(np.ceil(reach)) + 8  # the world is slice 0's frame with this margin all round
     H, W = height + 2 * m, width + 2 * m
     tex = texture(H, W, rng)
-    depth = depth_map(H, W, rng, levels)
+    return T, m, tex, depth_map(H, W, rng, levels)
+
+
+def stack_depth(width: int, height: int, n: int, seed: int = 0, *, magnification: float = 0.05,
+                walk_px: float = 0.35, levels: int = 14) -> np.ndarray:
+    """``make_stack(...).depth`` without rendering the slices (for stacks saved before the depth
+    was): the same draws, so the same map."""
+    _, m, _, depth = _world(width, height, n, np.random.default_rng(seed), magnification, walk_px, levels)
+    return depth[m:m + height, m:m + width].copy()
+
+
+def make_stack(width: int, height: int, n: int, seed: int = 0, *, magnification: float = 0.05,
+               walk_px: float = 0.35, max_blur: float | None = None, levels: int = 14,
+               noise: float = 1.5, occlusion: bool = True) -> IndependentStack:
+    """The stack (see the module's docstring). ``max_blur``: the blur sigma (px) between depth 0
+    and 1 (default 0.8 % of the width); ``noise``: sensor noise sigma in 8-bit levels."""
+    rng = np.random.default_rng(seed)
+    T, m, tex, depth = _world(width, height, n, rng, magnification, walk_px, levels)
+    H, W = depth.shape
     B = 0.008 * width if max_blur is None else max_blur
     focus = np.linspace(0.0, 1.0, n)
     layers = np.unique(depth)[::-1]  # far (1) to near (0): near layers are composited last

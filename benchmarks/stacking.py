@@ -18,11 +18,12 @@ RSS is that tool's alone:
 PSNR and SSIM are measured against the ground truth inside the rectangle
 every slice covers; "edge PSNR" in a band around depth discontinuities,
 where halos live. A second table adds, on every stack, PSNR on the 20 %
-most textured pixels and on the rest (each against the plain baseline), the
+most textured pixels, on the rest and in that edge band (each against the plain baseline), the
 worst 32 x 32 block's RMS error and, on the independent stack
 (``--independent``, benchmarks/independent_stack.py: made without the
-synthetic scanner, with true transforms), the worst slice's corner error, of every slice and
-of the slices the EDOF is made of.
+synthetic scanner, with true transforms), the worst corner error of the slices in each
+tool's output, and each ``scant stack`` run's wall and CPU against a decode floor measured
+right before it.
 ``--compare DIR`` runs another version's scant_core too (before/after rows).
 
     .venv/bin/python benchmarks/stacking.py --sizes 2mp:30                 # + the independent 2 MP x 10
@@ -207,11 +208,12 @@ def render_stack(folder: Path, width: int, height: int, slices: int, seed: int =
     return cfg, files, ref, gt.image, depth
 
 
-def edge_band(depth: np.ndarray, px: int) -> np.ndarray:
-    """Pixels within ``px`` of a depth discontinuity (> 1 mm) or the silhouette."""
+def edge_band(depth: np.ndarray, px: int, step: float = 1.0) -> np.ndarray:
+    """Pixels within ``px`` of a depth discontinuity (> ``step``: 1 mm on the scanner's stacks) or
+    the silhouette."""
     d = np.nan_to_num(depth, nan=1e4).astype(np.float32)
     k = np.ones((3, 3), np.uint8)
-    jump = (cv2.dilate(d, k) - cv2.erode(d, k)) > 1.0
+    jump = (cv2.dilate(d, k) - cv2.erode(d, k)) > step
     return cv2.dilate(jump.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
 
 
@@ -236,9 +238,10 @@ def texture_mask(gt: np.ndarray, fraction: float = 0.2) -> np.ndarray:
     return e >= np.quantile(e, 1.0 - fraction)
 
 
-def detail_scores(img, gt, valid, textured, block: int = 32) -> dict:
-    """PSNR over the valid rectangle, on its textured and flat pixels, and the worst
-    ``block`` x ``block`` block's RMS error (8-bit levels)."""
+def detail_scores(img, gt, valid, textured, block: int = 32, band=None) -> dict:
+    """PSNR over the valid rectangle, on its textured and flat pixels (and, given ``band``, in the
+    band round depth steps, where halos live), and the worst ``block`` x ``block`` block's RMS
+    error (8-bit levels)."""
     y0, y1, x0, x1 = valid
     err = ((img[y0:y1, x0:x1].astype(np.float64) - gt[y0:y1, x0:x1].astype(np.float64)) ** 2).mean(axis=2)
     t = textured[y0:y1, x0:x1]
@@ -248,8 +251,11 @@ def detail_scores(img, gt, valid, textured, block: int = 32) -> dict:
     def p(e):
         return float(10 * np.log10(255**2 / max(e.mean(), 1e-12)))
 
-    return {"psnr_all": p(err), "psnr_tex": p(err[t]), "psnr_flat": p(err[~t]),
-            "worst_block": float(np.sqrt(blocks.max()))}
+    out = {"psnr_all": p(err), "psnr_tex": p(err[t]), "psnr_flat": p(err[~t]),
+           "worst_block": float(np.sqrt(blocks.max()))}
+    if band is not None:
+        out["psnr_edge"] = p(err[band[y0:y1, x0:x1]])
+    return out
 
 
 def covered_rect(transforms, w: int, h: int, inset: int = 3) -> tuple[int, int, int, int]:
@@ -358,27 +364,32 @@ def bench_size(name: str, slices: int, tmp: Path, hugin: bool, memory_only: bool
         if "out" in r:
             img = cv2.imread(str(r["out"]), cv2.IMREAD_COLOR)[:, :, ::-1]
             r.update(scores(img, gt, valid, band))
-            r.update(detail_scores(img, gt, valid, tex))
+            r.update(detail_scores(img, gt, valid, tex, band=band))
         r["size"] = f"{w}x{h} x {slices}"
     return rows
 
 
 def make_independent(folder: Path, width: int, height: int, slices: int, reuse: bool):
     """The independent stack (benchmarks/independent_stack.py) as uncompressed TIFFs in ``folder``:
-    (files, truth, true transforms). With ``reuse``, a folder that holds one is read back."""
-    from independent_stack import make_stack
+    (files, truth, true transforms, depth). With ``reuse``, a folder that holds one is read back
+    (a depth map it lacks, from stacks kept before it was saved, is drawn again: the same map)."""
+    from independent_stack import make_stack, stack_depth
 
     from scant_core.project import write_image
 
     names = [folder / f"s{k:03d}.tif" for k in range(slices)]
     if reuse and (folder / "truth.npy").exists() and all(n.exists() for n in names):
-        return [str(n) for n in names], np.load(folder / "truth.npy"), list(np.load(folder / "transforms.npy"))
+        if not (folder / "depth.npy").exists():
+            np.save(folder / "depth.npy", stack_depth(width, height, slices, seed=1))
+        return ([str(n) for n in names], np.load(folder / "truth.npy"), list(np.load(folder / "transforms.npy")),
+                np.load(folder / "depth.npy"))
     st = make_stack(width, height, slices, seed=1)
     for n, img in zip(names, st.slices):
         write_image(n, img)
     np.save(folder / "truth.npy", st.truth)
     np.save(folder / "transforms.npy", np.array(st.transforms))
-    return [str(n) for n in names], st.truth, st.transforms
+    np.save(folder / "depth.npy", st.depth)
+    return [str(n) for n in names], st.truth, st.transforms, st.depth
 
 
 def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, compare: str | None = None) -> list[dict]:
@@ -390,7 +401,7 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
     folder = tmp / f"indep_{name}_{slices}"
     folder.mkdir(exist_ok=True)
     t = time.perf_counter()
-    files, truth, true_T = make_independent(folder, w, h, slices, reuse)
+    files, truth, true_T, depth = make_independent(folder, w, h, slices, reuse)
     print(f"[independent {name} x {slices}] ready in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     size = f"independent {w}x{h} x {slices}"
     rows = []
@@ -405,15 +416,17 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
     for label, extra, where in runs:
         tag = "_".join(extra) + ("_cmp" if where else "")
         out, rec = folder / f"scant{tag}.tif", folder / f"scant{tag}.json"
+        floor = _decode_floor(files)  # again right before it: the machine's speed drifts between runs
         wall, rss = run_measured([py, "-m", "scant_core.cli", "stack", *files, "-o", str(out), "--reference", "0",
                                   "--record", str(rec), *extra], cwd=where)
         record = json.loads(rec.read_text())
-        tr = [s["transform"] for s in record["slices"]]
-        kept = [s["transform"] if s["kept"] else None for s in record["slices"]]
+        # The slices in the output only (older versions reported the dropped ones' transforms too).
+        fused = [s["transform"] if s["kept"] else None for s in record["slices"]]
         if (record.get("motion") or {}).get("chosen_by") == "auto":  # older versions record no choice
             label += f" -> {record['motion']['model']}"
-        rows.append({"tool": label, "wall": wall, "rss": rss, "out": out, "transforms": tr, "kept_transforms": kept,
-                     "cpu": run_measured.cpu})
+        rows.append({"tool": label, "wall": wall, "rss": rss, "out": out, "transforms": fused,
+                     "fused": f"{sum(t is not None for t in fused)}/{len(fused)}", "cpu": run_measured.cpu,
+                     "floor_wall": floor["wall"], "floor_cpu": floor["cpu"]})
         _say(rows[-1])
     base, bw, bt = folder / "baseline.tif", folder / "baseline_warps.json", folder / "baseline_time.json"
     label = "plain baseline (ECC + argmax + pyramid)"
@@ -423,18 +436,20 @@ def bench_independent(name: str, slices: int, tmp: Path, reuse: bool = False, co
     else:
         wall, rss = run_measured([py, str(Path(__file__)), "--run-baseline", str(base), "0", f"--warps={bw}", *files])
         bt.write_text(json.dumps([wall, rss]))
-    rows.append({"tool": label, "wall": wall, "rss": rss, "out": base, "transforms": json.loads(bw.read_text()),
-                 "baseline": True})
+    warps = json.loads(bw.read_text())
+    rows.append({"tool": label, "wall": wall, "rss": rss, "out": base, "transforms": warps,
+                 "fused": f"{len(warps)}/{len(warps)}", "baseline": True})
     _say(rows[-1])
     valid = covered_rect(true_T, w, h)
     tex = texture_mask(truth)
+    # Depth steps of more than one of the stack's depth layers (14 over 0..1): the terraces' edges,
+    # not the tilted plane's layer contours.
+    band = edge_band(depth, max(2, w // 400), step=1.5 / 13)
     for r in rows:
         if "out" in r:
             img = cv2.imread(str(r["out"]), cv2.IMREAD_COLOR)[:, :, ::-1]
-            r.update(detail_scores(img, truth, valid, tex))
-            r["corner_px"] = corner_errors(r.pop("transforms"), true_T, w, h)
-            if "kept_transforms" in r:  # the slices the EDOF is made of (the column above: every slice)
-                r["corner_kept_px"] = corner_errors(r.pop("kept_transforms"), true_T, w, h)
+            r.update(detail_scores(img, truth, valid, tex, band=band))
+            r["corner_px"] = corner_errors(r.pop("transforms"), true_T, w, h)  # the slices in its output
         r["size"] = size
     return rows
 
@@ -445,10 +460,12 @@ def print_detail_table(rows: list[dict]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title="focus stacking against the plain baseline, one run (PSNR dB; worst block: RMS, 8-bit levels; "
-                    "corner px: the worst slice's transform error at the frame's corners, every slice and kept ones)")
-    for c in ("stack", "tool", "wall s", "CPU s", "vs floor", "vs baseline", "PSNR", "Δ", "textured 20 %", "Δ", "flat",
-              "Δ", "worst block", "corner px", "kept"):
+    t = Table(title="focus stacking against the plain baseline, one run (PSNR dB; edge: the band round depth steps, "
+                    "where halos live; worst block: RMS, 8-bit levels; corner px: the worst transform error at the "
+                    "frame's corners of the slices in the output, fused of all; vs floor: wall and CPU against "
+                    "decoding the files once, measured right before the tool where a floor column is shown)")
+    for c in ("stack", "tool", "wall s", "CPU s", "floor s", "vs floor", "CPU vs floor", "vs baseline", "PSNR", "Δ",
+              "textured 20 %", "Δ", "flat", "Δ", "edge", "Δ", "worst block", "corner px", "fused"):
         t.add_column(c, justify="right" if c not in ("stack", "tool") else "left")
     by_size: dict[str, list[dict]] = {}
     for r in rows:
@@ -463,16 +480,18 @@ def print_detail_table(rows: list[dict]) -> None:
             def d(key):
                 return f"{r[key] - base[key]:+.2f}" if base and key in r and r is not base else ""
 
+            fw, fc = r.get("floor_wall", floor["wall"]), r.get("floor_cpu", floor["cpu"])
             t.add_row(size, r["tool"], f"{r['wall']:.1f}", f"{r['cpu']:.1f}" if r.get("cpu") else "",
-                      f"{r['wall'] / floor['wall']:.1f}x",
+                      f"{fw:.1f}" if "floor_wall" in r or r is floor else "",
+                      f"{r['wall'] / fw:.2f}x", f"{r['cpu'] / fc:.2f}x" if r.get("cpu") and fc else "",
                       f"{base['wall'] / r['wall']:.1f}x" if base and r is not floor else "",
                       f"{r['psnr_all']:.2f}" if "psnr_all" in r else "", d("psnr_all"),
                       f"{r['psnr_tex']:.2f}" if "psnr_tex" in r else "", d("psnr_tex"),
                       f"{r['psnr_flat']:.2f}" if "psnr_flat" in r else "", d("psnr_flat"),
+                      f"{r['psnr_edge']:.2f}" if "psnr_edge" in r else "", d("psnr_edge"),
                       f"{r['worst_block']:.1f}" if "worst_block" in r else "",
-                      f"{r['corner_px']:.2f}" if r.get("corner_px") is not None else "",
-                      f"{r['corner_kept_px']:.2f}" if r.get("corner_kept_px") is not None else "")
-    Console(width=200).print(t)
+                      f"{r['corner_px']:.2f}" if r.get("corner_px") is not None else "", r.get("fused", ""))
+    Console(width=240).print(t)
 
 
 def print_table(rows: list[dict]) -> None:

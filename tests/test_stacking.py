@@ -125,6 +125,9 @@ def test_prefilter_drops_slices_with_nothing_in_focus(stack):
     kept = [s.kept for s in res.slices]
     assert kept == [False] + [True] * len(files) + [False], [(s.score, s.noise_floor) for s in res.slices]
     assert "below threshold" in res.slices[0].reason
+    # A dropped slice's transform was only a link of the chain, never checked: not reported.
+    assert all((s.transform is None) == (not s.kept) for s in res.slices)
+    assert "transform not reported" in res.slices[-1].reason
     assert psnr(res.edof, gt) > psnr(focus_stack(files).edof, gt) - 0.3  # dropping them costs nothing
     fixed = focus_stack(files, StackOptions(sharpness_threshold=1e9))
     assert fixed.passed_through and sum(s.kept for s in fixed.slices) == 1

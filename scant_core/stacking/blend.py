@@ -11,7 +11,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .options import StackOptions
+from .options import StackingError, StackOptions
 
 
 def _levels(shape, requested: int | None) -> int:
@@ -29,6 +29,10 @@ _MARGIN = 8  # px; round a tile, for the pyramid's filters
 _PAIRED = np.array([5.0, 10.0, 1.0], np.float32) / 16  # pyrDown's taps on an image enlarged twice by repetition
 _BLOCK = 64  # px; where each slice's pixels are is noted per block of the index map
 _TILE = 2  # blocks; a slice is resampled at full resolution only in the tiles (128 px) its mask touches
+# From 3000 px wide (half-size index map) one block: tiles hug the masks closer (20 MP x 30 independent
+# stack: 2.0 frames resampled instead of 2.65, margins included). Not below, where the tiles' other
+# offsets would move the resampling's fixed-point rounding and so the stacking digest.
+_TILE_LARGE = 1
 
 
 def _presence(idx: np.ndarray, top: int, block: int) -> np.ndarray:
@@ -61,6 +65,62 @@ def _tiles(present: np.ndarray, block: int, tile: int, shape) -> list[tuple[int,
         breaks = np.flatnonzero(np.diff(cols) > 1)
         for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(cols) - 1]):
             out.append((r * step, min((r + 1) * step, h), int(cols[a]) * step, min((int(cols[b]) + 1) * step, w)))
+    return out
+
+
+def _warp_tile_float(src: np.ndarray, T: np.ndarray, tile) -> np.ndarray:
+    """``src`` resampled (bicubic, in float) through ``T`` (its pixels -> the frame's) into the frame's
+    ``tile`` (r0, r1, c0, c1): only the source pixels the tile reads are converted to float
+    (OpenCV's float bicubic takes two thirds of the time of its 8-bit one, and keeps the
+    fractions the 8-bit result rounds away)."""
+    r0, r1, c0, c1 = tile
+    h, w = src.shape[:2]
+    back = np.linalg.inv(T)[:2] @ np.array([[c0, c1, c0, c1], [r0, r0, r1, r1], [1, 1, 1, 1]], float)
+
+    def span(lo, hi, n):
+        # The source range [lo, hi) the tile reads (with cubic's reach), and where the border's
+        # reflection (BORDER_REFLECT) puts what lies beyond it: the crop must then reach the border.
+        a, b = max(lo, 0), min(hi, n)
+        if lo < 0:
+            b = max(b, min(1 - lo, n))
+        if hi > n:
+            a = min(a, max(2 * n - hi - 1, 0))
+        return a, b
+
+    x0, x1 = span(int(np.floor(back[0].min())) - 3, int(np.ceil(back[0].max())) + 4, w)
+    y0, y1 = span(int(np.floor(back[1].min())) - 3, int(np.ceil(back[1].max())) + 4, h)
+    Tt = T @ np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+    Tt[0, 2] -= c0
+    Tt[1, 2] -= r0
+    return cv2.warpAffine(src[y0:y1, x0:x1].astype(np.float32), Tt[:2].astype(np.float32), (c1 - c0, r1 - r0),
+                          flags=RESAMPLE, borderMode=cv2.BORDER_REFLECT)
+
+
+def _warp_near(half: np.ndarray, Th: np.ndarray, mine: np.ndarray, box, reach: int) -> np.ndarray:
+    """A slice's half-resolution image resampled (bicubic) into ``box`` (R0, R1, C0, C1, half-resolution
+    pixels; ``Th`` maps the slice's half-resolution pixels into it), but only within ``reach`` of
+    the blocks its mask touches (``mine``: blocks of _BLOCK full-resolution pixels); zero elsewhere.
+
+    The pyramid weighs the box's pixels by the Gaussian pyramid of the mask, which is zero
+    farther than that from it, so what lies there never reaches the output: on the independent
+    20 MP x 30 stack the boxes add up to 17.6 frames, the pixels within reach of a mask to 7.4.
+    In float (OpenCV's float bicubic takes two thirds of the time of its 8-bit one, and keeps
+    the fractions the 8-bit result rounded away)."""
+    R0, R1, C0, C1 = box
+    b = _BLOCK // 2  # a block in half-resolution pixels
+    grow = -(-reach // b)
+    near = cv2.dilate(mine.view(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).view(bool)
+    src = half.astype(np.float32)
+    out = np.zeros((R1 - R0, C1 - C0) + half.shape[2:], np.float32)
+    for r0, r1, c0, c1 in _tiles(near, b, 1, (near.shape[0] * b, near.shape[1] * b)):
+        r0, r1, c0, c1 = max(r0, R0), min(r1, R1), max(c0, C0), min(c1, C1)
+        if r1 <= r0 or c1 <= c0:
+            continue
+        Tt = Th.copy()  # into this run's pixels
+        Tt[0, 2] -= c0 - C0
+        Tt[1, 2] -= r0 - R0
+        out[r0 - R0:r1 - R0, c0 - C0:c1 - C0] = cv2.warpAffine(src, Tt[:2].astype(np.float32), (c1 - c0, r1 - r0),
+                                                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     return out
 
 
@@ -166,6 +226,10 @@ def blend(sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None, *, opt
 
     def contribute(k):
         src, bgr = load(sources[k])
+        if src.shape != tuple(shape):  # pass 1 read large frames' files as grey: their channels show here
+            raise StackingError(f"{sources[k]}: {src.shape[1]}x{src.shape[0]} with "
+                                f"{src.shape[2] if src.ndim == 3 else 1} channels differs from the stack's {w}x{h} "
+                                f"with {shape[2] if len(shape) == 3 else 1}: convert or remove it")
         with lock:
             if stack_bgr[0] is None:
                 stack_bgr[0] = bgr
@@ -176,19 +240,23 @@ def blend(sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None, *, opt
         g = gains[k]
         # The finest level, tile by tile: only where this slice's mask is.
         mine = present[:, :, k]
-        for r0, r1, c0, c1 in _tiles(mine if textured is None else mine & textured, _BLOCK, _TILE, (h, w)):
+        for r0, r1, c0, c1 in _tiles(mine if textured is None else mine & textured, _BLOCK,
+                                     _TILE if idx_half is None else _TILE_LARGE, (h, w)):
             # Resampled with a margin for the pyramid's filters (even, so that the tile's
             # pyrDown samples the frame's own even pixels).
             a0, a1, b0, b1 = max(r0 - _MARGIN, 0), min(r1 + _MARGIN, h), max(c0 - _MARGIN, 0), min(c1 + _MARGIN, w)
             if identity:
-                img = src[a0:a1, b0:b1]
+                img = corrected(src[a0:a1, b0:b1], g)
+            elif idx_half is not None:
+                img = _warp_tile_float(src, T, (a0, a1, b0, b1))
+                if g != 1.0:
+                    img *= g
             else:
                 Tt = T.copy()
                 Tt[0, 2] -= b0
                 Tt[1, 2] -= a0
-                img = cv2.warpAffine(src, Tt[:2].astype(np.float32), (b1 - b0, a1 - a0), flags=RESAMPLE,
-                                     borderMode=cv2.BORDER_REFLECT)
-            img = corrected(img, g)
+                img = corrected(cv2.warpAffine(src, Tt[:2].astype(np.float32), (b1 - b0, a1 - a0), flags=RESAMPLE,
+                                               borderMode=cv2.BORDER_REFLECT), g)
             fixed = cv2.multiply(img, _FIX, dtype=_L0_TYPE)
             lap = cv2.subtract(fixed, cv2.pyrUp(cv2.pyrDown(fixed), dstsize=(b1 - b0, a1 - a0)))
             lap = lap[r0 - a0:r0 - a0 + (r1 - r0), c0 - b0:c0 - b0 + (c1 - c0)]
@@ -213,8 +281,11 @@ def blend(sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None, *, opt
         Th[0, 2] -= C0
         Th[1, 2] -= R0
         # Cubic: a linear resampling at this scale would soften the next level's detail.
-        img = cv2.warpAffine(half, Th[:2].astype(np.float32), (C1 - C0, R1 - R0), flags=cv2.INTER_CUBIC,
-                             borderMode=cv2.BORDER_REFLECT).astype(np.float32)
+        if idx_half is None:
+            img = cv2.warpAffine(half, Th[:2].astype(np.float32), (C1 - C0, R1 - R0), flags=cv2.INTER_CUBIC,
+                                 borderMode=cv2.BORDER_REFLECT).astype(np.float32)
+        else:
+            img = _warp_near(half, Th, mine, (R0, R1, C0, C1), reach)
         del half
         if g != 1.0:
             img *= g
@@ -257,12 +328,17 @@ def blend(sources, kept, to_ref, gains, idx, shape, dtype, idx_half=None, *, opt
         # signal: faded out there (``detail``: 0..1, at the energy map's scale).
         keep = cv2.resize(detail, (w, h), interpolation=cv2.INTER_LINEAR) if detail.shape != (h, w) else detail
         out = np.empty(shape, dtype)
-        for r0 in range(0, h, 256):  # in bands: no more frame-sized float images
+
+        def band(r0, up=up, finest=finest):  # in bands: no more frame-sized float images
             r1 = min(r0 + 256, h)
             k = keep[r0:r1]
             f = finest[r0:r1].astype(np.float32)
             f *= (k[..., None] if f.ndim == 3 else k) * (1.0 / _FIX)
             out[r0:r1] = cv2.add(up[r0:r1], f, dtype=odt)
+
+        # The bands are independent: two at a time (this tail ran on one core).
+        with ThreadPoolExecutor(max_workers=max(1, opt.workers)) as pool:
+            list(pool.map(band, range(0, h, 256)))
     del up, finest
     if stack_bgr[0] and out.ndim == 3:
         out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB if out.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)

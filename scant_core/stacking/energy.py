@@ -60,12 +60,20 @@ def _energy_map(grey: np.ndarray, sigma: float, e: float, T: np.ndarray | None =
             Tb[1, 2] -= a0  # into the band's rows
             rows = cv2.warpAffine(grey, Tb.astype(np.float32), (w, a1 - a0), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REFLECT)
-        sq = _squared_laplacian(rows)[r0 - a0:r0 - a0 + (r1 - r0)]
         if k == 1:
-            out[r0:r1] = sq
+            out[r0:r1] = _squared_laplacian(rows)[r0 - a0:r0 - a0 + (r1 - r0)]
+        elif rows.dtype == np.uint8:
+            # Squared in NumPy and scaled once the map is reduced: half the time of OpenCV's
+            # scaled 16-bit product (20 MP: 18 against 38 ms a slice).
+            lap = cv2.Laplacian(rows, cv2.CV_16S, ksize=3)[r0 - a0:r0 - a0 + (r1 - r0), :w // k * k]
+            cv2.resize(np.square(lap, dtype=np.float32), (w // k, (r1 - r0) // k), dst=out[r0 // k:r1 // k],
+                       interpolation=cv2.INTER_AREA)
         else:
+            sq = _squared_laplacian(rows)[r0 - a0:r0 - a0 + (r1 - r0)]
             cv2.resize(sq[:, :w // k * k], (w // k, (r1 - r0) // k), dst=out[r0 // k:r1 // k],
                        interpolation=cv2.INTER_AREA)
+    if k != 1 and grey.dtype == np.uint8:
+        out *= np.float32(1.0 / 255**2)
     return cv2.GaussianBlur(out, (0, 0), sigma * e)
 
 
@@ -111,7 +119,14 @@ def energy_in_reference(grey: np.ndarray, T: np.ndarray, g: float, e: float, sig
     eh, ew = energy.shape
     # The slice's quietest energies: where nothing is in focus, the noise's (see clean_index).
     quiet = float(np.percentile(energy[::7, ::7], 2))
-    cover = cv2.warpAffine(np.ones((eh, ew), np.uint8), Te[:2].astype(np.float32), (ew, eh),
-                           flags=cv2.INTER_NEAREST, borderValue=0)
+    if e == 1.0:
+        cover = cv2.warpAffine(np.ones((eh, ew), np.uint8), Te[:2].astype(np.float32), (ew, eh),
+                               flags=cv2.INTER_NEAREST, borderValue=0)
+    else:
+        # The slice's outline drawn instead of a frame of ones resampled (20 MP: 19 of the 90 ms a
+        # slice this step took); the two differ by a pixel along the outline at most.
+        corners = Te[:2] @ np.array([[0, ew - 1, ew - 1, 0], [0, 0, eh - 1, eh - 1], [1, 1, 1, 1]], float)
+        cover = np.zeros((eh, ew), np.uint8)
+        cv2.fillConvexPoly(cover, np.round(corners.T * 16).astype(np.int32), 1, cv2.LINE_8, 4)
     np.putmask(energy, cover == 0, -1.0)  # never taken from where the slice has no pixels
     return energy, cover.view(bool), quiet

@@ -75,7 +75,7 @@ class SliceRecord:
     noise_floor: float | None = None
     kept: bool = False
     reason: str | None = None
-    transform: list | None = None  # 2x3, this slice -> reference frame (full-resolution pixels)
+    transform: list | None = None  # 2x3, this slice -> reference frame (full-res px); None: not in the output
     gain: float = 1.0
     offset: float = 0.0
 

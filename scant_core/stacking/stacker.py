@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from ..project import ProjectError, read_image
+from ..rawimage import is_raw
 from .alignment import (affine3, align_scale, centre_scaling, choose_motion, estimate_transform, exposure_gain,
                         full_rect, largest_common_rect, rail_compose, refine_full_resolution, refinement_windows,
                         scale_affine, weigh_refinement)
@@ -27,6 +28,11 @@ from .tuning import tuned
 
 _WINDOW = 128  # px; the full-resolution refinement's windows,
 _GRID = (6, 4)  # one in each cell of this grid
+# From this width pass 1 decodes image files straight to grey (libtiff, libpng and libjpeg convert
+# as they decode): at 20 MP a 121 ms colour decode and a 23 ms conversion become a 69 ms decode.
+# Not below: the decoders round the grey differently (by one level in some pixels), which would
+# move the scanner's 2 MP stacks off their outputs.
+GREY_DECODE_WIDTH = 3000
 
 
 class FocusStacker:
@@ -49,14 +55,30 @@ class FocusStacker:
 
     # ------------------------------------------------------------------ pass 1
 
-    def _prepare(self, src) -> dict:
+    @staticmethod
+    def _load_grey(src) -> np.ndarray | None:
+        """An image file decoded straight to grey in its own depth; None for arrays and RAW files."""
+        if isinstance(src, np.ndarray) or is_raw(src):
+            return None
+        grey = cv2.imread(str(src), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)
+        if grey is None:  # the colour reader's one-line error (missing, truncated, corrupt), or its image
+            return to_grey(read_image(Path(src), bgr=True), True)
+        return grey
+
+    def _prepare(self, src, channels: tuple | None = None) -> dict:
         """The part of pass 1 that needs no neighbour: decode, grey, the alignment image, the
-        sharpness score."""
+        sharpness score. ``channels``: the stack's (``shape[2:]``) once a first slice showed it
+        is at least GREY_DECODE_WIDTH wide; files are then decoded to grey only (their channels
+        are checked when pass 2 decodes them in colour)."""
         opt = self.options
-        img, bgr = self._load(src)
-        shape, dtype = img.shape, img.dtype
-        grey = to_grey(img, bgr)
-        del img
+        grey = self._load_grey(src) if channels is not None else None
+        if grey is not None:
+            shape, dtype = grey.shape + channels, grey.dtype
+        else:
+            img, bgr = self._load(src)
+            shape, dtype = img.shape, img.dtype
+            grey = to_grey(img, bgr)
+            del img
         scale = align_scale(grey.shape[1], opt.align_width)
         quarter = cv2.resize(grey, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
         small = to_unit(grey if scale == 1.0 else quarter if scale == 0.25 else
@@ -106,7 +128,9 @@ class FocusStacker:
 
             def submit(pos):
                 if pos < len(order):
-                    pending[order[pos]] = pool.submit(self._prepare, sources[order[pos]])
+                    wide = shape is not None and shape[1] >= GREY_DECODE_WIDTH
+                    pending[order[pos]] = pool.submit(self._prepare, sources[order[pos]],
+                                                      tuple(shape[2:]) if wide else None)
 
             for pos in range(workers):
                 submit(pos)
@@ -280,8 +304,17 @@ class FocusStacker:
         gains = {k: m["gains"][k] for k in kept}
         for k in kept:
             recs[k].gain = round(gains[k], 6)  # the offset stays 0: exposure changes are multiplicative
-        for k, T in m["to_ref"].items():  # dropped slices too: the chain ran through them
-            recs[k].transform = np.round(T[:2], 8).tolist()
+        # Only the slices in the output: a dropped slice's transform was estimated as a link of the
+        # chain and to place its focus votes, from next to nothing in focus, and nothing checks it
+        # (the end slice of the 20 MP x 30 independent stack: 0.35 px at the corners, the kept
+        # ones 0.18), so it is not reported as an alignment.
+        for k, T in m["to_ref"].items():
+            if recs[k].kept:
+                recs[k].transform = np.round(T[:2], 8).tolist()
+            else:
+                why = "; not in the output, whose frame is its own" if k == ref else \
+                    "; transform not reported (a link of the chain only)"
+                recs[k].reason = (recs[k].reason or "dropped") + why
         idx_ref, idx_half, detail = clean_index(m["best_i"], m["best_e"], kept, m["escale"], m["shape"],
                                                 quiet=m["quiet"])
         t2 = time.perf_counter()
