@@ -18,9 +18,14 @@ import numpy as np
 
 def rig_scores(rig: dict, vertices: np.ndarray, faces: np.ndarray, truth_vertices: np.ndarray,
                truth_faces: np.ndarray, truth_labels: np.ndarray, truth_names: list[str], joints: dict | None,
-               length_mm: float) -> dict:
+               length_mm: float, near_truth_mm: float | None = None) -> dict:
     """Scores of a ``rig.json`` record on the model (``vertices``, ``faces``) against the truth, both
-    in the model's frame."""
+    in the model's frame.
+
+    ``near_truth_mm``: count only the model faces within that distance of the true surface (a check
+    of the evaluation, not what ``scant evaluate`` reports: a fin the reconstruction spans between
+    femur, wing and body lies far from every true surface, and its nearest-surface label says little
+    about which part it is)."""
     import trimesh
 
     from .postprocess.rig import bone_for_label, skeleton_from_joints
@@ -33,10 +38,12 @@ def rig_scores(rig: dict, vertices: np.ndarray, faces: np.ndarray, truth_vertice
     part_bone = {p["part"]: p["bone"] for p in rig["parts"]}
     pred = np.array([_scored_part(parts[i], part_bone) for i in face_part], dtype=object)
     truth = trimesh.Trimesh(truth_vertices, truth_faces, process=False)
-    _, _, tri = trimesh.proximity.closest_point(truth, v[f].mean(axis=1))
+    _, off_truth, tri = trimesh.proximity.closest_point(truth, v[f].mean(axis=1))
     true_part = np.array([bone_for_label(truth_names[i]) or "pin" for i in np.asarray(truth_labels)[tri]], dtype=object)
     area = trimesh.Trimesh(v, f, process=False).area_faces
     keep = true_part != "pin"
+    if near_truth_mm is not None:
+        keep &= off_truth <= near_truth_mm
     out_parts = {}
     for name in sorted(set(true_part[keep]), key=_order):
         p, t = (pred == name) & keep, (true_part == name) & keep

@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from .autorig_voxels import (Branch, breakpoints, components, deepest_narrowing, extend_over_gaps, opening,
-                             plate_voxels, smooth_path, trace_limbs, tube_owner, voxelise)
+from .autorig_voxels import (Branch, breakpoints, components, deepest_narrowing, extend_over_gaps,
+                             knee_along_tibia, opening, plate_voxels, smooth_path, trace_limbs, tube_owner,
+                             voxelise)
 from .rig import Bone
 
 LEG_SEGMENTS = ("femur", "tibia", "tarsus")
@@ -280,6 +281,7 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
         # A leg leaves it at a slant, and the body's opening swallows its root along the side:
         # the coxa joint lies further in, about 1.5 ball radii (measured on synthetic specimens).
         if b.kind == "leg":
+            pts[1] = knee_along_tibia(path, b.radius, cuts, solid, origin, h)
             u = pts[1] - pts[0]
             pts[0] = pts[0] - 1.5 * r_body * u / (np.linalg.norm(u) + 1e-12)
         b.joints = pts
@@ -348,6 +350,18 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
         k = tube_owner(mm(cand), heads, tails, radii)
         hit = k >= 0
         vox_part[tuple(cand[hit].T)] = limb_ids[k[hit]]
+        # Plate voxels about a leg are mostly not wing: where a hind knee reaches up to a wing, the
+        # reconstruction spans a fin between femur, tibia, wing and abdomen (a plate to the moments,
+        # often a plate component of its own that holds no true wing at all). Within a body-ball
+        # radius of a leg's tube they are left to the nearest labelled voxel, so that such a fin is
+        # split between the leg's tube and the wing or body beyond it, as the nearest surface splits
+        # it (the tests' model's hind femora 0.39 / 0.38 -> 0.59 / 0.47 by this alone).
+        wing_ids = [i for i, name in enumerate(part_names) if name.startswith("wing_")]
+        on_leg = np.array([bn.name.startswith("leg_") for bn in limb_bones])
+        if wing_ids and on_leg.any():
+            cand = np.argwhere(np.isin(vox_part, wing_ids))
+            near_leg = tube_owner(mm(cand), heads[on_leg], tails[on_leg], radii[on_leg] + r_body) >= 0
+            vox_part[tuple(cand[near_leg].T)] = -1
 
     # Faces and vertices take the part of the nearest labelled voxel.
     labelled = np.argwhere(vox_part >= 0)

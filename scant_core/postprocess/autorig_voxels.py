@@ -303,3 +303,49 @@ def deepest_narrowing(profile: np.ndarray, t: np.ndarray, lo: float, hi: float) 
         if depth > best:
             best, at = depth, float(t[i])
     return at
+
+
+def knee_along_tibia(path: np.ndarray, radius: np.ndarray, cuts: list[int], solid: np.ndarray,
+                     origin: np.ndarray, h: float) -> np.ndarray:
+    """The knee where the tibia's own straight line leaves the solid, or the traced knee.
+
+    A reconstruction fills the angle between a femur and its tibia with a web (what no camera
+    saw between them), and the centre line cuts across the web, well below the knee. The tibia's
+    far part is free of it: its line, fitted on the distal 60 % of the traced tibia and walked back
+    from the ankle through the solid, runs up the tibia to the knee and leaves the model at the knee's
+    outer surface; the knee is a tibia radius inside that. Kept only where it lies beyond the traced
+    knee and at most one traced tibia further (a gap in the model along the line, or a line that runs
+    on into a wing, is no knee). A leg traced wrongly (on a visual-hull-like model that fuses a hind
+    leg with the abdomen) has no tibia to follow, and its knee stays wrong."""
+    tibia = path[cuts[1]:cuts[2] + 1]
+    traced = path[cuts[1]]
+    if len(tibia) < 5:
+        return traced
+    far = tibia[int(0.4 * len(tibia)):]
+    mid = far.mean(axis=0)
+    u = np.linalg.svd(far - mid, full_matrices=False)[2][0]
+    ankle = path[cuts[2]]
+    if u @ (traced - ankle) < 0:
+        u = -u  # from the ankle towards the knee
+    start = mid + ((ankle - mid) @ u) * u
+    reach = float((traced - start) @ u)
+    if reach <= 2 * h:
+        return traced
+    steps = np.arange(0.0, 2 * reach + 3 * h, 0.5 * h)
+    ijk = np.round((start + steps[:, None] * u - origin) / h).astype(np.int64)
+    ok = np.all((ijk >= 0) & (ijk < solid.shape), axis=1)
+    inside = np.zeros(len(steps), bool)
+    inside[ok] = solid[tuple(ijk[ok].T)]
+    # The first gap longer than two voxels past half the traced tibia ends the walk.
+    last, out = 0.0, 0
+    for s, is_in in zip(steps, inside):
+        if is_in:
+            last, out = s, 0
+        elif s > 0.5 * reach:
+            out += 1
+            if out * 0.5 * h > 2 * h:
+                break
+    knee = last - float(np.median(radius[cuts[1]:cuts[2] + 1]))
+    if knee < reach or knee > 2 * reach:
+        return traced
+    return start + knee * u
