@@ -71,6 +71,7 @@ class SyntheticCamera:
         self._background = self._dome_background()
         self._vignette = self._vignetting()
         self._rays_cam: dict = {}
+        self._subrays_cam: dict = {}
         self.imperfections = ScannerImperfections.for_config(config)
 
     # ------------------------------------------------------------------ geometry
@@ -108,17 +109,64 @@ class SyntheticCamera:
             r0, r1, c0, c1 = box
             dirs = self._pixel_rays_cam(cam)[r0:r1, c0:c1].reshape(-1, 3) @ cam.R.astype(np.float32)
         else:
-            dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
+            rays = self._shifted_rays_cam(cam, rows.ravel(), cols.ravel()) if cam.distorted else None
+            if rays is None:
+                dirs = cam.pixel_rays(rows.ravel(), cols.ravel()).astype(np.float32)
+            else:
+                dirs = (rays @ cam.R).astype(np.float32)  # as cam.pixel_rays does
+        return self._run(cam, dirs)
+
+    def _run(self, cam: PinholeCamera, dirs: np.ndarray):
+        """Embree first hits of float32 world rays from the camera centre."""
         origins = np.broadcast_to(cam.center.astype(np.float32), dirs.shape).copy()
         return dirs, self._scene.run(origins, dirs, output=1)
 
-    def coverage(self, cam: PinholeCamera, samples: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ground-truth silhouette: pixels any part of which the specimen covers.
+    def _shifted_rays_cam(self, cam: PinholeCamera, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
+        """Camera-frame rays (float64) through pixel positions at up to four sub-pixel shifts, from
+        cached grids; None for any other batch.
 
-        ``samples`` x ``samples`` rays per pixel, so legs thinner than a pixel
-        are still in the mask. Returns the mask, the nearest depth (NaN off it)
-        and the label of the nearest surface (-1 off it).
+        For a distorted lens, whose undistortion (20 fixed-point steps) is most of the cost of the
+        outline's sub-rays and the truth mask's 2 x 2 rays, at the same four shifts in every capture.
+        Element for element what ``cam.rays_camera`` gives at those points: bit-identical rays.
         """
+        r_int, c_int = np.floor(rows), np.floor(cols)
+        shift_r, shift_c = rows - r_int, cols - c_int
+        fracs_r, fracs_c = np.unique(shift_r), np.unique(shift_c)
+        if len(rows) == 0 or len(fracs_r) * len(fracs_c) > 4:
+            return None
+        ri, ci = r_int.astype(np.intp) + 1, c_int.astype(np.intp) + 1  # the grids start one pixel out
+        if ri.min() < 0 or ci.min() < 0 or ri.max() > cam.height + 1 or ci.max() > cam.width + 1:
+            return None
+        lens = (cam.width, cam.height, tuple(cam.K.ravel()), tuple(np.asarray(cam.dist, float)))
+        out = np.empty((len(rows), 3))
+        for fr in fracs_r:
+            for fc in fracs_c:
+                sel = (shift_r == fr) & (shift_c == fc)
+                key = (lens, float(fr), float(fc))
+                if key not in self._subrays_cam:
+                    if len(self._subrays_cam) >= 4 or any(k[0] != lens for k in self._subrays_cam):
+                        self._subrays_cam.clear()  # four grids of (H + 2) x (W + 2) x 3 doubles at most
+                    g_r, g_c = np.mgrid[-1:cam.height + 1, -1:cam.width + 1]
+                    self._subrays_cam[key] = cam.rays_camera(g_r + float(fr), g_c + float(fc))
+                out[sel] = self._subrays_cam[key][ri[sel], ci[sel]]
+        return out
+
+    def coverage(self, cam: PinholeCamera, samples: int = 2,
+                 level: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ground-truth silhouette: pixels any part of which the specimen covers, or (``level``) at
+        least that share of.
+
+        By default ``samples`` x ``samples`` rays per pixel, and the mask holds every pixel any of them
+        hits, so legs thinner than a pixel are still in it: a superset, as the visual hull and the
+        scan's ``ground_truth/masks`` want. With ``level`` the mask is coverage >= ``level`` estimated
+        with up to 8 x 8 rays on the outline (:meth:`coverage_fraction`): at 1/2 a pixel more
+        specimen than dome, the masking benchmarks' truth. Returns the mask, the nearest depth among
+        the rays that hit (NaN off the mask) and the label of the nearest surface (-1 off it).
+        """
+        if level is not None:
+            frac, near_depth, near_label = self.coverage_fraction(cam)
+            mask = frac >= level
+            return mask, np.where(mask, near_depth, np.nan), np.where(mask, near_label, -1).astype(np.int16)
         mask = np.zeros((cam.height, cam.width), bool)
         depth = np.full((cam.height, cam.width), np.nan, np.float32)
         label = np.full((cam.height, cam.width), -1, np.int16)
@@ -148,6 +196,78 @@ class SyntheticCamera:
         depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
         label[r0:r1, c0:c1] = best_label
         return mask, depth, label
+
+    def coverage_fraction(self, cam: PinholeCamera, fine: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Share of each pixel the specimen covers; nearest depth and label among the rays that hit.
+
+        Rays go where the answer is uncertain, so the cost stays near the old 2 x 2 everywhere:
+        one ray per pixel centre over the specimen's box; a 4 x 4 grid on the outline band (pixels
+        within two of a centre hit, not ringed by hits, as in :meth:`trace`); the rest of a
+        ``fine`` x ``fine`` grid (4 x 4 is every other row and column of it) where the 4 x 4 count
+        is not clearly above or below half. A straight strip that slips between pixel centres covers
+        under half of every pixel it crosses, so what the centre rays miss stays under 1/2.
+        """
+        H, W = cam.height, cam.width
+        frac = np.zeros((H, W), np.float32)
+        depth = np.full((H, W), np.nan, np.float32)
+        label = np.full((H, W), -1, np.int16)
+        box = self._footprint(cam)
+        if box is None:
+            return frac, depth, label
+        r0, r1, c0, c1 = box
+        forward = cam.R[2].astype(np.float32)
+        labels_of = self.specimen.labels
+
+        def first_hits(dirs, hit):
+            ok = hit["primID"] >= 0
+            zc = np.full(ok.shape, np.inf, np.float32)
+            zc[ok] = hit["tfar"][ok] * (dirs[ok] @ forward)  # camera depth: ray length x forward part
+            lab = np.full(ok.shape, -1, np.int16)
+            lab[ok] = labels_of[hit["primID"][ok]]
+            return ok, zc, lab
+
+        ok, zc, lab = first_hits(*self._cast(cam, None, None, box))
+        shape = (r1 - r0, c1 - c0)
+        sub = ok.reshape(shape)
+        cover = sub.astype(np.float32)
+        best, best_label = zc.reshape(shape), lab.reshape(shape)
+        hits8 = sub.astype(np.uint8)
+        near = cv2.dilate(hits8, np.ones((5, 5), np.uint8)).astype(bool)
+        inner = cv2.erode(hits8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
+        br, bc = np.nonzero(near & ~inner)
+        offsets = (np.arange(fine, dtype=np.float32) + 0.5) / fine - 0.5
+
+        def grid(pix: np.ndarray, cells: list[tuple[int, int]]) -> np.ndarray:
+            """Hit counts of the grid ``cells`` in band pixels ``pix``; keeps the nearest hit's depth."""
+            off = offsets[np.array(cells)]
+            rows = (br[pix][None, :] + r0 + off[:, :1]).ravel()
+            cols = (bc[pix][None, :] + c0 + off[:, 1:]).ravel()
+            hit, z, lb = first_hits(*self._cast(cam, rows, cols))
+            owner = np.tile(pix, len(cells))[hit]
+            count = np.bincount(np.tile(np.arange(len(pix)), len(cells))[hit], minlength=len(pix))
+            before = band_z.copy()
+            np.minimum.at(band_z, owner, z[hit])
+            nearest = (z[hit] == band_z[owner]) & (z[hit] < before[owner])
+            band_label[owner[nearest]] = lb[hit][nearest]
+            return count
+
+        if len(br):
+            band_z, band_label = best[br, bc].copy(), best_label[br, bc].copy()
+            half = fine // 2
+            coarse = [(i, j) for i in range(0, fine, 2) for j in range(0, fine, 2)]
+            count = grid(np.arange(len(br)), coarse).astype(np.float32)
+            share = count / len(coarse)
+            unsure = np.flatnonzero((count >= 3) & (count <= len(coarse) - 3)) if half > 1 else np.arange(0)
+            if len(unsure):
+                rest = [(i, j) for i in range(fine) for j in range(fine) if i % 2 or j % 2]
+                share[unsure] = (count[unsure] + grid(unsure, rest)) / fine**2
+            cover[br, bc] = share
+            best[br, bc], best_label[br, bc] = band_z, band_label
+        frac[r0:r1, c0:c1] = cover
+        found = np.isfinite(best)
+        depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
+        label[r0:r1, c0:c1] = best_label
+        return frac, depth, label
 
     def _shade(self, cam: PinholeCamera, dirs: np.ndarray, hit: dict):
         """Hit mask, radiance, camera depth and label of rays cast by :meth:`_cast`."""

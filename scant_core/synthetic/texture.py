@@ -30,16 +30,43 @@ def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
     f = (p - i0).astype(np.float32)
     f = f * f * (3.0 - 2.0 * f)  # smoothstep: no visible lattice creases
     i0 = i0.astype(np.int64)
-    x0, y0, z0 = i0[:, 0], i0[:, 1], i0[:, 2]
     fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-    out = np.zeros(len(p), dtype=np.float32)
+    # :func:`_hash` of the eight corners, its lattice products shared between them: (i + 1) * M is
+    # i * M + M modulo 2^32, and the seed's XOR folds into the z term. Same bits, a third of the work.
+    hx0 = i0[:, 0].astype(np.uint32) * _M1
+    hy0 = i0[:, 1].astype(np.uint32) * _M2
+    hz0 = i0[:, 2].astype(np.uint32) * _M3
+    s = np.uint32(seed * 0x9E3779B1 & 0xFFFFFFFF)
+    hx, hy = (hx0, hx0 + _M1), (hy0, hy0 + _M2)
+    hz = (hz0 ^ s, (hz0 + _M3) ^ s)
+    wx, wy, wz = (1.0 - fx, fx), (1.0 - fy, fy), (1.0 - fz, fz)
+    n = len(p)
+    out = np.zeros(n, dtype=np.float32)
+    h, tmp = np.empty(n, np.uint32), np.empty(n, np.uint32)
+    val, w = np.empty(n, np.float32), np.empty(n, np.float32)
     for dx in (0, 1):
-        wx = fx if dx else 1.0 - fx
         for dy in (0, 1):
-            wy = fy if dy else 1.0 - fy
+            hxy = hx[dx] ^ hy[dy]
+            wxy = wx[dx] * wy[dy]
             for dz in (0, 1):
-                wz = fz if dz else 1.0 - fz
-                out += wx * wy * wz * _hash(x0 + dx, y0 + dy, z0 + dz, seed)
+                np.bitwise_xor(hxy, hz[dz], out=h)
+                _mix(h, tmp, val)
+                np.multiply(wxy, wz[dz], out=w)  # the order of the original wx * wy * wz * hash
+                w *= val
+                out += w
+    return out
+
+
+def _mix(h: np.ndarray, tmp: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`_hash`'s avalanche steps on ``h`` in place, then its [0, 1) float into ``out``."""
+    for shift, mul in ((15, 0x2C1B3C6D), (12, 0x297A2D39)):
+        np.right_shift(h, np.uint32(shift), out=tmp)
+        h ^= tmp
+        h *= np.uint32(mul)
+    np.right_shift(h, np.uint32(15), out=tmp)
+    h ^= tmp
+    out[...] = h
+    out *= np.float32(1.0 / 4294967296.0)
     return out
 
 
