@@ -5,7 +5,9 @@
   uneven light and dark vignetted corners; normal, pale-on-pale and dark-on-dark); truth:
   coverage >= 0.5 from a 4x rendering;
 * today's project world (``random_view``, benchmark seed 31 as in ``benchmarks/masking.py``);
-  truth: the 2 x 2-ray silhouette (a pixel any ray hits).
+  truth: coverage >= 1/2, estimated with up to 8 x 8 rays a pixel (``SyntheticCamera.coverage``;
+  ``--project-old-truth N``: also scored against the truth before 2026-12-22, a pixel any of 2 x 2
+  rays hits).
 
 Columns: IoU; boundary F within 1 px; thin-structure recall (legs and antennae); enclosed-
 background recall (truth background not reachable from the border through background, more
@@ -19,7 +21,7 @@ membrane's pixels, truth ``wing`` >= 0.5, in the mask) and membrane IoU (of scan
 wings are opaque); seconds per image.
 
     .venv/bin/python benchmarks/masking_worlds.py [--views 6] [--chroma-views 4] [--project-views 6] [--size 1280x960]
-        [--seed 1000] [--per-view] [--breakdown] [--project-half-coverage N] [--methods scant,Otsu]
+        [--seed 1000] [--per-view] [--breakdown] [--project-old-truth N] [--methods scant,Otsu]
 
 scant is given each view's camera tone curve (MaskOptions.gamma: the project world's views are
 encoded linear ** gamma, 0.45-1; the independent world is drawn in linear light).
@@ -107,8 +109,9 @@ METHODS = {
     # The share of the contrast taken on the encoded values, the camera's tone curve ignored (as before
     # 2026-12-22; the same on the independent world, drawn in linear light).
     "scant, tone curve ignored": lambda img, g: mask_image(img).mask,
-    # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5, in linear light; the default
-    # 0.3 keeps the project world's IoU, whose truth is every pixel any ray hits): docs/masking.md.
+    # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5, in linear light): IoU >= 0.98
+    # on both worlds against coverage >= 1/2; the default stays 0.3 while the scan's ground_truth/masks
+    # count every pixel any of 2 x 2 rays hits (docs/masking.md, "One outline share").
     "scant, outline at half coverage (edge_fraction 0.5)":
         lambda img, g: mask_image(img, MaskOptions(gamma=g, edge_fraction=0.5)),
     "scant, half coverage, tone curve ignored": lambda img, g: mask_image(img, MaskOptions(edge_fraction=0.5)).mask,
@@ -132,17 +135,18 @@ def independent_world(n: int, size, variant: str | None = None, first_seed: int 
     return out
 
 
-def project_world(n: int, size, half_coverage: bool = False):
-    """Today's world; truth: every pixel any of 2 x 2 rays hits, or (``half_coverage``) the pixels the
-    renderer's coverage (``Trace.alpha``) holds at least half of, as the independent world's truth."""
+def project_world(n: int, size, old_truth: bool = False):
+    """Today's world; truth: the pixels the specimen covers at least half of, as the independent
+    world's, or (``old_truth``) every pixel any of 2 x 2 rays hits."""
     from scant_core.masking.train import random_view
 
     rng = np.random.default_rng(BENCH_SEED)
     out = []
     for i in range(n):
-        img, mask, labels, names, cfg, cov = random_view(rng, i, BENCH_SEED, size, with_coverage=True)
-        truth = cov >= 0.5 if half_coverage else mask > 0
-        area = float(cov.sum()) if half_coverage else float(truth.sum())
+        img, mask, labels, names, cfg, cov = random_view(rng, i, BENCH_SEED, size, with_coverage=True,
+                                                         truth_level=None if old_truth else 0.5)
+        truth = mask > 0
+        area = float(truth.sum()) if old_truth else float(cov.sum())  # the rendered coverage's area
         # Each view's camera encodes linear ** gamma (0.45-1); scan.yaml says so, and so does it here.
         out.append((img, truth, thin_mask(labels, names), area, "project", None, cfg.camera.gamma))
     return out
@@ -206,8 +210,8 @@ def main() -> int:
     ap.add_argument("--chroma-views", type=int, default=4, help="independent views on a green screen with cast "
                     "shadows (variant chroma)")
     ap.add_argument("--project-size", default="1024x768")
-    ap.add_argument("--project-half-coverage", type=int, default=0, metavar="N",
-                    help="also N project views scored against coverage >= 1/2 (the independent world's truth)")
+    ap.add_argument("--project-old-truth", type=int, default=0, metavar="N",
+                    help="also N project views scored against the truth before 2026-12-22 (any of 2 x 2 rays)")
     ap.add_argument("--per-view", action="store_true")
     ap.add_argument("--breakdown", action="store_true", help="scant's wrong pixels by kind, per view")
     ap.add_argument("--seed", type=int, default=1000, help="the independent world's first seed (a second set, "
@@ -229,9 +233,9 @@ def main() -> int:
     if args.project_views:
         worlds.append((f"project world (random_view, seed {BENCH_SEED}), {args.project_views} views at "
                        f"{psize[0]} x {psize[1]}", project_world(args.project_views, psize)))
-    if args.project_half_coverage:
-        worlds.append((f"project world scored against the renderer's coverage >= 1/2, {args.project_half_coverage} "
-                       f"views at {psize[0]} x {psize[1]}", project_world(args.project_half_coverage, psize, True)))
+    if args.project_old_truth:
+        worlds.append((f"project world scored against the old truth (any of 2 x 2 rays), {args.project_old_truth} "
+                       f"views at {psize[0]} x {psize[1]}", project_world(args.project_old_truth, psize, True)))
     print(f"rendered in {time.perf_counter() - t0:.0f} s", flush=True)
     for title, views in worlds:
         rows = run(views, methods)

@@ -76,7 +76,7 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
         raise ProjectError(f"{paths.root}: no EDOF for view {view} ({paths.relative(src)}); run `scant process "
                            f"{paths.root}` first{off}")
     image = read_image(src)
-    result = mask_image(image, MaskOptions.from_config(config.masking))
+    result = mask_image(image, MaskOptions.from_config(config.masking, config.camera))  # its tone curve too
     write_image(paths.mask(view), result.mask)
     # The transparent membrane's own label (the wing-plane tool's proposal), only where one was found;
     # a stale one from an earlier run goes.

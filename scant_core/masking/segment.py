@@ -51,9 +51,9 @@ class MaskOptions:
     edge_probability: float = 0.5
     # Share of the neighbouring contrast an outline pixel must reach, in linear light (``gamma``),
     # where the distance is linear in a pixel's coverage (I = a F + (1 - a) B): the share is the
-    # coverage the outline keeps. 0.5 is the half-coverage point (the independent mask world's truth:
-    # IoU 0.982); today's synthetic world's truth is every pixel any of 2 x 2 rays hits (coverage
-    # >= 1/4), and drops with 0.5 (docs/masking.md, "Why the two worlds wanted different shares").
+    # coverage the outline keeps. 0.5 is the half-coverage point, both benchmark worlds' truth since
+    # 2026-12-22 (IoU 0.982 independent, 0.988 project); the default stays 0.3 while the scan's own
+    # ground_truth/masks count every pixel any of 2 x 2 rays hits (docs/masking.md, "One outline share").
     edge_fraction: float = 0.3
     # The camera's tone curve: encoded = linear ** gamma (ScanConfig.camera.gamma; 1 = linear). At
     # gamma 0.55 a half-covered pixel of a dark leg shows only a third of the leg's encoded contrast.

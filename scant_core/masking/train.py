@@ -50,9 +50,14 @@ class TrainOptions:
 
 
 def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None,
-                with_coverage: bool = False):
+                with_coverage: bool = False, truth_level: float | None = None):
     """One synthetic view: 8-bit RGB image, ground-truth mask and labels, label names, config; and,
-    ``with_coverage``, the share of each pixel the specimen covers as rendered (float32) last."""
+    ``with_coverage``, the share of each pixel the specimen covers as rendered (float32) last.
+
+    The truth is every pixel any of 2 x 2 rays hits (the scan's ``ground_truth/masks``, and the shipped
+    edge forest's training labels), or with ``truth_level`` the pixels the specimen covers at least
+    that share of (up to 8 x 8 rays a pixel, ``SyntheticCamera.coverage``; 0.5 in
+    ``benchmarks/masking_worlds.py``)."""
     from ..synthetic import SyntheticCamera
 
     cfg = ScanConfig()
@@ -83,7 +88,7 @@ def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int
     if blur > 0.2:
         lin = cv2.GaussianBlur(lin, (0, 0), blur)
     img = sc.expose(lin, rng)
-    mask, _, labels = sc.coverage(pin, samples=2)
+    mask, _, labels = sc.coverage(pin, samples=2, level=truth_level)
     if with_coverage:
         return img, mask, labels, sc.specimen.label_names, cfg, tr.alpha
     return img, mask, labels, sc.specimen.label_names, cfg
