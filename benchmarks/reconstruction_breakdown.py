@@ -14,6 +14,10 @@ The truth is read here on purpose (a benchmark); the pipeline never does. The mo
 project's frame is scored against the truth moved into it as ``scant evaluate`` does.
 
     .venv/bin/python benchmarks/reconstruction_breakdown.py /tmp/rc_demo [--inputs project,true-cameras]
+
+Photo-consistency carving (off by default) is a stage of its own with ``--set photo_carve.rounds=4``.
+``--keep DIR`` also saves the field after free-space carving, and ``--from-field DIR/project-carve-field.npz``
+starts there, so later stages' options are tried without the hull and carving again.
 """
 
 from __future__ import annotations
@@ -84,7 +88,8 @@ def _score(verts, faces, truth, labels, names, info, samples: int) -> dict:
             "appendages": len(apps), "faces": len(faces), "tau_mm": m["tau_mm"]}
 
 
-def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep: Path | None = None) -> dict:
+def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep: Path | None = None,
+              from_field: Path | None = None) -> dict:
     """Geometry of one input kind with the mesh scored after each stage."""
     import cv2
     import numpy as np
@@ -92,9 +97,10 @@ def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep:
     from scant_core.project import ProjectPaths
     from scant_core.reconstruct.carve import CarveView, carve_free_space
     from scant_core.reconstruct.cleanup import clean_mesh
-    from scant_core.reconstruct.hull import Silhouette, field_to_mesh, hull_field_from
+    from scant_core.reconstruct.hull import HullField, Silhouette, field_to_mesh, hull_field_from
     from scant_core.reconstruct.model import ReconstructOptions
     from scant_core.reconstruct.photo import PhotoView, refine_surface
+    from scant_core.reconstruct.photo_carve import photo_carve
     from scant_core.reconstruct.working import grey
 
     from scant_core.config import load_config
@@ -120,15 +126,28 @@ def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep:
               f"vol {100 * (s['volume'] or float('nan')):+.1f} %  {s['connected']}/{s['appendages']}  "
               f"{s['faces']} faces  {out['seconds'][stage]} s", flush=True)
 
-    t = time.perf_counter()
-    hf = hull_field_from([Silhouette(c, m, opt.hull.dilate_px) for c, m in zip(cameras, masks)], opt.hull)
-    record("hull", *field_to_mesh(hf), t)
-    if opt.carve is not None:
+    if from_field is not None:  # a field --keep saved after free-space carving: the later stages only
+        z = np.load(from_field)
+        hf = HullField(z["values"], z["origin"], float(z["voxel_mm"]), z["bounds"], {}, {})
+    else:
+        t = time.perf_counter()
+        hf = hull_field_from([Silhouette(c, m, opt.hull.dilate_px) for c, m in zip(cameras, masks)], opt.hull)
+        record("hull", *field_to_mesh(hf), t)
+    if opt.carve is not None and from_field is None:
         t = time.perf_counter()
         carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], opt.carve)
         hf = carved.field
         out["carve"] = carved.rounds
         record("carve", *field_to_mesh(hf), t)
+        if keep is not None:
+            np.savez(keep / f"{which}-carve-field.npz", values=hf.values, origin=hf.origin, voxel_mm=hf.voxel_mm,
+                     bounds=hf.bounds)
+    if opt.photo_carve is not None and opt.photo_carve.rounds:
+        t = time.perf_counter()
+        pc = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], opt.photo_carve)
+        hf = pc.field
+        out["photo_carve"] = pc.rounds
+        record("photo_carve", *field_to_mesh(hf), t)
     t = time.perf_counter()
     clean = clean_mesh(*field_to_mesh(hf), opt.cleanup)
     record("cleanup", clean.vertices, clean.faces, t)
@@ -152,7 +171,10 @@ def main(argv=None) -> int:
     ap.add_argument("--inputs", default="project,true-cameras,truth")
     ap.add_argument("--samples", type=int, default=20_000, help="surface samples per side (evaluate: 50 000)")
     ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--keep", type=Path, help="save each stage's mesh here (<input>-<stage>.npz)")
+    ap.add_argument("--keep", type=Path, help="save each stage's mesh here (<input>-<stage>.npz), and the field "
+                    "after free-space carving (<input>-carve-field.npz)")
+    ap.add_argument("--from-field", type=Path, help="start from a field --keep saved (<input>-carve-field.npz): "
+                    "skips the hull and free-space carving")
     ap.add_argument("--set", action="append", default=[], metavar="STEP.FIELD=VALUE",
                     help="an option other than the project's, e.g. carve.max_angle_deg=50 (repeatable)")
     args = ap.parse_args(argv)
@@ -175,7 +197,7 @@ def main(argv=None) -> int:
     for which in args.inputs.split(","):
         if which not in ("project", "true-cameras", "truth"):
             ap.error(f"--inputs: {which!r} is not project, true-cameras or truth")
-        results.append(breakdown(args.project, which, args.samples, options, args.keep))
+        results.append(breakdown(args.project, which, args.samples, options, args.keep, args.from_field))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -1,9 +1,9 @@
 """`scant reconstruct`: masks and poses to a textured mesh in model/, on the CPU.
 
 Stages: visual hull (octree carving) → free-space carving (what the views see
-through the hull) → clean-up and decimation → photo-consistency → final
-clean-up → UV atlas and texture baked from the EDOF images →
-model/specimen.{glb,obj,ply} in millimetres, plus model/reconstruction.json
+through the hull) → photo-consistency carving (off unless asked for) → clean-up
+and decimation → photo-consistency → final clean-up → UV atlas and texture
+baked from the EDOF images → model/specimen.{glb,obj,ply} in millimetres, plus model/reconstruction.json
 recording what each stage did and how long it took.
 """
 
@@ -25,6 +25,7 @@ from .cleanup import CleanupOptions, clean_mesh
 from .carve import CarveOptions, CarveView, carve_free_space
 from .hull import HullOptions, ReconstructionError, Silhouette, field_to_mesh, hull_field_from
 from .photo import PhotoOptions, PhotoView, refine_surface
+from .photo_carve import PhotoCarveOptions, photo_carve
 from .working import MATCH_VIEWS, ViewFiles, grey, load_working, read_mask, rgb8, texture_loader, undistort
 
 
@@ -36,6 +37,8 @@ class ReconstructOptions:
     # photo-refined surface made non-manifold folds).
     cleanup: CleanupOptions = field(default_factory=CleanupOptions)
     carve: CarveOptions | None = field(default_factory=CarveOptions)  # None: no free-space carving
+    # Photo-consistency carving of the carved field's surface voxels (photo_carve.py); rounds 0: off.
+    photo_carve: PhotoCarveOptions | None = field(default_factory=PhotoCarveOptions)
     photo: PhotoOptions | None = field(default_factory=PhotoOptions)  # None: the visual hull only
     final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
     texture_px: int = 2048
@@ -144,7 +147,8 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
         options = ReconstructOptions.from_config(load_config(paths.config))
     t0 = time.perf_counter()
     files = [ViewFiles(v.name, v.camera, v.image, v.mask) for v in _views(paths, options.inputs)]
-    shading = bool(options.carve is not None and options.carve.rounds or options.photo is not None and options.photo.rounds)
+    shading = bool(options.carve is not None and options.carve.rounds or options.photo is not None and options.photo.rounds
+                   or options.photo_carve is not None and options.photo_carve.rounds)
     work = load_working(files, options.hull, options.working_downsample, options.match_views, greys=shading, say=say)
     geo = _geometry(work.silhouettes, work.cameras, work.masks, work.greys, options, say,
                     sdf_seconds=work.seconds["distance_fields"])
@@ -210,7 +214,8 @@ def build_geometry(cameras: list[PinholeCamera], masks: list[np.ndarray], images
     sils = [Silhouette(c, m, options.hull.dilate_px) for c, m in zip(cameras, masks)]
     carve_on = options.carve is not None and options.carve.rounds
     photo_on = options.photo is not None and options.photo.rounds
-    greys = [grey(img) for img in images] if carve_on or photo_on else [None] * len(images)
+    peel_on = options.photo_carve is not None and options.photo_carve.rounds
+    greys = [grey(img) for img in images] if carve_on or photo_on or peel_on else [None] * len(images)
     return _geometry(sils, cameras, masks, greys, options, say, sdf_seconds=time.perf_counter() - t)
 
 
@@ -233,6 +238,12 @@ def _geometry(silhouettes: list[Silhouette], cameras: list[PinholeCamera], masks
         hf = carved.field
         record["carve"] = carved.rounds
         timings["carve"] = carved.seconds
+    if options.photo_carve is not None and options.photo_carve.rounds:
+        say(f"photo-consistency carving ({len(cameras)} views)")
+        peeled = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.photo_carve)
+        hf = peeled.field
+        record["photo_carve"] = peeled.rounds
+        timings["photo_carve"] = peeled.seconds
     t = time.perf_counter()
     verts, faces = field_to_mesh(hf)
     timings["hull"] = hf.timings["total"] + time.perf_counter() - t
