@@ -38,11 +38,14 @@ def truth_body(project) -> tuple:
 
 
 def pin_removal_scores(vertices: np.ndarray, faces: np.ndarray, body, pin, removed_points=None,
-                       tolerance_mm: float = 0.1) -> dict:
+                       tolerance_mm: float = 0.1, stub_reach_mm: float = 0.5) -> dict:
     """How well a pin was removed, against the true body and pin (:func:`truth_body`).
 
     ``pin_vertices_outside``: vertices nearer the true pin than the true body and more than
-    ``tolerance_mm`` outside the body (pin left standing); ``volume_error_pct`` against the true
+    ``tolerance_mm`` outside the body (pin left standing, or a coarse hull's fat beside it);
+    ``pin_stub_vertices``: those of them within ``stub_reach_mm`` of the true pin's surface (the
+    pin itself: a reconstructed pin's radius is off by a few tenths of a mm at most, fat beside it
+    lies farther out); ``volume_error_pct`` against the true
     body's volume (only for a watertight result); with ``removed_points``, ``body_vertices_removed``:
     deleted vertices within ``tolerance_mm`` of the true body surface or inside it.
     """
@@ -54,6 +57,7 @@ def pin_removal_scores(vertices: np.ndarray, faces: np.ndarray, body, pin, remov
     pin_side = to_pin < np.abs(sd)
     left = pin_side & (sd < -tolerance_mm)
     r = {"watertight": bool(out.is_watertight), "pin_vertices_outside": int(left.sum()),
+         "pin_stub_vertices": int((left & (to_pin < stub_reach_mm)).sum()),
          "pin_outside_max_mm": float(max(0.0, -sd[pin_side].min())) if pin_side.any() else 0.0,
          "volume_mm3": float(out.volume) if out.is_watertight else None, "body_volume_mm3": float(body.volume)}
     r["volume_error_pct"] = 100 * (r["volume_mm3"] / r["body_volume_mm3"] - 1) if out.is_watertight else None

@@ -31,9 +31,12 @@ def test_remove_pin_takes_all_of_a_reconstructed_pin_and_leaves_it_watertight(ad
     v, f = pm.mesh_arrays(obj)
     after = pin_removal_scores(v, f, body, pin)
     assert after["watertight"] and pm.is_watertight(obj)
-    # All of the pin outside the body went, cut flush with it: at most a few vertices of a coarse
-    # hull's blob beside the pin (8 views: measured 0 to 8 of ~600, none on 24-view models).
-    assert after["pin_vertices_outside"] <= 0.02 * before["pin_vertices_outside"]
+    # All of the pin outside the body went, cut flush with it: of the pin itself (within 0.5 mm of
+    # the true pin) at most 2 % of what stood; beside it at most a few more vertices of a coarse
+    # hull's fat, which no pin cut should take (8 views: measured 0 to 11 of ~600, 6 of the 11 1.3 mm
+    # out from the pin; none on 24-view models).
+    assert after["pin_stub_vertices"] <= 0.02 * before["pin_vertices_outside"]
+    assert after["pin_vertices_outside"] <= 0.04 * before["pin_vertices_outside"]
     # Nothing hangs below the body where the pin was (the "wavy grey column").
     lowest_truth = body.vertices[:, 2].min()
     assert v[:, 2].min() > lowest_truth - 0.3
