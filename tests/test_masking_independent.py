@@ -301,3 +301,25 @@ def test_the_outline_share_and_the_rim_rule_come_from_the_masking_section(tmp_pa
     assert opts.edge_fraction == 0.5 and opts.rim_max_sine == 0.0
     with pytest.raises(pydantic.ValidationError, match="edge_fraction"):
         ScanConfig.model_validate({"masking": {"edge_fraction": 1.5}})
+
+
+def test_scant_mask_takes_the_tone_curve_from_the_command_line(tmp_path):
+    """`scant mask --gamma` places the outline in linear light as the pipeline does with scan.yaml's
+    camera.gamma: on a gamma-0.55 image the outline keeps more of the edge than read as encoded; a
+    tone curve out of range is a one-line error naming the option."""
+    from scant_core.cli import main
+
+    img, cover, truth = _encoded_dark_specimen(0.55)
+    src = tmp_path / "view.png"
+    cv2.imwrite(str(src), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    length, area = outline_length(truth), float(cover.sum())
+    bias = {}
+    for gamma in ("1", "0.55"):
+        out = tmp_path / f"mask_{gamma}.png"
+        assert main(["mask", str(src), "-o", str(out), "--gamma", gamma]) == 0
+        bias[gamma] = outline_bias(cv2.imread(str(out), cv2.IMREAD_GRAYSCALE) > 0, area, length)
+    assert bias["0.55"] > bias["1"] + 0.1, bias
+    direct = outline_bias(mask_image(img, MaskOptions(gamma=0.55)).mask > 0, area, length)
+    assert abs(direct - bias["0.55"]) < 1e-9  # the same masking as the library's entry point
+    assert main(["mask", str(src), "-o", str(tmp_path / "bad.png"), "--gamma", "0"]) != 0
+    assert not (tmp_path / "bad.png").exists()

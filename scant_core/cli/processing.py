@@ -54,7 +54,11 @@ def cmd_mask(args) -> int:
         image = read_image(Path(args.image))
     except ProjectError as exc:
         return _err(str(exc))
-    opts = MaskOptions(threshold=args.threshold, work_px=args.work_px, background=args.background)
+    if not 0 < args.gamma <= 3:
+        return _err(f"--gamma {args.gamma}: the camera's tone curve (encoded = linear ** gamma) must be in (0, 3]; "
+                    "1 for linear or RAW-derived images, about 0.45 for sRGB JPEGs")
+    opts = MaskOptions(threshold=args.threshold, work_px=args.work_px, background=args.background,
+                       gamma=args.gamma)
     if args.structured_model:
         opts.detector, opts.structured_model = "structured", args.structured_model
     try:
@@ -136,6 +140,9 @@ def add_parsers(sub) -> None:
     mk.add_argument("--background", choices=("auto", "dome", "chroma"), default="auto",
                     help="dome (the illumination dome), chroma (a green or blue screen: shadows stay background), "
                     "or auto: chroma when the background is saturated (default)")
+    mk.add_argument("--gamma", type=float, default=1.0,
+                    help="the camera's tone curve, encoded = linear ** gamma (scan.yaml camera.gamma; about 0.45 for "
+                    "sRGB JPEGs): the outline is placed by coverage in linear light (default 1: as encoded)")
     mk.add_argument("--structured-model", help="use OpenCV's structured-edge detector with this model file")
     mk.add_argument("--json", action="store_true", help="print the result as one JSON line")
     mk.set_defaults(func=cmd_mask)
