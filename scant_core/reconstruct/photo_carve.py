@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import cv2
 import numpy as np
 
-from .carve import _narrow_channels
+from .carve import CarveResult, _narrow_channels
 from .hull import HullField, sample_bilinear
 
 
@@ -54,14 +54,6 @@ class PhotoCarveOptions:
     consensus: float = 0.3  # share of the tested surface voxels within 2 cells that must want to go too; 0: off
     close_voxels: int = 2  # freed channels narrower than about twice this are refilled (carve.py); 0: off
     chunk: int = 8192
-
-
-@dataclass
-class PhotoCarveResult:
-    field: HullField
-    carved: int
-    rounds: list[dict] = field(default_factory=list)
-    seconds: float = 0.0
 
 
 def _noise_sigma(grey: np.ndarray, mask: np.ndarray) -> float:
@@ -148,7 +140,7 @@ def _scores(views, pts, normals, order, chosen_cos, depths, spacing, opt, min_sd
     return score, ref_sd > min_sd
 
 
-def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | None = None) -> PhotoCarveResult:
+def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | None = None) -> CarveResult:
     """Peel surface voxels the views disagree on where a deeper surface agrees (module docstring).
 
     ``views``: objects with ``camera``, ``grey`` (float 0..1, the camera's resolution) and ``mask``
@@ -161,7 +153,7 @@ def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | Non
     voxel = hf.voxel_mm
     rounds, total = [], 0
     if not opt.rounds:
-        return PhotoCarveResult(hf, 0, rounds, 0.0)
+        return CarveResult(hf, 0, rounds, 0.0)
     noise = np.median([_noise_sigma(v.grey, v.mask) for v in views])
     min_sd = max(opt.noise_sigmas * noise, 1e-3)
     depths = np.arange(0, opt.search_voxels + 1, dtype=np.float64) * voxel
@@ -258,7 +250,7 @@ def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | Non
         if not len(g):
             break
     out = HullField(values, hf.origin, voxel, hf.bounds, dict(hf.timings), dict(hf.cells))
-    return PhotoCarveResult(out, total, rounds, time.perf_counter() - t0)
+    return CarveResult(out, total, rounds, time.perf_counter() - t0)
 
 
-__all__ = ["PhotoCarveOptions", "PhotoCarveResult", "photo_carve"]
+__all__ = ["PhotoCarveOptions", "photo_carve"]
