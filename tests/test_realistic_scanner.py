@@ -71,6 +71,32 @@ def test_the_renderer_draws_through_the_true_distorted_camera():
     assert mask[r2, c2].mean() < mask[rows, cols].mean() - 0.02
 
 
+
+def test_cached_sub_pixel_rays_are_the_lens_own_rays_and_large_frames_take_no_cache(monkeypatch):
+    """The distorted lens's rays at the outline's sub-pixel shifts come from cached grids: bit for bit
+    what the camera's own undistortion gives at those points; a frame over the cache's limit casts
+    through the camera itself and keeps no grid."""
+    from scant_core.synthetic import camera as camera_module
+
+    cfg = ScanConfig()
+    cfg.camera.width_px, cfg.camera.height_px = 320, 240
+    cfg.simulation.scanner = "realistic"
+    cfg.simulation.seed = 5
+    cfg = ScanConfig.model_validate(cfg.model_dump())
+    sc = camera_module.SyntheticCamera(cfg)
+    cam = sc.camera(20.0, 60.0, -50.0)
+    assert cam.distorted
+    rng = np.random.default_rng(1)
+    rows = rng.integers(0, 240, 500) + rng.choice([-0.25, 0.25], 500)
+    cols = rng.integers(0, 320, 500) + rng.choice([-0.25, 0.25], 500)
+    cached = sc._shifted_rays_cam(cam, rows, cols)
+    assert cached is not None and np.array_equal(cached, cam.rays_camera(rows, cols))
+    assert len(sc._subrays_cam) == 4
+    monkeypatch.setattr(camera_module, "_MAX_CACHED_RAY_PIXELS", 320 * 240 - 1)
+    fresh = camera_module.SyntheticCamera(cfg)
+    assert fresh._shifted_rays_cam(cam, rows, cols) is None and not fresh._subrays_cam
+    assert np.array_equal(fresh._cast(cam, rows, cols)[0], sc._cast(cam, rows, cols)[0])
+
 @pytest.fixture(scope="module")
 def realistic_scan(tmp_path_factory):
     """A small scan through the realistic scanner (seed 0): 3 X rings x 8 yaws x 3 slices at 512 x 384."""

@@ -55,6 +55,9 @@ class Capture:
     z_mm: float
 
 
+_MAX_CACHED_RAY_PIXELS = 2_100_000  # the sub-pixel ray grids' cache (_shifted_rays_cam): up to 2 MP frames
+
+
 class SyntheticCamera:
     """Renders a specimen as the scanner's camera sees it at (X, Y, Z)."""
 
@@ -129,6 +132,8 @@ class SyntheticCamera:
         outline's sub-rays and the truth mask's 2 x 2 rays, at the same four shifts in every capture.
         Element for element what ``cam.rays_camera`` gives at those points: bit-identical rays.
         """
+        if cam.width * cam.height > _MAX_CACHED_RAY_PIXELS:
+            return None  # four grids of a 20 MP frame would be 1.9 GB in every rendering process
         r_int, c_int = np.floor(rows), np.floor(cols)
         shift_r, shift_c = rows - r_int, cols - c_int
         fracs_r, fracs_c = np.unique(shift_r), np.unique(shift_c)
