@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from scant_core.config import ScanConfig, load_config, save_config
+from scant_core.hardware.sim_firmware import SimClock
 from scant_core.hardware.simulated import SimulatedScannerRig
 from scant_core.project import Manifest
 from scant_core.scanning import ScanError, ScanRunner, ViewProcessor, plan_scan, verify_project
@@ -31,8 +32,15 @@ def small_config(**scan) -> ScanConfig:
     return ScanConfig.model_validate(cfg.model_dump())
 
 
+def new_rig(cfg) -> SimulatedScannerRig:
+    """A rig whose Tics age with the wall clock, as real ones do: the runner records each Tic's
+    uptime against the wall time and calls a Tic whose uptime fell behind reset. With time passing
+    only in the driver's waits, a resume seconds later (a loaded machine) would look like a reset."""
+    return SimulatedScannerRig(cfg.hardware, clock=SimClock(realtime=True))
+
+
 def run(cfg, root, rig=None, **kw):
-    rig = rig or SimulatedScannerRig(cfg.hardware)
+    rig = rig or new_rig(cfg)
     return ScanRunner(cfg, root, rig.scanner(), rig.camera(cfg), **kw).run(), rig
 
 
@@ -112,14 +120,14 @@ def test_abort_stops_cleanly_and_resume_finishes(tmp_path):
 
 def test_camera_failures_are_retried_then_reported(tmp_path):
     cfg = small_config()
-    rig = SimulatedScannerRig(cfg.hardware)
+    rig = new_rig(cfg)
     cam = rig.camera(cfg, fail_captures=2)
     retries = []
     res = ScanRunner(cfg, tmp_path, rig.scanner(), cam, retries=2,
                      events=lambda e: e.kind == "retry" and retries.append(e)).run()
     assert res.state == "complete" and len(retries) == 2
     other = tmp_path / "second"
-    rig = SimulatedScannerRig(cfg.hardware)
+    rig = new_rig(cfg)
     cam = rig.camera(cfg)
     runner = ScanRunner(cfg, other, rig.scanner(), cam, retries=1)
     orig = cam.capture
@@ -141,7 +149,7 @@ def test_camera_failures_are_retried_then_reported(tmp_path):
 
 def test_unplugged_tic_mid_scan_then_resume(tmp_path):
     cfg = small_config()
-    rig = SimulatedScannerRig(cfg.hardware)
+    rig = new_rig(cfg)
     rig.devices["y"].unplug_after_transfers = 400
     with pytest.raises(ScanError, match=r"Tic T500 #00100002: device unplugged"):
         run(cfg, tmp_path, rig=rig)
@@ -187,7 +195,7 @@ def test_disk_preflight_and_full_disk_mid_scan(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cv2, "imwrite", filling_disk)
     with pytest.raises(ScanError, match=r"could not write image.*6 of 12 captures are safe"):
-        _, rig = run(cfg, tmp_path, rig=(rig := SimulatedScannerRig(cfg.hardware)))
+        _, rig = run(cfg, tmp_path, rig=(rig := new_rig(cfg)))
     state = (tmp_path / "scan_state.json").read_text()
     assert '"failed"' in state
     monkeypatch.setattr(cv2, "imwrite", real_imwrite)
@@ -232,7 +240,7 @@ def test_kill_9_mid_scan_then_cli_resume(tmp_path):
 
 def test_a_cameras_own_file_is_kept_byte_for_byte(tmp_path):
     cfg = small_config()
-    rig = SimulatedScannerRig(cfg.hardware)
+    rig = new_rig(cfg)
     cam = rig.camera(cfg)
     plain = cam.capture
 
@@ -253,7 +261,7 @@ def test_a_cameras_own_file_is_kept_byte_for_byte(tmp_path):
 
 def test_a_limit_switch_hit_mid_scan_stops_it_with_a_clear_error(tmp_path):
     cfg = small_config()
-    rig = SimulatedScannerRig(cfg.hardware)
+    rig = new_rig(cfg)
     x = cfg.hardware.x
     # A forward end-stop where the calibration says there is none: at +10 deg.
     rig.firmware("x").axis.forward_switch = (10.0 - x.home_position) * x.microsteps_per_unit

@@ -53,9 +53,12 @@ RESET_SOFTWARE = 8
 class SimClock:
     """Virtual time shared by the simulated Tics and the code driving them.
 
-    ``sleep`` jumps ahead. With ``realtime`` the clock also never falls behind the wall clock, as a
-    real Tic's does not: a simulated rig that persists between commands then ages as the Tics of a
-    real scanner do while a program renders, waits for a camera or is not running at all.
+    ``sleep`` jumps ahead. With ``realtime`` the clock also runs with the wall clock, as a real
+    Tic's does: a simulated rig that persists between commands then ages as the Tics of a real
+    scanner do while a program renders, waits for a camera or is not running at all. A jump is
+    added to the wall clock's time, not spent against it: were the clock to stand still until the
+    wall caught up, a Tic's uptime would fall behind the wall time since a record, which is how a
+    reset Tic is told apart (``axis_state.judge``), and a busy host would look like a reset.
     """
 
     def __init__(self, t: float = 0.0, realtime: bool = False):
@@ -71,6 +74,9 @@ class SimClock:
 
     def sleep(self, seconds: float) -> None:
         self.t += max(seconds, 0.0)
+        if self.realtime:
+            m0, t0 = self._anchor
+            self._anchor = (m0, t0 + max(seconds, 0.0))
 
 
 def default_settings() -> bytearray:
