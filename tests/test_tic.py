@@ -439,3 +439,20 @@ def test_state_survives_a_snapshot_into_another_process():
     fw2 = TicFirmware.restore(snap, clock2)
     assert fw2.snapshot() == snap
     assert fw2.status().current_position == 42 and fw2.step_mode == 2 and fw2.axis.physical == 500.0
+
+
+def test_a_realtime_clock_runs_with_the_wall_clock_after_a_jump(monkeypatch):
+    """A driver's wait jumps a realtime clock ahead; afterwards it keeps running with the wall
+    clock (a real Tic's uptime never stands still), so uptime minus wall time never shrinks."""
+    wall = [100.0]
+    monkeypatch.setattr("scant_core.hardware.sim_firmware.time.monotonic", lambda: wall[0])
+    clock = SimClock(10.0, realtime=True)
+    wall[0] += 1.0
+    assert clock() == pytest.approx(11.0)
+    clock.sleep(5.0)
+    assert clock() == pytest.approx(16.0)
+    wall[0] += 3.0  # the host busy for 3 s after the wait: the Tic aged by as much
+    assert clock() == pytest.approx(19.0)
+    virtual = SimClock(10.0)
+    wall[0] += 3.0
+    assert virtual() == 10.0  # without realtime, time passes only in sleeps
