@@ -49,29 +49,46 @@ class Specimen:
     def albedo(self, points: np.ndarray, labels: np.ndarray) -> np.ndarray:
         """Linear RGB albedo (N, 3) at surface points with their face labels."""
         out = np.empty((len(points), 3), dtype=np.float32)
-        for li in np.unique(labels):
+        mats = self.materials
+        printed = np.array([m.pattern is not None for m in mats], bool)
+        for li in np.unique(labels[printed[labels]]):
             sel = labels == li
-            mat = self.materials[li]
-            p = points[sel]
-            if mat.pattern is not None:
-                out[sel] = np.asarray(mat.color, np.float32)[None, :] * mat.pattern.sample(p)[:, None]
-                continue
-            n = fractal_noise(p, mat.frequency, 5, self.seed * 7919 + int(li) * 31, gain=0.75)
+            out[sel] = np.asarray(mats[li].color, np.float32)[None, :] * mats[li].pattern.sample(points[sel])[:, None]
+        idx = np.flatnonzero(~printed[labels])
+        if not len(idx):
+            return out
+        # Every noise material in one pass, its constants one per point: a label's points get the same
+        # bits as in a pass of their own (the same operations, element for element; every constant
+        # made as the per-label arithmetic made it, e.g. 1 - veins in double before the float32
+        # product), with far fewer array operations on the many small labels of an outline.
+        p, lab = points[idx], labels[idx]
+
+        def per_point(value, dtype):
+            return np.array([value(m, li) for li, m in enumerate(mats)], dtype)[lab]
+
+        seed = per_point(lambda m, li: self.seed * 7919 + li * 31, np.int64)
+        freq = per_point(lambda m, li: m.frequency, np.float64)
+        n = fractal_noise(p, freq, 5, seed, gain=0.75)
+        shade = 1.0 + per_point(lambda m, li: m.contrast, np.float32) * (2.0 * n - 1.0)
+        micro = per_point(lambda m, li: m.micro > 0, bool)
+        if micro.any():
+            # Cuticle microsculpture: detail at a few pixels, what focus and matching need.
+            m = value_noise(p[micro], 7.0, seed[micro] + 9000)
+            amount = per_point(lambda m, li: m.micro, np.float32)[micro]
+            shade[micro] = shade[micro] * (1.0 + amount * (2.0 * m - 1.0) * 2.0)
+        plain = per_point(lambda m, li: m.specular == 0, bool)
+        if plain.any():
             # Spots at a coarser scale give distinct, matchable features.
-            spots = value_noise(p, mat.frequency * 0.7, self.seed * 7919 + int(li) * 31 + 5000)
-            shade = 1.0 + mat.contrast * (2.0 * n - 1.0)
-            if mat.micro > 0:
-                # Cuticle microsculpture: detail at a few pixels, what focus and matching need.
-                m = value_noise(p, 7.0, self.seed * 7919 + int(li) * 31 + 9000)
-                shade = shade * (1.0 + mat.micro * (2.0 * m - 1.0) * 2.0)
-            if mat.specular == 0:
-                shade *= np.where(spots > 0.62, 0.55, 1.0)
-            if mat.veins > 0:
-                # Veins: thin dark lines where a low-frequency noise crosses level sets.
-                vn = fractal_noise(p, 0.5, 2, self.seed + 77)
-                line = np.abs(((vn * 9.0) % 1.0) - 0.5) < 0.06
-                shade = np.where(line, shade * (1.0 - mat.veins), shade)
-            out[sel] = np.clip(np.asarray(mat.color, np.float32)[None, :] * shade[:, None], 0.0, 1.0)
+            spots = value_noise(p[plain], freq[plain] * 0.7, seed[plain] + 5000)
+            shade[plain] *= np.where(spots > 0.62, 0.55, 1.0)  # float64 factors, as per label
+        veined = per_point(lambda m, li: m.veins > 0, bool)
+        if veined.any():
+            # Veins: thin dark lines where a low-frequency noise crosses level sets.
+            vn = fractal_noise(p[veined], 0.5, 2, self.seed + 77)
+            line = np.abs(((vn * 9.0) % 1.0) - 0.5) < 0.06
+            dark = per_point(lambda m, li: 1.0 - m.veins, np.float32)[veined]
+            shade[veined] = np.where(line, shade[veined] * dark, shade[veined])
+        out[idx] = np.clip(per_point(lambda m, li: m.color, np.float32) * shade[:, None], 0.0, 1.0)
         return out
 
     def label_of(self, name: str) -> int:

@@ -23,9 +23,19 @@ def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarr
     return h.astype(np.float32) * np.float32(1.0 / 4294967296.0)
 
 
-def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
-    """Smooth value noise in [0, 1) at world points (N, 3), feature size 1/frequency."""
-    p = np.asarray(points, dtype=np.float64) * frequency
+def seed_word(seed) -> np.ndarray:
+    """The seed's word that :func:`_hash` XORs in, for one seed or an array of them (one per point)."""
+    return np.asarray(np.asarray(seed, np.int64).astype(np.uint64) * np.uint64(0x9E3779B1)
+                      & np.uint64(0xFFFFFFFF), np.uint32)
+
+
+def value_noise(points: np.ndarray, frequency, seed) -> np.ndarray:
+    """Smooth value noise in [0, 1) at world points (N, 3), feature size 1/frequency.
+
+    ``frequency`` and ``seed`` may also be arrays with one entry per point (several materials'
+    noise in one call: the same bits as a call per material, with far fewer array operations)."""
+    freq = np.asarray(frequency, np.float64)
+    p = np.asarray(points, dtype=np.float64) * (freq[:, None] if freq.ndim else freq)
     i0 = np.floor(p)
     f = (p - i0).astype(np.float32)
     f = f * f * (3.0 - 2.0 * f)  # smoothstep: no visible lattice creases
@@ -36,7 +46,7 @@ def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
     hx0 = i0[:, 0].astype(np.uint32) * _M1
     hy0 = i0[:, 1].astype(np.uint32) * _M2
     hz0 = i0[:, 2].astype(np.uint32) * _M3
-    s = np.uint32(seed * 0x9E3779B1 & 0xFFFFFFFF)
+    s = seed_word(seed)
     hx, hy = (hx0, hx0 + _M1), (hy0, hy0 + _M2)
     hz = (hz0 ^ s, (hz0 + _M3) ^ s)
     wx, wy, wz = (1.0 - fx, fx), (1.0 - fy, fy), (1.0 - fz, fz)
@@ -70,13 +80,14 @@ def _mix(h: np.ndarray, tmp: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def fractal_noise(points: np.ndarray, base_frequency: float, octaves: int, seed: int, gain: float = 0.6) -> np.ndarray:
-    """Sum of octaves of value noise, normalised to [0, 1]."""
+def fractal_noise(points: np.ndarray, base_frequency, octaves: int, seed, gain: float = 0.6) -> np.ndarray:
+    """Sum of octaves of value noise, normalised to [0, 1] (``base_frequency`` and ``seed``: as in
+    :func:`value_noise`, one value or one per point)."""
     total = np.zeros(len(points), dtype=np.float32)
     amp, norm, freq = 1.0, 0.0, base_frequency
     for k in range(octaves):
-        total += amp * value_noise(points, freq, seed + 101 * k)
+        total += amp * value_noise(points, freq, np.asarray(seed, np.int64) + 101 * k)
         norm += amp
         amp *= gain
-        freq *= 2.0
+        freq = freq * 2.0  # not in place: ``base_frequency`` may be the caller's array
     return total / norm
