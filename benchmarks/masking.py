@@ -4,10 +4,13 @@ The views are synthetic specimens with thin legs, antennae and (mostly)
 wings, from seeds outside both the edge forest's training range and the
 tests' (``random_view`` seed 31), each at a random pose, exposure, gamma,
 white balance and dome brightness, with sensor noise and a little residual
-blur. Every method sees the same 8-bit images. Scores: intersection over
-union, boundary F-score (outline pixels matched within 2 px) and recall of
-leg and antenna pixels against the 2 x 2-ray ground-truth masks; time per
-image. A 20 MP view (5472 x 3648) is rendered for timing, and scored too.
+blur. Every method sees the same 8-bit images; scant is also given each
+view's tone curve (``MaskOptions.gamma``, the camera's, as the pipeline passes
+it). Scores: intersection over union, boundary F-score (outline pixels matched
+within 2 px) and recall of leg and antenna pixels against the ground-truth
+masks, coverage >= 1/2 (since 2026-12-22; before, every pixel any of 2 x 2 rays
+hits); time per image. A 20 MP view (5472 x 3648) is rendered for timing, and
+scored too.
 
     .venv/bin/python benchmarks/masking.py [--views 16] [--size 1632x1224] [--big 5472x3648]
 
@@ -76,10 +79,11 @@ def grabcut_mask(img: np.ndarray) -> np.ndarray:
 
 
 METHODS = {
-    "scant (dome distance)": lambda img: mask_image(img).mask,
-    "scant with the edge forest": lambda img: mask_image(img, MaskOptions(detector="forest")).mask,
-    "Otsu on dome distance (baseline)": otsu_mask,
-    "GrabCut from Otsu (baseline)": grabcut_mask,
+    # Each takes the image and its camera's tone curve (ScanConfig.camera.gamma); the baselines ignore it.
+    "scant (dome distance)": lambda img, g: mask_image(img, MaskOptions(gamma=g)).mask,
+    "scant with the edge forest": lambda img, g: mask_image(img, MaskOptions(gamma=g, detector="forest")).mask,
+    "Otsu on dome distance (baseline)": lambda img, g: otsu_mask(img),
+    "GrabCut from Otsu (baseline)": lambda img, g: grabcut_mask(img),
 }
 
 
@@ -87,10 +91,11 @@ def run(views, methods, repeat_time: bool = False):
     rows = {}
     for name, fn in methods.items():
         scores, times = [], []
-        for img, truth, labels, names, _ in views:
-            fn(img) if repeat_time else None  # warm caches (model load) outside the timing
+        for img, truth, labels, names, cfg in views:
+            g = cfg.camera.gamma
+            fn(img, g) if repeat_time else None  # warm caches (model load) outside the timing
             t0 = time.perf_counter()
-            mask = fn(img)
+            mask = fn(img, g)
             times.append(time.perf_counter() - t0)
             scores.append(mask_scores(mask, truth.astype(np.uint8) * 255, labels, names))
         rows[name] = {k: float(np.mean([s[k] for s in scores])) for k in scores[0]}

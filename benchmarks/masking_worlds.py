@@ -110,8 +110,8 @@ METHODS = {
     # 2026-12-22; the same on the independent world, drawn in linear light).
     "scant, tone curve ignored": lambda img, g: mask_image(img).mask,
     # The outline at the half-coverage point (MaskOptions.edge_fraction 0.5, in linear light): IoU >= 0.98
-    # on both worlds against coverage >= 1/2; the default stays 0.3 while the scan's ground_truth/masks
-    # count every pixel any of 2 x 2 rays hits (docs/masking.md, "One outline share").
+    # on both worlds against coverage >= 1/2; the default since 2026-12-22, when the scan's
+    # ground_truth/masks became coverage >= 1/2 too (docs/masking.md, "One outline share").
     "scant, outline at half coverage (edge_fraction 0.5)":
         lambda img, g: mask_image(img, MaskOptions(gamma=g, edge_fraction=0.5)),
     "scant, half coverage, tone curve ignored": lambda img, g: mask_image(img, MaskOptions(edge_fraction=0.5)).mask,

@@ -230,9 +230,13 @@ class MaskingOptions(_Model):
     work_px: Annotated[int, Field(ge=256, le=8192)] = Field(
         1280, description="Long side at which the outline is traced; the mask itself is full resolution.")
     edge_fraction: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.3, description="Share of the neighbouring contrast an outline pixel must reach: 0.5 puts the outline "
-        "at half coverage (best on linear images of sharp outlines, docs/masking.md); 0.3 keeps a quarter-covered "
-        "pixel at a leg's side.")
+        0.5, description="Share of the neighbouring contrast an outline pixel must reach, in linear light "
+        "(camera.gamma): 0.5 puts the outline at half coverage, the ground truth's (docs/masking.md); 0.3 keeps "
+        "a quarter-covered pixel at a leg's side.")
+    silhouette_fraction: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.3, description="The share for masks/<view>.silhouette.png: the mask grown into the fainter outline "
+        "touching it, a superset the visual hull and the poses read (a leg under half a pixel wide is not in the "
+        "mask at 0.5); 0: not written.")
     rim_max_sine: Annotated[float, Field(ge=0, le=1)] = Field(
         0.03, description="A part at the frame's edge, apart from the specimen, darker than the dome and of its "
         "colour within this (sine of the colour angle) is the dome's rim in shadow, not specimen; 0: off.")

@@ -70,7 +70,7 @@ def silhouette(mesh, camera, samples: int = 2) -> np.ndarray:
     """Where a mesh covers any part of each pixel (``samples`` x ``samples`` rays), as uint8 0/255.
 
     Ray casts through trimesh (Embree when embreex is installed), the way the
-    synthetic camera defines its ground-truth masks.
+    synthetic camera defines its ground-truth silhouettes (``ground_truth/silhouettes``).
     """
     h, w = camera.height, camera.width
     offs = (np.arange(samples) + 0.5) / samples - 0.5
@@ -252,10 +252,11 @@ def _texture_against_truth(paths) -> dict | None:
     if uv is None:
         return None
     cameras = {n: c for n, c in load_cameras_json(paths.cameras_json).items()
-               if paths.gt_edof(n).exists() and paths.gt_mask(n).exists()}
+               if paths.gt_edof(n).exists() and paths.gt_silhouette(n).exists()}
     if not cameras:
         return None
-    views = [(cam, read_image(paths.gt_edof(n)), cv2.imread(str(paths.gt_mask(n)), cv2.IMREAD_GRAYSCALE) > 127)
+    # The silhouette, as the texture scores before 2026-12-22 read it (points 3 px inside it).
+    views = [(cam, read_image(paths.gt_edof(n)), cv2.imread(str(paths.gt_silhouette(n)), cv2.IMREAD_GRAYSCALE) > 127)
              for n, cam in cameras.items()]
     out = texture_error(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(uv), read_image(png)[..., :3], views)
     out["against"] = paths.relative(paths.gt_edof(next(iter(cameras))).parent)  # ground_truth/edof
@@ -263,7 +264,7 @@ def _texture_against_truth(paths) -> dict | None:
 
 
 def _masks_against_truth(paths) -> dict | None:
-    """IoU and boundary F of the masking stage's masks against the true ones."""
+    """IoU and boundary F of the masking stage's masks against the true ones (coverage >= 1/2)."""
     scores = []
     for p in paths.masks():
         truth = cv2.imread(str(paths.gt_mask(p.stem)), cv2.IMREAD_GRAYSCALE)

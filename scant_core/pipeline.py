@@ -85,10 +85,18 @@ def mask_view(root: Path, config: ScanConfig, view: str) -> dict:
         write_image(membrane, result.membrane)
     else:
         membrane.unlink(missing_ok=True)
+    # The superset the poses and the hull read (a stale one goes too).
+    silhouette = paths.mask_silhouette(view)
+    if result.silhouette is not None:
+        write_image(silhouette, result.silhouette)
+    else:
+        silhouette.unlink(missing_ok=True)
     write_cutouts(image, result.mask, paths.cutout_png(view), paths.cutout_jpg(view), config.masking.jpeg_quality)
     rec = {"view": view, "source": paths.relative(src), **result.record()}
     if result.membrane is not None:
         rec["membrane"] = paths.relative(membrane)
+    if result.silhouette is not None:
+        rec["silhouette"] = paths.relative(silhouette)
     # The record goes last: a view counts as masked only once its files are complete.
     write_json(paths.mask_record(view), rec)
     return rec

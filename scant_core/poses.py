@@ -121,8 +121,14 @@ def _image_for(paths: ProjectPaths, view: str, inputs: str = "project") -> Path:
 
 
 def _mask_for(paths: ProjectPaths, view: str, inputs: str = "project") -> Path:
-    """A view's mask as :func:`_image_for` picks its image (it may not exist yet)."""
-    return paths.gt_mask(view) if inputs == "ground_truth" else paths.mask(view)
+    """A view's mask as :func:`_image_for` picks its image (it may not exist yet): a superset, as the
+    visual hull wants. The project's is masking's silhouette where it wrote one (the mask grown into
+    the fainter outline, ``masks/<view>.silhouette.png``), else the mask; the truth's is the
+    silhouette (any of 2 x 2 rays), not the coverage >= 1/2 mask."""
+    if inputs == "ground_truth":
+        return paths.gt_silhouette(view)
+    grown = paths.mask_silhouette(view)
+    return grown if grown.is_file() else paths.mask(view)
 
 
 def _reference_record(paths: ProjectPaths, config: ScanConfig, view: str, records: list[dict],
@@ -153,7 +159,7 @@ def estimate_poses(root: Path, correction: CalibrationCorrection = CalibrationCo
 
     The images and masks are what the pipeline wrote (``edof/``, ``masks/``); a view without its
     EDOF image is refused with the command that makes it. ``inputs="ground_truth"`` reads a synthetic
-    scan's ``ground_truth/edof`` and ``ground_truth/masks`` instead, for benchmarks and tests only.
+    scan's ``ground_truth/edof`` and ``ground_truth/silhouettes`` instead, for benchmarks and tests only.
     """
     if inputs not in ("project", "ground_truth"):
         raise ValueError(f"inputs={inputs!r}: 'project' (edof/, masks/) or 'ground_truth' (benchmarks, tests)")

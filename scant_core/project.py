@@ -125,9 +125,16 @@ class ProjectPaths:
         """Threshold, coverage, warnings, timings, and the files the metadata stage tagged."""
         return self.masks_dir / f"{view}.json"
 
+    def mask_silhouette(self, view: str) -> Path:
+        """The mask grown into the fainter outline round it (MaskOptions.silhouette_fraction): a superset,
+        what the poses and the visual hull read where it exists."""
+        return self.masks_dir / f"{view}.silhouette.png"
+
     def masks(self) -> list[Path]:
-        """Every view's mask there is, sorted (not the membranes' own labels, ``<view>.membrane.png``)."""
-        return sorted(p for p in self.masks_dir.glob("*.png") if not p.name.endswith(".membrane.png"))
+        """Every view's mask there is, sorted (not the membranes' own labels, ``<view>.membrane.png``, nor
+        the silhouettes, ``<view>.silhouette.png``)."""
+        return sorted(p for p in self.masks_dir.glob("*.png") if not p.name.endswith((".membrane.png",
+                                                                                    ".silhouette.png")))
 
     @property
     def cutouts_dir(self) -> Path:
@@ -243,7 +250,17 @@ class ProjectPaths:
         return self.ground_truth / "masks"
 
     def gt_mask(self, view: str) -> Path:
+        """What a perfect mask is: 255 where the specimen covers at least half of the pixel."""
         return self.gt_masks_dir / f"{view}.png"
+
+    @property
+    def gt_silhouettes_dir(self) -> Path:
+        return self.ground_truth / "silhouettes"
+
+    def gt_silhouette(self, view: str) -> Path:
+        """A superset of the specimen's image: 255 where any of 2 x 2 rays a pixel hits it (the visual
+        hull's, the poses' and the texture's ground-truth input)."""
+        return self.gt_silhouettes_dir / f"{view}.png"
 
     def gt_labels(self, view: str) -> Path:
         """Segment label of the nearest surface per pixel (index into specimen.json labels; 255 = none)."""

@@ -48,6 +48,7 @@ def test_demo_writes_the_project_layout(project):
     gt = paths.ground_truth
     for v in views:
         assert paths.gt_edof(v).is_file() and paths.gt_mask(v).is_file() and paths.gt_depth(v).is_file()
+        assert paths.gt_silhouette(v).is_file()
     assert paths.gt_mesh.is_file() and paths.gt_cameras.is_file()
     spec = json.loads(paths.gt_specimen.read_text())
     assert spec["kind"] == "arthropod" and "leg_hind_left" in spec["joints"]
@@ -65,15 +66,22 @@ def test_ground_truth_files_agree(project):
     for entry in cams["views"]:
         v = entry["view"]
         mask = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_UNCHANGED)
+        silhouette = cv2.imread(str(paths.gt_silhouette(v)), cv2.IMREAD_UNCHANGED)
         depth = np.load(paths.gt_depth(v))
-        assert set(np.unique(mask)) <= {0, 255}
-        assert np.array_equal(mask == 255, np.isfinite(depth))
+        labels = cv2.imread(str(paths.gt_labels(v)), cv2.IMREAD_UNCHANGED)
+        assert set(np.unique(mask)) <= {0, 255} and set(np.unique(silhouette)) <= {0, 255}
+        # Depth and labels are the silhouette's; the coverage >= 1/2 mask lies inside it, a visible
+        # rim short of it (the pixels covered by a quarter).
+        assert np.array_equal(silhouette == 255, np.isfinite(depth))
+        assert np.array_equal(silhouette == 255, labels != 255)
+        assert not np.any((mask == 255) & (silhouette == 0))
+        assert 0.01 * (silhouette == 255).sum() < ((silhouette == 255) & (mask == 0)).sum() < 0.2 * (mask == 255).sum()
         assert np.nanmin(depth) > 0
         edof = read_image(paths.gt_edof(v))
-        assert edof.shape[:2] == mask.shape
+        assert edof.shape[:2] == mask.shape == silhouette.shape
 
 
-def test_mesh_vertices_project_inside_the_mask(project):
+def test_mesh_vertices_project_inside_the_silhouette(project):
     out, _ = project
     paths = ProjectPaths(out)
     verts, faces, labels, names = read_labelled_ply(paths.gt_mesh)
@@ -85,7 +93,8 @@ def test_mesh_vertices_project_inside_the_mask(project):
     for entry in cams["views"]:
         c = entry["camera"]
         K, R, t = np.array(c["K"]), np.array(c["R"]), np.array(c["t"])
-        mask = cv2.imread(str(paths.gt_mask(entry["view"])), cv2.IMREAD_UNCHANGED) > 0
+        # The silhouette (any of 2 x 2 rays): the half-coverage mask leaves out a leg's quarter-covered rim.
+        mask = cv2.imread(str(paths.gt_silhouette(entry["view"])), cv2.IMREAD_UNCHANGED) > 0
         # A vertex on the silhouette may sit just outside the pixel centres.
         grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         pc = verts @ R.T + t
@@ -94,7 +103,7 @@ def test_mesh_vertices_project_inside_the_mask(project):
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < c["width"]) & (ij[:, 1] >= 0) & (ij[:, 1] < c["height"])
         assert inside[body].all(), f"{entry['view']}: the specimen leaves the frame"
         hits = grown[ij[inside, 1], ij[inside, 0]]
-        assert hits.all(), f"{entry['view']}: {np.sum(~hits)} vertices project outside the mask"
+        assert hits.all(), f"{entry['view']}: {np.sum(~hits)} vertices project outside the silhouette"
 
 
 def test_demo_refuses_to_overwrite_a_scan(project):
@@ -158,13 +167,19 @@ def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
     paths = ProjectPaths(out)
     cfg = load_config(paths.config)
     names = json.loads(paths.gt_specimen.read_text())["labels"]
+    listed_masks = {e["view"]: e["mask"] for e in json.loads(paths.cameras_json.read_text())["views"]}
+    ious = []
     for x, y in cfg.views():
         v = view_name(x, y)
         mask = cv2.imread(str(paths.mask(v)), cv2.IMREAD_UNCHANGED)
         truth = cv2.imread(str(paths.gt_mask(v)), cv2.IMREAD_UNCHANGED)
         labels = cv2.imread(str(paths.gt_labels(v)), cv2.IMREAD_UNCHANGED).astype(np.int16)
         scores = mask_scores(mask, truth, labels, names)
-        assert scores["iou"] > 0.95 and scores["thin_recall"] > 0.9, (v, scores)
+        # Against coverage >= 1/2 (since 2026-12-22): measured 0.945-0.983 on the eight views, the
+        # masks 1-5 % larger than the truth (the stacked EDOFs' outlines are soft); before, 0.3 against
+        # any of 2 x 2 rays, the silhouette's 0.957-0.987 now.
+        assert scores["iou"] > 0.94 and scores["thin_recall"] > 0.9, (v, scores)
+        ious.append(scores["iou"])
         cut = read_image(paths.cutout_png(v))
         cross = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
         inner, outer = cv2.erode(mask, cross) > 0, cv2.dilate(mask, cross) > 0
@@ -173,6 +188,12 @@ def test_demo_ends_with_masks_and_cutouts_that_match_ground_truth(project):
         assert paths.cutout_jpg(v).is_file()
         rec = json.loads(paths.mask_record(v).read_text())
         assert rec["source"] == f"edof/{v}.tif"
+        # The silhouette beside it: a superset, and what the cameras list for the hull.
+        sil = cv2.imread(str(paths.mask_silhouette(v)), cv2.IMREAD_UNCHANGED)
+        assert rec["silhouette"] == f"masks/{v}.silhouette.png" and not np.any((mask > 0) & (sil == 0))
+        assert listed_masks[v] == f"masks/{v}.silhouette.png"
+    assert np.mean(ious) > 0.965, ious
+    assert paths.masks() == sorted(paths.mask(view_name(x, y)) for x, y in cfg.views())
     tags = read_metadata(paths.edof_image(v))
     assert tags["IFD0:Make"] == cfg.camera.make and tags["ExifIFD:SerialNumber"] == cfg.camera.serial
 

@@ -219,20 +219,20 @@ def test_a_dark_frame_corner_is_never_specimen_but_a_part_at_the_frame_edge_stay
 
 
 def test_outline_at_half_coverage_is_within_a_third_of_a_pixel(views):
-    """MaskOptions(edge_fraction=0.5): the outline where each pixel is half covered (this world's
-    truth), with thin legs and antennae kept."""
+    """MaskOptions(edge_fraction=0.5), the default since 2026-12-22: the outline where each pixel is
+    half covered (this world's truth), with thin legs and antennae kept; closer than the old 0.3."""
     from scant_core.evaluate import recall, thin_mask
 
-    default, half = [], []
+    old, half = [], []
     for v in views:
         near = cv2.dilate(v.truth.astype(np.uint8), np.ones((17, 17), np.uint8)) > 0
         length, area = outline_length(v.truth), float(v.coverage.sum())
-        default.append(outline_bias((mask_image(v.image).mask > 0) & near, area, length))
+        old.append(outline_bias((mask_image(v.image, MaskOptions(edge_fraction=0.3)).mask > 0) & near, area, length))
         m = mask_image(v.image, MaskOptions(edge_fraction=0.5)).mask > 0
         half.append(outline_bias(m & near, area, length))
         assert recall(m, thin_mask(v.labels, v.label_names) & v.truth) > 0.95, v.seed
     assert max(abs(b) for b in half) < 0.35, half
-    assert np.mean(np.abs(half)) < np.mean(np.abs(default)), (half, default)
+    assert np.mean(np.abs(half)) < np.mean(np.abs(old)), (half, old)
 
 
 def _encoded_dark_specimen(gamma: float, seed: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -318,7 +318,9 @@ def test_scant_mask_takes_the_tone_curve_from_the_command_line(tmp_path):
         out = tmp_path / f"mask_{gamma}.png"
         assert main(["mask", str(src), "-o", str(out), "--gamma", gamma]) == 0
         bias[gamma] = outline_bias(cv2.imread(str(out), cv2.IMREAD_GRAYSCALE) > 0, area, length)
-    assert bias["0.55"] > bias["1"] + 0.1, bias
+    # Measured 0.059 -> 0.135 px at the default share 0.5 (more at the old 0.3, where the share decided
+    # more of a sharp edge's outline: docs/masking.md, "Where the share cannot act").
+    assert bias["0.55"] > bias["1"] + 0.05, bias
     direct = outline_bias(mask_image(img, MaskOptions(gamma=0.55)).mask > 0, area, length)
     assert abs(direct - bias["0.55"]) < 1e-9  # the same masking as the library's entry point
     assert main(["mask", str(src), "-o", str(tmp_path / "bad.png"), "--gamma", "0"]) != 0

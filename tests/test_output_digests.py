@@ -15,6 +15,8 @@ from scant_core.masking import MaskOptions, mask_image
 from scant_core.stacking import StackOptions, focus_stack
 
 STACK_DIGEST = "d681c0ce48fa6c19"  # 2026-12-18: per-slice finest level, bicubic tiles, full-res refinement (issue 19)
+# MASK_DIGEST held when edge_fraction's default moved 0.3 -> 0.5 (2026-12-22): on this image's sharp edges
+# the eroded working outline already reaches the edge, so the share decides nothing (docs/masking.md).
 MASK_DIGEST = "9cb6a6102c6783fb"  # 2026-12-18: the outline from the distance threshold by default, not the forest (issue 19)
 
 

@@ -33,7 +33,8 @@ def exported(small_scan):
 
 def _silhouette_ious(project, mesh, result):
     paths = ProjectPaths(project)
-    return {v.view: iou(silhouette(mesh, v.camera), cv2.imread(str(paths.gt_mask(v.view)), cv2.IMREAD_GRAYSCALE))
+    # Both any of 2 x 2 rays a pixel (evaluate.silhouette, ground_truth/silhouettes).
+    return {v.view: iou(silhouette(mesh, v.camera), cv2.imread(str(paths.gt_silhouette(v.view)), cv2.IMREAD_GRAYSCALE))
             for v in result.views}
 
 
@@ -175,7 +176,7 @@ def test_skipped_stages_are_named_not_filled_in_from_the_ground_truth(small_scan
     ones need. The truth is used only when asked for by name: estimate_poses(inputs="ground_truth")."""
     root, paths = copy_with_truth, ProjectPaths(copy_with_truth)
     views = sorted(p.stem for p in paths.edof_images())
-    assert len(views) == 24 and all(paths.gt_edof(v).is_file() and paths.gt_mask(v).is_file() for v in views)
+    assert len(views) == 24 and all(paths.gt_edof(v).is_file() and paths.gt_silhouette(v).is_file() for v in views)
     shutil.rmtree(paths.edof_dir)
     with pytest.raises(PoseError, match=rf"^{re.escape(str(root))}: no EDOF for 24 of 24 views "
                        rf"\(edof/x\S+\.tif, .*, \.\.\.\); run `scant process {re.escape(str(root))}` first$"):
@@ -189,6 +190,7 @@ def test_skipped_stages_are_named_not_filled_in_from_the_ground_truth(small_scan
     truth = estimate_poses(root, inputs="ground_truth")
     assert truth.source == "ground_truth/edof" and truth.inputs == "ground_truth" and not truth.warnings
     assert all(v.image.parts[0] == v.mask.parts[0] == "ground_truth" for v in truth.views)
+    assert all(v.mask.parts[1] == "silhouettes" for v in truth.views)  # the superset, as the hull wants
     own = {v.view: v.camera for v in estimate_poses(small_scan).views}
     assert all(np.allclose(np.hstack([v.camera.K @ v.camera.R, v.camera.K @ v.camera.t[:, None]]),
                            np.hstack([own[v.view].K @ own[v.view].R, own[v.view].K @ own[v.view].t[:, None]]),

@@ -42,6 +42,7 @@ def test_project_paths_name_every_file_of_the_contract(tmp_path):
         p.report_html: "report/index.html", p.batch_log: "batch/log.jsonl", p.batch_done_dir: "batch/done",
         p.wing_texture(v, "left"): f"wings/{v}_left.png", p.measurements_csv: "measurements.csv",
         p.gt_edof(v): f"ground_truth/edof/{v}.png", p.gt_mask(v): f"ground_truth/masks/{v}.png",
+        p.gt_silhouette(v): f"ground_truth/silhouettes/{v}.png",
     }
     for path, want in rel.items():
         assert p.relative(path) == want

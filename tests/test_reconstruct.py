@@ -36,10 +36,11 @@ def reconstructed(small_model):
 
 
 def test_hull_contains_the_specimen_and_fits_it_closely(small_scan, inputs, truth):
-    # The true masks: this tests the carving; what our masks miss (sub-pixel tarsi at 512 px) is
+    # The true silhouettes: this tests the carving; what our masks miss (sub-pixel tarsi at 512 px) is
     # the masking's business, and the end-to-end tests below score it.
     poses, _ = inputs
-    masks = [cv2.imread(str(ProjectPaths(small_scan).gt_mask(v.view)), cv2.IMREAD_GRAYSCALE) for v in poses.views]
+    masks = [cv2.imread(str(ProjectPaths(small_scan).gt_silhouette(v.view)), cv2.IMREAD_GRAYSCALE)
+             for v in poses.views]
     mesh, labels, names = truth
     from scant_core.reconstruct.cleanup import CleanupOptions, clean_mesh
 
@@ -72,8 +73,9 @@ def test_what_a_view_does_not_frame_is_not_carved_by_it(small_scan, truth):
     from scant_core.evaluate import surface_distances
 
     poses = estimate_poses(small_scan)
-    # The true masks on purpose, as above: this tests the carving, not the masking.
-    masks = [cv2.imread(str(ProjectPaths(small_scan).gt_mask(v.view)), cv2.IMREAD_GRAYSCALE) for v in poses.views]
+    # The true silhouettes on purpose, as above: this tests the carving, not the masking.
+    masks = [cv2.imread(str(ProjectPaths(small_scan).gt_silhouette(v.view)), cv2.IMREAD_GRAYSCALE)
+             for v in poses.views]
     cams = [v.camera for v in poses.views]
     c0, w = cams[0], cams[0].width
     # The same camera with its frame moved half a width to the right: the left half of the
@@ -243,7 +245,7 @@ def test_bad_inputs_are_clear_errors(small_scan, tmp_path, inputs):
         visual_hull([v.camera for v in poses.views[:3]], [np.zeros_like(m) for m in masks[:3]])
     dst = tmp_path / "p"
     shutil.copytree(small_scan, dst, ignore=shutil.ignore_patterns("raw", "ground_truth", "model"))
-    victim = sorted((dst / "masks").glob("*.png"))[0]
+    victim = sorted((dst / "masks").glob("*.silhouette.png"))[0]  # what the cameras list for the hull
     victim.write_bytes(b"not a png")
     assert scant(["reconstruct", str(dst), "--hull-only"]) == 2
 
@@ -276,7 +278,7 @@ def test_skipped_stages_are_named_not_replaced_by_the_ground_truth(small_scan, t
     assert "is ground_truth/edof/" in err and f"run `scant poses {root}`" in err, err
     # ... unless the truth is what the caller asked for.
     views, masks, images = read_inputs(paths, inputs="ground_truth")
-    assert len(views) == 24 and all(v.mask.parent == paths.gt_masks_dir for v in views)
+    assert len(views) == 24 and all(v.mask.parent == paths.gt_silhouettes_dir for v in views)
 
 
 def test_the_texture_score_is_of_the_projects_own_inputs(small_scan, tmp_path):

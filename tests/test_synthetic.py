@@ -103,12 +103,18 @@ def test_ground_truth_mask_equals_rendered_silhouette(config, camera, view):
     boundary = cv2.dilate(s8, k).astype(bool) & ~cv2.erode(s8, k).astype(bool)
     stray = (mask ^ sil) & ~boundary
     assert stray.sum() <= 0.002 * union, f"{stray.sum()} mask pixels disagree away from the boundary"
-    # The written ground-truth mask counts partly covered pixels: it holds the
+    # The written ground-truth silhouette counts partly covered pixels: it holds the
     # pixel-centre silhouette and stays within one pixel of the rasterised one.
     cov, cov_depth, _ = camera.coverage(gt.trace.camera, samples=2)
     assert (mask & ~cov).sum() <= 0.001 * mask.sum()
     assert not (cov & ~cv2.dilate(s8, k).astype(bool)).any()
     assert np.array_equal(cov, np.isfinite(cov_depth))
+    # What the scan writes, from the render's rays (ground_truth/silhouettes, ground_truth/masks): the
+    # same silhouette, and the half-coverage mask inside it, within a pixel of the rasterised outline.
+    truth = camera.ground_truth(gt.trace)
+    assert not (cov & ~truth.silhouette).any() and (truth.silhouette & ~cov).sum() <= 2
+    assert not (truth.mask & ~truth.silhouette).any()
+    assert ((truth.mask ^ sil) & ~boundary).sum() <= 0.002 * union
     both = mask & cov
     # Nearest depth within the pixel: close to the pixel-centre depth on smooth surfaces.
     assert np.median(np.abs(cov_depth[both] - gt.trace.depth[both])) < 0.05

@@ -52,7 +52,7 @@ def scene(quick_demo):
         cam = PinholeCamera(K=np.array(c["K"]), R=np.array(c["R"]), t=np.array(c["t"]),
                             width=c["width"], height=c["height"])
         views.append(TextureView(cam, read_image(paths.gt_edof(entry["view"])),
-                                 read_image(paths.gt_mask(entry["view"])) > 127, entry["view"]))
+                                 read_image(paths.gt_silhouette(entry["view"])) > 127, entry["view"]))
     return {"root": out, "vertices": v, "faces": f, "labels": labels, "names": names, "views": views}
 
 

@@ -68,6 +68,8 @@ def cmd_mask(args) -> int:
     write_image(Path(args.output), result.mask)
     if result.membrane is not None:  # the transparent membrane's own label, beside the mask
         write_image(Path(args.output).with_suffix(".membrane.png"), result.membrane)
+    if result.silhouette is not None:  # the superset for a visual hull, beside the mask
+        write_image(Path(args.output).with_suffix(".silhouette.png"), result.silhouette)
     if args.cutout:
         cut = Path(args.cutout)
         write_cutouts(image, result.mask, cut, cut.with_suffix(".jpg") if args.jpeg else None)

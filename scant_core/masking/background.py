@@ -115,9 +115,14 @@ def _vignette(small: np.ndarray, model: np.ndarray, inl: np.ndarray, spread: flo
 
 def relative_distance(rgb8: np.ndarray, bg: Background) -> np.ndarray:
     """Largest per-channel difference from the dome, relative to the dome's brightness (uint8, 255 = 1.0)."""
-    diff = cv2.absdiff(rgb8, bg.image)
-    d = cv2.max(cv2.max(diff[:, :, 0], diff[:, :, 1]), diff[:, :, 2])
-    return cv2.divide(d, bg.luminance, scale=255.0)
+    return cv2.divide(_channel_max(cv2.absdiff(rgb8, bg.image)), bg.luminance, scale=255.0)
+
+
+def _channel_max(image: np.ndarray) -> np.ndarray:
+    """The largest of three channels (uint8). Split first: a channel's strided view is copied on its way
+    into OpenCV, three times slower at 20 MP."""
+    a, b, c = cv2.split(image)
+    return cv2.max(cv2.max(a, b), c)
 
 
 def _dome_noise(rgb8, surface, inliers_small) -> float:
@@ -149,8 +154,23 @@ CHROMA_SHADOW = 0.45  # the deepest shadow expected on the screen, as a share of
 
 def background_saturation(bg: Background) -> float:
     """The fitted background's mean colour's saturation: 0.05 for a white dome, 0.6 for a green screen."""
-    c = cv2.resize(bg.image, (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(np.float32).mean(axis=0)
+    return _saturation(bg.image)
+
+
+def _saturation(image: np.ndarray) -> float:
+    c = cv2.resize(image, (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3).astype(np.float32).mean(axis=0)
     return float((c.max() - c.min()) / max(c.max(), 1.0))
+
+
+def is_chroma_screen(bg: Background, margin: float = 0.05) -> bool:
+    """Whether ``background_saturation(bg)`` exceeds CHROMA_SATURATION. Judged on the fitted copy
+    (``bg.small``, which the full-size dome enlarges) unless that is within ``margin`` of the limit:
+    the two differ by rounding only (under 0.01), and reducing a 20 MP dome costs 0.1 s."""
+    if bg.small is not None:
+        quick = _saturation(bg.small)
+        if abs(quick - CHROMA_SATURATION) > margin:
+            return quick > CHROMA_SATURATION
+    return background_saturation(bg) > CHROMA_SATURATION
 
 
 def chroma_distance(rgb8: np.ndarray, bg: Background, shadow: float = CHROMA_SHADOW) -> np.ndarray:
@@ -168,6 +188,33 @@ def chroma_distance(rgb8: np.ndarray, bg: Background, shadow: float = CHROMA_SHA
     colour = np.sqrt(np.einsum("ijk,ijk->ij", off, off)) / norm
     lum = np.maximum(k - 1.0, 0.0) + np.maximum(shadow - k, 0.0)
     return np.clip(np.maximum(colour, lum) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def chroma_linear_distance(rgb8: np.ndarray, bg: Background, screen: np.ndarray, gamma: float = 1.0,
+                           sigma: float = 3.0) -> np.ndarray:
+    """The distance from the screen as it is here, shadow and all, relative to the fitted screen's
+    brightness (float32, 1.0 = |screen|): linear in a pixel's coverage, as the outline's share wants.
+
+    A pixel is a mix ``I = a F + (1 - a) s B`` of the specimen's colour F and the fitted screen B in a
+    shadow s (1 in full light); over a few pixels a soft shadow is constant, so ``|I - s B|`` is
+    ``a |F - s B|``. :func:`chroma_distance` (the angle's sine) is not: a half-covered pixel of a brown
+    leg on green shows a third of the leg's. s is the screen's brightness along its colour, averaged
+    (``sigma`` px) over the ``screen`` pixels (uint8, nonzero = screen) nearby; 1 where none is near.
+    ``gamma``: the camera's tone curve, undone first (coverage mixes light)."""
+    if gamma != 1.0:
+        lut = linear_lut(gamma)
+        rgb8, dome = cv2.LUT(rgb8, lut), cv2.LUT(bg.image, lut)
+    else:
+        dome = bg.image
+    img = rgb8.astype(np.float32)
+    b = dome.astype(np.float32)
+    bb = np.maximum(np.einsum("ijk,ijk->ij", b, b), 1.0)
+    k = np.einsum("ijk,ijk->ij", img, b) / bb  # brightness as a share of the screen's, along its colour
+    weight = (screen > 0).astype(np.float32)
+    near = cv2.GaussianBlur(weight, (0, 0), sigma)
+    shadow = np.where(near > 1e-3, cv2.GaussianBlur(k * weight, (0, 0), sigma) / np.maximum(near, 1e-3), 1.0)
+    diff = img - shadow[:, :, None].astype(np.float32) * b
+    return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff) / bb).astype(np.float32)
 
 
 def chroma_noise(rgb8: np.ndarray, bg: Background) -> float:
@@ -197,7 +244,6 @@ def linear_distance(rgb8: np.ndarray, dome8: np.ndarray, gamma: float) -> np.nda
     ``I = a F + (1 - a) B``, whatever the camera's tone curve. ``gamma`` 1: the encoded distance."""
     lut = linear_lut(gamma)
     img, dome = cv2.LUT(rgb8, lut), cv2.LUT(dome8, lut)
-    diff = cv2.absdiff(img, dome)
-    d = cv2.max(cv2.max(diff[:, :, 0], diff[:, :, 1]), diff[:, :, 2])
+    d = _channel_max(cv2.absdiff(img, dome))
     lum = cv2.max(cv2.cvtColor(dome, cv2.COLOR_RGB2GRAY), 1)
     return cv2.divide(d, lum, scale=255.0)

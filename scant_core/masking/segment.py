@@ -25,8 +25,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .background import (CHROMA_SATURATION, Background, background_saturation, chroma_distance, chroma_noise,
-                         fit_background, linear_distance, relative_distance)
+from .background import (Background, chroma_distance, chroma_linear_distance, chroma_noise, fit_background,
+                         is_chroma_screen, linear_distance, relative_distance)
+from .components import (_bbox, _clear, _close_frame_gaps, _fill_holes, _fill_small_holes, _grow_into,
+                         _keep_large_parts, _largest, _nonzero, _pocket_pixels, _pockets)
 from .edges import EdgeForest, distance_features, edge_features, structured_edges
 from .membrane import MembraneOptions, membrane_cells, membrane_full
 
@@ -51,10 +53,14 @@ class MaskOptions:
     edge_probability: float = 0.5
     # Share of the neighbouring contrast an outline pixel must reach, in linear light (``gamma``),
     # where the distance is linear in a pixel's coverage (I = a F + (1 - a) B): the share is the
-    # coverage the outline keeps. 0.5 is the half-coverage point, both benchmark worlds' truth since
-    # 2026-12-22 (IoU 0.982 independent, 0.988 project); the default stays 0.3 while the scan's own
-    # ground_truth/masks count every pixel any of 2 x 2 rays hits (docs/masking.md, "One outline share").
-    edge_fraction: float = 0.3
+    # coverage the outline keeps. 0.5 is the half-coverage point, the truth of both benchmark worlds
+    # and of the scan's ground_truth/masks (IoU 0.982 independent, 0.988 project; docs/masking.md,
+    # "One outline share"); before 2026-12-22 it was 0.3, a quarter-covered pixel kept.
+    edge_fraction: float = 0.5
+    # The same share for the silhouette (MaskResult.silhouette): the mask plus every structure touching
+    # it that keeps this share, a superset for the visual hull, which loses any leg a mask leaves out
+    # (at 0.5 a leg under half a pixel wide is lost; 0.3 keeps a quarter-covered pixel). 0: none.
+    silhouette_fraction: float = 0.3
     # The camera's tone curve: encoded = linear ** gamma (ScanConfig.camera.gamma; 1 = linear). At
     # gamma 0.55 a half-covered pixel of a dark leg shows only a third of the leg's encoded contrast.
     gamma: float = 1.0
@@ -91,7 +97,8 @@ class MaskOptions:
                    clahe_clip=masking.clahe_clip, clahe_tiles=masking.clahe_tiles,
                    threshold=None if masking.threshold == "auto" else float(masking.threshold),
                    min_speck_fraction=masking.min_speck_fraction, min_hole_fraction=masking.min_hole_fraction,
-                   work_px=masking.work_px, edge_fraction=masking.edge_fraction, rim_max_sine=masking.rim_max_sine,
+                   work_px=masking.work_px, edge_fraction=masking.edge_fraction,
+                   silhouette_fraction=masking.silhouette_fraction, rim_max_sine=masking.rim_max_sine,
                    gamma=1.0 if camera is None else float(camera.gamma))
 
 
@@ -106,6 +113,9 @@ class MaskResult:
     mode: str = "dome"  # the background model used: dome or chroma
     # (H, W) uint8, 255 = transparent membrane (also in ``mask``); None when none was found.
     membrane: np.ndarray | None = None
+    # (H, W) uint8, 255 = the mask and the fainter outline round it (MaskOptions.silhouette_fraction), a
+    # superset for the visual hull; None when that share is off.
+    silhouette: np.ndarray | None = None
 
     @property
     def coverage(self) -> float:
@@ -116,6 +126,7 @@ class MaskResult:
                 "dome_noise": round(self.background.noise, 5),
                 "dome_fraction": round(self.background.fraction, 4), "coverage": round(self.coverage, 5),
                 "membrane_px": 0 if self.membrane is None else int(np.count_nonzero(self.membrane)),
+                "silhouette_px": None if self.silhouette is None else int(np.count_nonzero(self.silhouette)),
                 "warnings": self.warnings, "timings_s": {k: round(v, 4) for k, v in self.timings.items()}}
 
 
@@ -151,7 +162,7 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     if mode not in ("dome", "chroma", "auto"):
         raise ValueError(f"masking background {mode!r}: use dome, chroma or auto")
     if mode == "auto":
-        mode = "chroma" if background_saturation(bg) > CHROMA_SATURATION else "dome"
+        mode = "chroma" if is_chroma_screen(bg) else "dome"
     if mode == "chroma":
         # A shadow on a green screen keeps the screen's colour: the distance ignores brightness.
         bg = replace(bg, noise=chroma_noise(rgb, bg))
@@ -229,12 +240,29 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
     reach = np.ones((2 * opts.edge_reach_px + 1,) * 2, np.uint8)
     # The contrast and the share in linear light, where they measure coverage (the threshold stays
     # on the encoded distance, which the dome's noise was measured on).
-    # (A screen's chroma distance ignores brightness: no tone curve to undo.)
-    linear = mode == "dome" and opts.gamma != 1.0
-    lin = linear_distance(rgb, bg.image, opts.gamma) if linear else dist
-    local = cv2.convertScaleAbs(cv2.dilate(lin, reach), alpha=opts.edge_fraction)
-    weak = cv2.bitwise_and(cv2.compare(dist, t_low, cv2.CMP_GE), cv2.compare(lin, local, cv2.CMP_GE))
-    weak = cv2.threshold(weak, 0, 1, cv2.THRESH_BINARY)[1]
+    if mode == "chroma":
+        # The screen's angle is not linear in coverage: the share is taken of the distance from the
+        # screen as shadowed here (background.chroma_linear_distance). Measured on 4 green-screen views
+        # of the independent world: thin recall 0.943 -> 0.999, IoU 0.983 -> 0.987 (docs/masking.md).
+        lin = chroma_linear_distance(rgb, bg, cv2.compare(dist, t_low, cv2.CMP_LT), opts.gamma)
+        contrast = cv2.dilate(lin, reach)
+
+        def share_of(fraction):
+            return contrast * np.float32(fraction)
+    else:
+        linear = mode == "dome" and opts.gamma != 1.0
+        lin = linear_distance(rgb, bg.image, opts.gamma) if linear else dist
+        contrast = cv2.dilate(lin, reach)
+
+        def share_of(fraction):
+            return cv2.convertScaleAbs(contrast, alpha=fraction)
+    above = cv2.compare(dist, t_low, cv2.CMP_GE)
+
+    def outline_at(fraction):  # 0/1: above the threshold and this share of the contrast next to it
+        return cv2.threshold(cv2.bitwise_and(above, cv2.compare(lin, share_of(fraction), cv2.CMP_GE)), 0, 1,
+                             cv2.THRESH_BINARY)[1]
+
+    weak = outline_at(opts.edge_fraction)
     # Trust the outline's interior; decide its edge band (width of the downscaling) per pixel.
     r = int(np.ceil(1.0 / scale)) + 1
     inner = cv2.erode(core, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
@@ -251,8 +279,9 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         box = _bbox(mask, 2)
         if box is not None:
             m, wk = mask[box], weak[box]
-            m &= 1 - _pockets(cv2.bitwise_and(m, 1 - wk), dist[box], pocket_slope,
-                              max(int(opts.min_hole_fraction * area), 4))
+            ys, xs, _ = _pocket_pixels(cv2.subtract(m, wk), dist[box], pocket_slope,
+                                       max(int(opts.min_hole_fraction * area), 4))
+            m[ys, xs] = 0
     # Hysteresis: every above-threshold structure touching the specimen belongs to it (thin legs).
     mask, parts = _grow_into(weak, mask)
     mask = _clean_parts(mask, parts, max(int(opts.min_speck_fraction * area), 4), rgb, bg.image, opts.rim_max_sine)
@@ -268,13 +297,15 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
         dome_px = cv2.bitwise_and(m, cv2.threshold(d, t_low - 1, 1, cv2.THRESH_BINARY_INV)[1])
         # At least three pixels across somewhere: a slit of a pixel or two is a highlight along a
         # pin or leg as often as dome (and blur decides those pixels anyway).
-        pockets = _pockets(dome_px, d, pocket_slope, opts.enclosed_min_px)
-        if pockets.any():
-            n, labels = cv2.connectedComponents(pockets, connectivity=4, ltype=cv2.CV_32S)
-            wide = np.zeros(n, np.uint8)
-            wide[labels[cv2.erode(pockets, np.ones((3, 3), np.uint8)) > 0]] = 1
-            wide[0] = 0
-            m &= 1 - wide[labels]
+        ys, xs, ids = _pocket_pixels(dome_px, d, pocket_slope, opts.enclosed_min_px)
+        if len(ys):
+            pockets = np.zeros(m.shape, np.uint8)
+            pockets[ys, xs] = 1
+            # The pockets are whole 4-connected parts of dome_px: its labels name them.
+            wide = np.zeros(int(ids.max()) + 1, bool)
+            wide[ids[cv2.erode(pockets, np.ones((3, 3), np.uint8))[ys, xs] > 0]] = True
+            gone = wide[ids]
+            m[ys[gone], xs[gone]] = 0
     timings["refine"] = time.perf_counter() - t3
 
     # ---------------------------------------------------------------- transparent membranes
@@ -291,10 +322,19 @@ def mask_image(image: np.ndarray, options: MaskOptions | None = None) -> MaskRes
                 mask |= found  # the whole membrane is specimen, faint cells too
                 membrane = found * 255
         timings["membrane"] = time.perf_counter() - t4
+    silhouette = None
+    if opts.silhouette_fraction > 0:
+        # The mask grown into the fainter outline touching it: rims under the mask's share and legs
+        # too thin for it to keep (dome-like pockets stay out: they are under the threshold).
+        t5 = time.perf_counter()
+        low = outline_at(min(opts.silhouette_fraction, opts.edge_fraction))
+        silhouette = cv2.threshold(_grow_into(low, mask)[0], 0, 255, cv2.THRESH_BINARY)[1]
+        timings["silhouette"] = time.perf_counter() - t5
     timings["total"] = time.perf_counter() - t0
     if bg.fraction < 0.3:
         warnings.append(f"only {bg.fraction:.0%} of the image matched a smooth dome: check the lighting")
-    return MaskResult((mask * 255).astype(np.uint8), thr, bg, edges, warnings, timings, mode, membrane)
+    return MaskResult(cv2.threshold(mask, 0, 255, cv2.THRESH_BINARY)[1], thr, bg, edges, warnings, timings, mode,
+                      membrane, silhouette)
 
 
 def edge_sharpness(mask: np.ndarray, dist: np.ndarray, t_low: int, reach: int = 3) -> float | None:
@@ -307,19 +347,17 @@ def edge_sharpness(mask: np.ndarray, dist: np.ndarray, t_low: int, reach: int = 
     if box is None:
         return None
     m, d = mask[box], dist[box]
-    edge = cv2.bitwise_and(m, 1 - cv2.erode(m, np.ones((3, 3), np.uint8)))
+    edge = cv2.subtract(m, cv2.erode(m, np.ones((3, 3), np.uint8)))
     edge[:reach, :], edge[-reach:, :], edge[:, :reach], edge[:, -reach:] = 0, 0, 0, 0  # stencils inside
-    ys, xs = np.nonzero(edge)
+    ys, xs = _nonzero(edge)
     if len(ys) < 20:
         return None
 
     def at(dy, dx):  # at the outline's pixels only (at 20 MP a few hundred thousand of millions)
         return d[ys + dy, xs + dx].astype(np.float32)
 
-    contrast = np.zeros(len(ys), np.float32)
-    for dy in range(-reach, reach + 1):
-        for dx in range(-reach, reach + 1):
-            np.maximum(contrast, at(dy, dx), out=contrast)
+    # The largest distance within reach (the stencil inside the box: the window's plain maximum).
+    contrast = cv2.dilate(d, np.ones((2 * reach + 1,) * 2, np.uint8))[ys, xs].astype(np.float32)
     gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
     gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
     clear = contrast >= 4 * t_low
@@ -332,14 +370,15 @@ def _clean_parts(mask: np.ndarray, parts, min_px: int, rgb: np.ndarray, dome: np
                  max_sine: float) -> np.ndarray:
     """``mask`` without specks (parts under ``min_px``, the largest part stays) and without the parts
     that are the dome's rim in shadow (MaskOptions.rim_max_sine). ``parts`` is ``_grow_into``'s
-    labelling (labels, stats, which labels are in ``mask``): the mask's parts are those labels."""
-    labels, stats, alive = parts
+    labelling (labels, stats, which labels are in ``mask``, and what was labelled or None): the mask's
+    parts are those labels."""
+    labels, stats, alive, both = parts
     if np.count_nonzero(alive) <= 1:
         return mask
     H, W = mask.shape
     x, y, w, h, areas = (stats[:, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
                                                 cv2.CC_STAT_HEIGHT, cv2.CC_STAT_AREA))
-    largest = int(np.argmax(np.where(alive, areas, -1)))
+    largest = _largest(labels, stats, alive, both)
     drop = alive & (areas < min_px)
     drop[largest] = False
     at_edge = (x == 0) | (y == 0) | (x + w == W) | (y + h == H)
@@ -347,7 +386,7 @@ def _clean_parts(mask: np.ndarray, parts, min_px: int, rgb: np.ndarray, dome: np
         if i == largest or max_sine <= 0:
             continue
         box = (slice(y[i], y[i] + h[i]), slice(x[i], x[i] + w[i]))
-        ys, xs = np.nonzero(labels[box] == i)
+        ys, xs = _nonzero(cv2.compare(labels[box], int(i), cv2.CMP_EQ))
         # Its nearest pixel to the frame's centre, as a share of the corner's distance.
         r = np.hypot((xs + x[i] + 0.5) / W * 2 - 1, (ys + y[i] + 0.5) / H * 2 - 1) / np.sqrt(2.0)
         if r.min() < 0.5:
@@ -358,127 +397,6 @@ def _clean_parts(mask: np.ndarray, parts, min_px: int, rgb: np.ndarray, dome: np
         sine = np.sqrt(np.maximum(1.0 - cb * cb / np.maximum(cc * bb, 1.0), 0.0))
         drop[i] = cc.mean() < bb.mean() and sine.mean() < max_sine
     return _clear(mask, labels, stats, np.flatnonzero(drop))
-
-
-def _clear(mask: np.ndarray, labels: np.ndarray, stats: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """``mask`` with the components ``ids`` of ``labels`` cleared. Box by box while they are few: at
-    20 MP a lookup over the whole label image costs a second."""
-    if len(ids) == 0:
-        return mask
-    if len(ids) > 2000:
-        keep = np.ones(len(stats), np.uint8)
-        keep[ids] = 0
-        return cv2.bitwise_and(mask, keep[labels])
-    out = mask.copy()
-    for i in ids:
-        x, y, w, h = stats[i, :4]
-        sub = out[y:y + h, x:x + w]
-        sub[labels[y:y + h, x:x + w] == i] = 0
-    return out
-
-
-def _keep_large_parts(binary: np.ndarray, min_px: int) -> np.ndarray:
-    """The largest component and any other at least ``min_px`` and a hundredth of it."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-    if n <= 1:
-        return np.zeros_like(binary)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    keep = np.zeros(n, np.uint8)
-    big = areas.max()
-    keep[1:] = (areas >= max(min_px, big // 100)) | (areas == big)
-    return keep[labels]
-
-
-def _fill_holes(binary: np.ndarray) -> np.ndarray:
-    """Fill everything the outline encloses (background not reachable from the border)."""
-    inv = (binary == 0).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
-    H, W = binary.shape
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    hole = np.ones(n, bool)
-    hole[border] = False
-    hole[0] = False
-    return (binary | hole[labels].astype(np.uint8)).astype(np.uint8)
-
-
-def _close_frame_gaps(binary: np.ndarray, max_gap: int) -> np.ndarray:
-    """A copy with gaps of at most ``max_gap`` px between set runs along the frame's edge set."""
-    out = binary.copy()
-    for line in (out[0], out[-1], out[:, 0], out[:, -1]):  # views into out
-        on = np.flatnonzero(line)
-        for a, gap in zip(on[:-1], np.diff(on)):
-            if 1 < gap <= max_gap:
-                line[a + 1:a + gap] = 1
-    return out
-
-
-def _pockets(regions: np.ndarray, dist: np.ndarray, min_slope: float, min_px: int, ring_px: int = 1) -> np.ndarray:
-    """The components of ``regions`` (4-connected) of at least ``min_px`` whose ring's mean slope
-    of ``dist`` reaches ``min_slope`` per pixel: dome seen through the specimen."""
-    if not regions.any():
-        return regions
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(regions, connectivity=4, ltype=cv2.CV_32S)
-    keep = ((stats[:, cv2.CC_STAT_AREA] >= min_px) & (_rim_slope(labels, n, dist, ring_px) >= min_slope))
-    keep = keep.astype(np.uint8)
-    keep[0] = 0
-    return keep[labels]
-
-
-def _rim_slope(labels: np.ndarray, n: int, dist: np.ndarray, ring_px: int = 1) -> np.ndarray:
-    """Per component of ``labels``: the mean slope of ``dist`` (Sobel, per pixel) on the ring round it."""
-    k = 2 * ring_px + 1
-    ring = cv2.dilate((labels > 0).astype(np.uint8), np.ones((k, k), np.uint8)) & (labels == 0)
-    ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = 0  # the stencil stays inside
-    ys, xs = np.nonzero(ring)
-    # Each ring pixel's owner: the largest label within reach (a dilation of the labels), gathered at
-    # the ring's pixels only: dilating the whole label image in float cost a second at 20 MP.
-    H, W = labels.shape
-    owner = np.zeros(len(ys), np.int32)
-    for dy in range(-ring_px, ring_px + 1):
-        for dx in range(-ring_px, ring_px + 1):
-            np.maximum(owner, labels[np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)], out=owner)
-
-    def at(dy, dx):  # only the stencil's pixels, not the whole (20 MP) image, in float
-        return dist[ys + dy, xs + dx].astype(np.float32)
-
-    gx = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1)
-    gy = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1)
-    total = np.bincount(owner, weights=np.hypot(gx, gy) / 8.0, minlength=n)
-    return total / np.maximum(np.bincount(owner, minlength=n), 1)
-
-
-def _grow_into(weak: np.ndarray, seed: np.ndarray):
-    """Seed plus every 8-connected component of ``weak`` that touches it; and the labelling (labels,
-    stats, which labels are kept), whose kept labels are the result's parts."""
-    both = cv2.bitwise_or(weak, seed)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(both, connectivity=8, ltype=cv2.CV_32S)
-    touched = np.zeros(n, bool)
-    touched[labels[seed > 0]] = True
-    touched[0] = False
-    return _clear(both, labels, stats, np.flatnonzero(~touched[1:]) + 1), (labels, stats, touched)
-
-
-def _bbox(binary: np.ndarray, pad: int):
-    """Slices of the box around the set pixels, ``pad`` wider on every side, or None."""
-    x, y, w, h = cv2.boundingRect(binary)  # 30 times faster than reducing rows and columns at 20 MP
-    if w == 0:
-        return None
-    H, W = binary.shape
-    return (slice(max(y - pad, 0), min(y + h + pad, H)), slice(max(x - pad, 0), min(x + w + pad, W)))
-
-
-def _fill_small_holes(binary: np.ndarray, max_px: int) -> np.ndarray:
-    box = _bbox(binary, 2)  # holes lie inside the specimen's box: label only that
-    if box is None:
-        return binary
-    sub = binary[box]
-    inv = (sub == 0).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
-    small = (stats[:, cv2.CC_STAT_AREA] < max_px).astype(np.uint8)
-    small[0] = 0
-    out = binary.copy()
-    out[box] = cv2.bitwise_or(sub, small[labels])
-    return out
 
 
 def write_cutouts(image: np.ndarray, mask: np.ndarray, png: Path, jpg: Path | None = None,

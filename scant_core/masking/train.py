@@ -7,7 +7,9 @@ without wings, sometimes gauge blocks) seen from a random gimbal pose, on a
 dome of random brightness and gradient, at a random exposure, gamma and
 white balance, with sensor noise and a little residual blur such as an EDOF
 image has. Labels are the true outline: the two-pixel band where the
-ground-truth silhouette (2 x 2 rays per pixel) changes. Positive and
+ground-truth mask changes, coverage >= 1/2 (``--truth-level``, up to 8 x 8 rays a
+pixel on the outline; ``any``: every pixel any of 2 x 2 rays hits, the truth the
+shipped forest was trained on before 2026-12-22). Positive and
 negative candidates are sampled in equal numbers. The same seed gives the
 same images, samples and forest; the seeds of the masking tests and the
 benchmark are outside the training range.
@@ -47,17 +49,20 @@ class TrainOptions:
     max_depth: int = 12
     min_samples: int = 10
     independent: int = 0  # views of the independent mask world (benchmarks/independent_masks.py) added
+    # The truth the labels follow: coverage >= this share (the masks' and the scan's ground_truth/masks);
+    # None: every pixel any of 2 x 2 rays hits (the shipped forest's, trained before 2026-12-22).
+    truth_level: float | None = 0.5
 
 
 def random_view(rng: np.random.Generator, index: int, seed: int, size: tuple[int, int] | None = None,
-                with_coverage: bool = False, truth_level: float | None = None):
+                with_coverage: bool = False, truth_level: float | None = 0.5):
     """One synthetic view: 8-bit RGB image, ground-truth mask and labels, label names, config; and,
     ``with_coverage``, the share of each pixel the specimen covers as rendered (float32) last.
 
-    The truth is every pixel any of 2 x 2 rays hits (the scan's ``ground_truth/masks``, and the shipped
-    edge forest's training labels), or with ``truth_level`` the pixels the specimen covers at least
-    that share of (up to 8 x 8 rays a pixel, ``SyntheticCamera.coverage``; 0.5 in
-    ``benchmarks/masking_worlds.py``)."""
+    The truth is the pixels the specimen covers at least ``truth_level`` of (up to 8 x 8 rays a pixel,
+    ``SyntheticCamera.coverage``; 1/2, as the scan's ``ground_truth/masks``), or with ``truth_level=None``
+    every pixel any of 2 x 2 rays hits (the scan's ``ground_truth/silhouettes``, and the shipped edge
+    forest's training labels). The labels are the nearest surface's on that truth."""
     from ..synthetic import SyntheticCamera
 
     cfg = ScanConfig()
@@ -124,7 +129,7 @@ def train(opts: TrainOptions, out: Path = MODEL_PATH, log=print) -> dict:
     rng = np.random.default_rng(opts.seed)
     xs, ys, missed = [], [], []
     for i in range(opts.images):
-        img, mask, *_ = random_view(rng, i, opts.seed)
+        img, mask, *_ = random_view(rng, i, opts.seed, truth_level=opts.truth_level)
         x, y, miss = view_samples(img, mask, rng, opts.samples_per_class)
         xs.append(x)
         ys.append(y)
@@ -157,13 +162,16 @@ def train(opts: TrainOptions, out: Path = MODEL_PATH, log=print) -> dict:
     note = {
         "features": list(FEATURES),
         "trained_with": f"python -m scant_core.masking.train --seed {opts.seed} --images {opts.images}"
-                        + (f" --independent {opts.independent}" if opts.independent else ""),
+                        + (f" --independent {opts.independent}" if opts.independent else "")
+                        + f" --truth-level {'any' if opts.truth_level is None else opts.truth_level}",
         "options": opts.__dict__,
         "data": f"{opts.images} synthetic views (scant_core.synthetic): arthropods with seeds "
                 f"{TRAIN_SEED_BASE + opts.seed * 1000}..{TRAIN_SEED_BASE + opts.seed * 1000 + opts.images - 1} "
                 "(10 % gauge blocks), 10-28 mm, wings in 60 %, random gimbal pose, dome radiance 0.55-1.0 "
                 "and gradient -0.08..0.15, exposure 16-42 ms, gamma 0.45-1.0, white balance 0.85-1.2, "
-                "sensor noise, residual blur sigma 0-0.9 px; 640x480 to 1024x768"
+                "sensor noise, residual blur sigma 0-0.9 px; 640x480 to 1024x768; labels: the outline of "
+                + ("every pixel any of 2 x 2 rays hits" if opts.truth_level is None
+                   else f"coverage >= {opts.truth_level}")
                 + (f"; and {opts.independent} views of the independent mask world (benchmarks/independent_masks.py, "
                    f"seeds {INDEPENDENT_SEED_BASE + opts.seed * 1000}.., 1280x960)" if opts.independent else ""),
         "samples": int(len(Y)), "outline_samples": int(Y.sum()),
@@ -190,6 +198,16 @@ def _independent_world():
     return make_view
 
 
+def _truth_level(text: str) -> float:
+    try:
+        level = float(text)
+    except ValueError:
+        level = -1.0
+    if not 0 < level < 1:
+        raise SystemExit(f"--truth-level {text}: a share between 0 and 1 (0.5: half covered), or 'any'")
+    return level
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
@@ -197,10 +215,14 @@ def main(argv=None) -> int:
     ap.add_argument("--trees", type=int, default=TrainOptions.trees)
     ap.add_argument("--independent", type=int, default=TrainOptions.independent,
                     help="also this many views of the independent mask world (a source checkout's benchmarks/)")
+    ap.add_argument("--truth-level", default=str(TrainOptions.truth_level),
+                    help="labels: the outline of coverage >= this share; 'any': of every pixel any of 2 x 2 rays "
+                         "hits (how the shipped forest was trained)")
     ap.add_argument("--out", type=Path, default=MODEL_PATH)
     args = ap.parse_args(argv)
-    note = train(TrainOptions(seed=args.seed, images=args.images, trees=args.trees, independent=args.independent),
-                 args.out)
+    level = None if args.truth_level == "any" else _truth_level(args.truth_level)
+    note = train(TrainOptions(seed=args.seed, images=args.images, trees=args.trees, independent=args.independent,
+                              truth_level=level), args.out)
     print(json.dumps({k: note[k] for k in ("samples", "training_accuracy", "size_bytes", "seconds")}))
     return 0
 

@@ -43,7 +43,7 @@ class ReconstructOptions:
     final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
     texture_px: int = 2048
     # "project": the pipeline's edof/ and masks/ (what cameras/cameras.json lists); "ground_truth": a
-    # synthetic scan's ground_truth/edof and masks, for benchmarks and tests only (never a fallback).
+    # synthetic scan's ground_truth/edof and silhouettes, for benchmarks and tests only (never a fallback).
     inputs: str = "project"
     # The factor the EDOFs and masks are reduced by for the hull, free-space carving and
     # photo-consistency: "auto" from the hull's voxel size (working.py), or an integer (1: full
@@ -104,7 +104,8 @@ def _views(paths: ProjectPaths, inputs: str = "project") -> list[_ViewInput]:
     for name, cam in cameras.items():
         v = entries[name]
         wanted = {"image": paths.gt_edof(name) if inputs == "ground_truth" else paths.edof_image(name),
-                  "mask": paths.gt_mask(name) if inputs == "ground_truth" else paths.mask(name)}
+                  "mask": paths.gt_silhouette(name) if inputs == "ground_truth" else
+                  paths.mask_silhouette(name) if paths.mask_silhouette(name).is_file() else paths.mask(name)}
         for key, path in wanted.items():
             listed = v.get(key)
             if listed and (Path(listed).parts[:1] == (truth,)) != (inputs == "ground_truth"):
@@ -232,15 +233,19 @@ def _geometry(silhouettes: list[Silhouette], cameras: list[PinholeCamera], masks
                              "distance_field_mb": hf.cells.get("distance_field_mb")}}
     carve_on = options.carve is not None and options.carve.rounds
     photo_on = options.photo is not None and options.photo.rounds
+    peel_on = options.photo_carve is not None and options.photo_carve.rounds
+    hull_inside = hf.values < 0 if peel_on and options.photo_carve.peel_skins else None
     if carve_on:
         say(f"free-space carving ({len(cameras)} views)")
         carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.carve)
         hf = carved.field
         record["carve"] = carved.rounds
         timings["carve"] = carved.seconds
-    if options.photo_carve is not None and options.photo_carve.rounds:
+    if peel_on:
         say(f"photo-consistency carving ({len(cameras)} views)")
-        peeled = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.photo_carve)
+        peeled = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], options.photo_carve,
+                             hull_inside)
+        del hull_inside
         hf = peeled.field
         record["photo_carve"] = peeled.rounds
         timings["photo_carve"] = peeled.seconds

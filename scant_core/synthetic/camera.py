@@ -30,6 +30,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from ..config import ScanConfig
 from ..geometry import PinholeCamera, circle_of_confusion_px, gimbal_camera
+from .coverage import CoverageRays
 from .imperfections import ScannerImperfections
 from .specimen import Specimen, make_scene
 
@@ -46,6 +47,9 @@ class Trace:
     radiance: np.ndarray  # (H, W, 3) float32, linear, premultiplied by alpha (0 off the specimen)
     label: np.ndarray  # (H, W) int16, segment label; -1 on background
     alpha: np.ndarray  # (H, W) float32, fraction of the pixel the specimen covers
+    # (H, W) bool, the pixel-centre ray hit: with ``alpha`` (2 x 2 rays on the outline band) what the
+    # ground truth (:meth:`SyntheticCamera.ground_truth`) reuses instead of casting those rays again.
+    centre: np.ndarray | None = None
 
 
 @dataclass
@@ -58,7 +62,7 @@ class Capture:
 _MAX_CACHED_RAY_PIXELS = 2_100_000  # the sub-pixel ray grids' cache (_shifted_rays_cam): up to 2 MP frames
 
 
-class SyntheticCamera:
+class SyntheticCamera(CoverageRays):
     """Renders a specimen as the scanner's camera sees it at (X, Y, Z)."""
 
     def __init__(self, config: ScanConfig, specimen: Specimen | None = None):
@@ -156,124 +160,6 @@ class SyntheticCamera:
                 out[sel] = self._subrays_cam[key][ri[sel], ci[sel]]
         return out
 
-    def coverage(self, cam: PinholeCamera, samples: int = 2,
-                 level: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ground-truth silhouette: pixels any part of which the specimen covers, or (``level``) at
-        least that share of.
-
-        By default ``samples`` x ``samples`` rays per pixel, and the mask holds every pixel any of them
-        hits, so legs thinner than a pixel are still in it: a superset, as the visual hull and the
-        scan's ``ground_truth/masks`` want. With ``level`` the mask is coverage >= ``level`` estimated
-        with up to 8 x 8 rays on the outline (:meth:`coverage_fraction`): at 1/2 a pixel more
-        specimen than dome, the masking benchmarks' truth. Returns the mask, the nearest depth among
-        the rays that hit (NaN off the mask) and the label of the nearest surface (-1 off it).
-        """
-        if level is not None:
-            frac, near_depth, near_label = self.coverage_fraction(cam)
-            mask = frac >= level
-            return mask, np.where(mask, near_depth, np.nan), np.where(mask, near_label, -1).astype(np.int16)
-        mask = np.zeros((cam.height, cam.width), bool)
-        depth = np.full((cam.height, cam.width), np.nan, np.float32)
-        label = np.full((cam.height, cam.width), -1, np.int16)
-        box = self._footprint(cam)
-        if box is None:
-            return mask, depth, label
-        r0, r1, c0, c1 = box
-        rows, cols = np.mgrid[r0:r1, c0:c1]
-        best = np.full(rows.shape, np.inf, np.float32)
-        best_label = np.full(rows.shape, -1, np.int16)
-        for i in range(samples):
-            for j in range(samples):
-                off_r, off_c = (i + 0.5) / samples - 0.5, (j + 0.5) / samples - 0.5
-                dirs, hit = self._cast(cam, rows + off_r, cols + off_c)
-                ok = hit["primID"] >= 0
-                zc = np.full(ok.shape, np.inf, np.float32)
-                # Camera depth = ray length times the ray's forward component.
-                zc[ok] = hit["tfar"][ok] * (dirs[ok] @ cam.R[2].astype(np.float32))
-                lab = np.full(ok.shape, -1, np.int16)
-                lab[ok] = self.specimen.labels[hit["primID"][ok]]
-                zc, lab = zc.reshape(rows.shape), lab.reshape(rows.shape)
-                closer = zc < best
-                best[closer] = zc[closer]
-                best_label[closer] = lab[closer]
-        found = np.isfinite(best)
-        mask[r0:r1, c0:c1] = found
-        depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
-        label[r0:r1, c0:c1] = best_label
-        return mask, depth, label
-
-    def coverage_fraction(self, cam: PinholeCamera, fine: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Share of each pixel the specimen covers; nearest depth and label among the rays that hit.
-
-        Rays go where the answer is uncertain, so the cost stays near the old 2 x 2 everywhere:
-        one ray per pixel centre over the specimen's box; a 4 x 4 grid on the outline band (pixels
-        within two of a centre hit, not ringed by hits, as in :meth:`trace`); the rest of a
-        ``fine`` x ``fine`` grid (4 x 4 is every other row and column of it) where the 4 x 4 count
-        is not clearly above or below half. A straight strip that slips between pixel centres covers
-        under half of every pixel it crosses, so what the centre rays miss stays under 1/2.
-        """
-        H, W = cam.height, cam.width
-        frac = np.zeros((H, W), np.float32)
-        depth = np.full((H, W), np.nan, np.float32)
-        label = np.full((H, W), -1, np.int16)
-        box = self._footprint(cam)
-        if box is None:
-            return frac, depth, label
-        r0, r1, c0, c1 = box
-        forward = cam.R[2].astype(np.float32)
-        labels_of = self.specimen.labels
-
-        def first_hits(dirs, hit):
-            ok = hit["primID"] >= 0
-            zc = np.full(ok.shape, np.inf, np.float32)
-            zc[ok] = hit["tfar"][ok] * (dirs[ok] @ forward)  # camera depth: ray length x forward part
-            lab = np.full(ok.shape, -1, np.int16)
-            lab[ok] = labels_of[hit["primID"][ok]]
-            return ok, zc, lab
-
-        ok, zc, lab = first_hits(*self._cast(cam, None, None, box))
-        shape = (r1 - r0, c1 - c0)
-        sub = ok.reshape(shape)
-        cover = sub.astype(np.float32)
-        best, best_label = zc.reshape(shape), lab.reshape(shape)
-        hits8 = sub.astype(np.uint8)
-        near = cv2.dilate(hits8, np.ones((5, 5), np.uint8)).astype(bool)
-        inner = cv2.erode(hits8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
-        br, bc = np.nonzero(near & ~inner)
-        offsets = (np.arange(fine, dtype=np.float32) + 0.5) / fine - 0.5
-
-        def grid(pix: np.ndarray, cells: list[tuple[int, int]]) -> np.ndarray:
-            """Hit counts of the grid ``cells`` in band pixels ``pix``; keeps the nearest hit's depth."""
-            off = offsets[np.array(cells)]
-            rows = (br[pix][None, :] + r0 + off[:, :1]).ravel()
-            cols = (bc[pix][None, :] + c0 + off[:, 1:]).ravel()
-            hit, z, lb = first_hits(*self._cast(cam, rows, cols))
-            owner = np.tile(pix, len(cells))[hit]
-            count = np.bincount(np.tile(np.arange(len(pix)), len(cells))[hit], minlength=len(pix))
-            before = band_z.copy()
-            np.minimum.at(band_z, owner, z[hit])
-            nearest = (z[hit] == band_z[owner]) & (z[hit] < before[owner])
-            band_label[owner[nearest]] = lb[hit][nearest]
-            return count
-
-        if len(br):
-            band_z, band_label = best[br, bc].copy(), best_label[br, bc].copy()
-            half = fine // 2
-            coarse = [(i, j) for i in range(0, fine, 2) for j in range(0, fine, 2)]
-            count = grid(np.arange(len(br)), coarse).astype(np.float32)
-            share = count / len(coarse)
-            unsure = np.flatnonzero((count >= 3) & (count <= len(coarse) - 3)) if half > 1 else np.arange(0)
-            if len(unsure):
-                rest = [(i, j) for i in range(fine) for j in range(fine) if i % 2 or j % 2]
-                share[unsure] = (count[unsure] + grid(unsure, rest)) / fine**2
-            cover[br, bc] = share
-            best[br, bc], best_label[br, bc] = band_z, band_label
-        frac[r0:r1, c0:c1] = cover
-        found = np.isfinite(best)
-        depth[r0:r1, c0:c1] = np.where(found, best, np.nan)
-        label[r0:r1, c0:c1] = best_label
-        return frac, depth, label
-
     def _shade(self, cam: PinholeCamera, dirs: np.ndarray, hit: dict):
         """Hit mask, radiance, camera depth and label of rays cast by :meth:`_cast`."""
         prim = hit["primID"]
@@ -313,17 +199,19 @@ class SyntheticCamera:
         depth = np.full((H, W), np.nan, np.float32)
         radiance = np.zeros((H, W, 3), np.float32)
         label = np.full((H, W), -1, np.int16)
+        centre_hit = np.zeros((H, W), bool)
         box = self._footprint(cam)
         if box is None:
-            return Trace(cam, alpha > 0, depth, radiance, label, alpha)
+            return Trace(cam, alpha > 0, depth, radiance, label, alpha, centre_hit)
         r0, r1, c0, c1 = box
         dirs, hit = self._cast(cam, None, None, box)
         ok, rad, zc, labels = self._shade(cam, dirs, hit)
         if not ok.any():
-            return Trace(cam, alpha > 0, depth, radiance, label, alpha)
+            return Trace(cam, alpha > 0, depth, radiance, label, alpha, centre_hit)
         shape = (r1 - r0, c1 - c0)
         sub = ok.reshape(shape)
         alpha[r0:r1, c0:c1] = sub
+        centre_hit[r0:r1, c0:c1] = sub
         depth[r0:r1, c0:c1][sub] = zc
         radiance[r0:r1, c0:c1][sub] = rad
         label[r0:r1, c0:c1][sub] = labels
@@ -368,7 +256,7 @@ class SyntheticCamera:
                 radiance[rr[miss], cc[miss]] = acc[miss] / 4.0
                 depth[rr[miss], cc[miss]] = near_z[miss]
                 label[rr[miss], cc[miss]] = near_label[miss]
-        return Trace(cam, alpha > 0, depth, radiance, label, alpha)
+        return Trace(cam, alpha > 0, depth, radiance, label, alpha, centre_hit)
 
     # ------------------------------------------------------------------ optics
 
@@ -393,7 +281,6 @@ class SyntheticCamera:
             return out
         coc_all = circle_of_confusion_px(self.config.camera, tr.depth[tr.mask])
         edges = _blur_bin_edges(float(coc_all.min()), float(coc_all.max()))
-        del coc_all
         # Work inside the specimen's box, grown by the widest blur it can spread.
         reach = int(np.ceil(3 * np.abs(edges).max() / 4.0)) + 3
         R0, R1, C0, C1 = _bbox(tr.mask, reach)
@@ -403,11 +290,16 @@ class SyntheticCamera:
         canvas = out[R0:R1, C0:C1]
         bins = np.full(mask.shape, -1, np.int32)
         rr, cc = np.nonzero(mask)
-        pix_bin = np.clip(np.searchsorted(edges, circle_of_confusion_px(
-            self.config.camera, tr.depth[R0:R1, C0:C1][rr, cc])) - 1, 0, len(edges) - 2)
+        # The box holds every specimen pixel, in the same (row-major) order: coc_all is their blur.
+        pix_bin = np.clip(np.searchsorted(edges, coc_all) - 1, 0, len(edges) - 2)
+        del coc_all
         bins[rr, cc] = pix_bin
-        order = np.argsort(pix_bin, kind="stable")
-        present, starts = np.unique(pix_bin[order], return_index=True)
+        # A stable sort has one answer: as 16-bit keys numpy gives it by radix sort; the runs of the
+        # sorted bins are what np.unique(..., return_index=True) returned.
+        order = np.argsort(pix_bin.astype(np.int16) if len(edges) < 2**15 else pix_bin, kind="stable")
+        ranked = pix_bin[order]
+        starts = np.r_[0, np.flatnonzero(ranked[1:] != ranked[:-1]) + 1]
+        present = ranked[starts]
         ends = np.r_[starts[1:], len(order)]
         H, W = mask.shape
         # Far to near: the circle of confusion grows with depth behind the focus.
@@ -437,12 +329,18 @@ class SyntheticCamera:
             else:
                 cover = lay.astype(np.float32)
             rgba = np.empty((r1 - r0, c1 - c0, 4), np.float32)
-            rgba[:, :, :3] = radiance[r0:r1, c0:c1] * cover[:, :, None]  # premultiplied already
-            rgba[:, :, 3] = cover * alpha[r0:r1, c0:c1]
+            # Channel by channel: numpy's inner loops then run along a row, not over 3 channels
+            # (a broadcast last axis of 3 is most of the compositing's time); the same products.
+            for ch in range(3):
+                np.multiply(radiance[r0:r1, c0:c1, ch], cover, out=rgba[:, :, ch])  # premultiplied already
+            np.multiply(cover, alpha[r0:r1, c0:c1], out=rgba[:, :, 3])
             rgba = _gaussian(rgba, sigma)
             region = canvas[r0:r1, c0:c1]
-            region *= 1.0 - rgba[:, :, 3:4]
-            region += rgba[:, :, :3]
+            behind = 1.0 - rgba[:, :, 3]
+            for ch in range(3):
+                plane = region[:, :, ch]
+                plane *= behind
+                plane += rgba[:, :, ch]
         return out
 
     # ------------------------------------------------------------------ sensor

@@ -40,7 +40,8 @@ WRITTEN_WHERE = {
     "raw images": "raw/<view>/<slice>.tif", "EDOF images": "edof/<view>.tif (+ .depth.png, .json)",
     "masks": "masks/<view>.png (+ .json)", "cut-outs": "cutouts/<view>.png (RGBA) + .jpg (black)",
     "ground-truth EDOF images": "ground_truth/edof/",
-    "ground-truth masks": "ground_truth/masks/", "ground-truth labels": "ground_truth/labels/", "depth maps": "ground_truth/depth/",
+    "ground-truth masks": "ground_truth/masks/", "ground-truth silhouettes": "ground_truth/silhouettes/",
+    "ground-truth labels": "ground_truth/labels/", "depth maps": "ground_truth/depth/",
     "meshes": "ground_truth/specimen.ply", "specimen record": "ground_truth/specimen.json",
 }
 
@@ -67,7 +68,7 @@ def _init_worker(config_dict: dict) -> None:
 
 def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path, x: float, y: float,
                             actual: dict[float, tuple[float, float, float]] | None = None) -> dict:
-    """All-in-focus image, mask and depth of one view; returns its cameras.json entry.
+    """All-in-focus image, masks and depth of one view; returns its cameras.json entry.
 
     ``actual`` maps each planned Z to the (x, y, z) the mechanics really reached
     (microstep rounding); the ground truth is rendered from there, since that is
@@ -80,10 +81,14 @@ def write_view_ground_truth(config: ScanConfig, sc: SyntheticCamera, root: Path,
     xr, yr, zr = actual.get(z_ref, (x, y, z_ref))
     gt = sc.all_in_focus(xr, yr, zr)
     write_image(paths.gt_edof(view), gt.image)
-    # Masks count every pixel the specimen touches, so sub-pixel tarsi are in them.
-    mask, depth, label = sc.coverage(gt.trace.camera, samples=2)
+    # Two truths from the render's own rays and a few more (SyntheticCamera.ground_truth): the mask a
+    # perfect masking stage writes (coverage >= 1/2), and the silhouette of every pixel the specimen
+    # touches (any of 2 x 2 rays), so that sub-pixel tarsi are in it, for the hull, poses and texture.
+    truth = sc.ground_truth(gt.trace, level=0.5)
+    depth, label = truth.depth, truth.label  # on the silhouette
     write_image(paths.gt_labels(view), np.where(label >= 0, label, 255).astype(np.uint8))
-    write_image(paths.gt_mask(view), (mask * 255).astype(np.uint8))
+    write_image(paths.gt_mask(view), (truth.mask * 255).astype(np.uint8))
+    write_image(paths.gt_silhouette(view), (truth.silhouette * 255).astype(np.uint8))
     paths.gt_depth(view).parent.mkdir(parents=True, exist_ok=True)
     np.save(paths.gt_depth(view), depth)
     slices = []
@@ -118,10 +123,13 @@ def _write_scene_truth(config: ScanConfig, sc: SyntheticCamera, paths: ProjectPa
         "frame": "specimen: pin along +Z through the rotation centre (origin)",
         "convention": "OpenCV/COLMAP: x right, y down, z forward; p_cam = R p_world + t; pixel centres at +0.5",
         "depth": "ground_truth/depth/<view>.npy: nearest camera z (mm) in each pixel at the reference slice, "
-                 "NaN on background",
-        "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers any part of the pixel (2x2 rays)",
+                 "NaN off the silhouette",
+        "masks": "ground_truth/masks/<view>.png: 255 where the specimen covers at least half of the pixel "
+                 "(up to 8x8 rays on the outline): what a perfect mask is",
+        "silhouettes": "ground_truth/silhouettes/<view>.png: 255 where the specimen covers any part of the pixel "
+                       "(any of 2x2 rays): a superset, for the visual hull, poses and texture",
         "labels": "ground_truth/labels/<view>.png: index into specimen.json labels of the nearest surface "
-                  "in each masked pixel, 255 elsewhere",
+                  "in each silhouette pixel, 255 elsewhere",
         "sensor": {"width_mm": config.camera.sensor_width_mm, "height_mm": config.camera.sensor_height_mm,
                    "focal_length_mm": config.camera.focal_length_mm,
                    "focus_distance_mm": config.camera.focus_distance_mm, "aperture_f": config.camera.aperture_f},
@@ -161,7 +169,8 @@ def _result(config: ScanConfig, paths: ProjectPaths, t0: float, processed: bool)
         written={"raw images": n, "EDOF images": total if processed and config.stacking.enabled else 0,
                  "masks": total if processed and config.masking.enabled else 0,
                  "cut-outs": total if processed and config.masking.enabled else 0,
-                 "ground-truth EDOF images": total, "ground-truth masks": total, "ground-truth labels": total,
+                 "ground-truth EDOF images": total, "ground-truth masks": total,
+                 "ground-truth silhouettes": total, "ground-truth labels": total,
                  "depth maps": total, "meshes": 1, "specimen record": 1},
     )
 
