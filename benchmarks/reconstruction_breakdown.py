@@ -17,7 +17,8 @@ project's frame is scored against the truth moved into it as ``scant evaluate`` 
 
 Photo-consistency carving (off by default) is a stage of its own with ``--set photo_carve.rounds=4``.
 ``--keep DIR`` also saves the field after free-space carving, and ``--from-field DIR/project-carve-field.npz``
-starts there, so later stages' options are tried without the hull and carving again.
+starts there, so later stages' options are tried without the hull and carving again;
+``--from-mesh DIR/project-cleanup.npz`` starts at the photo step with a kept clean-up mesh.
 """
 
 from __future__ import annotations
@@ -45,7 +46,9 @@ def _views(paths, which: str):
     views = []
     for name, cam in true_cams.items():
         image = paths.gt_edof(name) if which == "truth" else paths.edof_image(name)
-        mask = paths.gt_mask(name) if which == "truth" else paths.mask(name)
+        # As reconstruct/model.py reads them: the mask's own silhouette where the pipeline wrote one.
+        mask = (paths.gt_silhouette(name) if which == "truth" else
+                paths.mask_silhouette(name) if paths.mask_silhouette(name).is_file() else paths.mask(name))
         views.append(_ViewInput(name, cam, image, mask))
     masks = [read_mask(v.mask, v.camera) for v in views]
     images = [read_rgb(v.image, v.camera) for v in views]
@@ -89,7 +92,7 @@ def _score(verts, faces, truth, labels, names, info, samples: int) -> dict:
 
 
 def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep: Path | None = None,
-              from_field: Path | None = None) -> dict:
+              from_field: Path | None = None, from_mesh: Path | None = None) -> dict:
     """Geometry of one input kind with the mesh scored after each stage."""
     import cv2
     import numpy as np
@@ -126,14 +129,27 @@ def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep:
               f"vol {100 * (s['volume'] or float('nan')):+.1f} %  {s['connected']}/{s['appendages']}  "
               f"{s['faces']} faces  {out['seconds'][stage]} s", flush=True)
 
-    if from_field is not None:  # a field --keep saved after free-space carving: the later stages only
+    peel_on = opt.photo_carve is not None and opt.photo_carve.rounds
+    hull_inside = None
+    if from_mesh is not None:  # a clean-up mesh --keep saved: the photo step and final clean-up only
+        z = np.load(from_mesh)
+        hf = None
+    elif from_field is not None:  # a field --keep saved after free-space carving: the later stages only
         z = np.load(from_field)
         hf = HullField(z["values"], z["origin"], float(z["voxel_mm"]), z["bounds"], {}, {})
+        if peel_on and opt.photo_carve.peel_skins:  # the hull again (same options, same grid), for peel_skins
+            hull = hull_field_from([Silhouette(c, m, opt.hull.dilate_px) for c, m in zip(cameras, masks)], opt.hull)
+            if hull.values.shape != hf.values.shape or not np.allclose(hull.origin, hf.origin):
+                raise SystemExit(f"{from_field}: not on this project's hull grid")
+            hull_inside = hull.values < 0
+            del hull
     else:
         t = time.perf_counter()
         hf = hull_field_from([Silhouette(c, m, opt.hull.dilate_px) for c, m in zip(cameras, masks)], opt.hull)
         record("hull", *field_to_mesh(hf), t)
-    if opt.carve is not None and from_field is None:
+        if peel_on and opt.photo_carve.peel_skins:
+            hull_inside = hf.values < 0
+    if opt.carve is not None and from_field is None and hf is not None:
         t = time.perf_counter()
         carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], opt.carve)
         hf = carved.field
@@ -142,16 +158,21 @@ def breakdown(root: Path, which: str, samples: int = 20_000, options=None, keep:
         if keep is not None:
             np.savez(keep / f"{which}-carve-field.npz", values=hf.values, origin=hf.origin, voxel_mm=hf.voxel_mm,
                      bounds=hf.bounds)
-    if opt.photo_carve is not None and opt.photo_carve.rounds:
+    if peel_on and hf is not None:
         t = time.perf_counter()
-        pc = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], opt.photo_carve)
+        pc = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cameras, greys, masks)], opt.photo_carve,
+                         hull_inside)
+        hull_inside = None
         hf = pc.field
         out["photo_carve"] = pc.rounds
         record("photo_carve", *field_to_mesh(hf), t)
-    t = time.perf_counter()
-    clean = clean_mesh(*field_to_mesh(hf), opt.cleanup)
-    record("cleanup", clean.vertices, clean.faces, t)
-    verts, faces = clean.vertices, clean.faces
+    if hf is not None:
+        t = time.perf_counter()
+        clean = clean_mesh(*field_to_mesh(hf), opt.cleanup)
+        record("cleanup", clean.vertices, clean.faces, t)
+        verts, faces = clean.vertices, clean.faces
+    else:
+        verts, faces = z["vertices"], z["faces"]
     if opt.photo is not None:
         t = time.perf_counter()
         pviews = [PhotoView(c, g, cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
@@ -175,6 +196,8 @@ def main(argv=None) -> int:
                     "after free-space carving (<input>-carve-field.npz)")
     ap.add_argument("--from-field", type=Path, help="start from a field --keep saved (<input>-carve-field.npz): "
                     "skips the hull and free-space carving")
+    ap.add_argument("--from-mesh", type=Path, help="start from a clean-up mesh --keep saved (<input>-cleanup.npz): "
+                    "the photo step and final clean-up only")
     ap.add_argument("--set", action="append", default=[], metavar="STEP.FIELD=VALUE",
                     help="an option other than the project's, e.g. carve.max_angle_deg=50 (repeatable)")
     args = ap.parse_args(argv)
@@ -191,13 +214,16 @@ def main(argv=None) -> int:
             target = getattr(options, step)
             if not hasattr(target, name):
                 ap.error(f"--set {item}: {step} has no option {name!r}")
-            setattr(target, name, type(getattr(target, name))(value) if getattr(target, name) is not None
-                    else float(value))
+            current = getattr(target, name)
+            if isinstance(current, bool):
+                value = value.lower() not in ("0", "false", "no", "off")
+            setattr(target, name, type(current)(value) if current is not None else float(value))
     results = []
     for which in args.inputs.split(","):
         if which not in ("project", "true-cameras", "truth"):
             ap.error(f"--inputs: {which!r} is not project, true-cameras or truth")
-        results.append(breakdown(args.project, which, args.samples, options, args.keep, args.from_field))
+        results.append(breakdown(args.project, which, args.samples, options, args.keep, args.from_field,
+                                 args.from_mesh))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

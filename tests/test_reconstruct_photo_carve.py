@@ -39,3 +39,35 @@ def test_photo_carving_is_off_by_default_and_leaves_the_field_alone(cup_views):
     hf = hull_field(cams, masks, HullOptions(resolution=32))
     out = photo_carve(hf, [CarveView(c, g, m) for c, g, m in zip(cams, greys, masks)])
     assert out.carved == 0 and np.array_equal(out.field.values, hf.values)
+
+
+def test_a_skin_over_a_carved_hollow_is_peeled_only_when_the_hull_is_known(cup_views):
+    """Free-space carving can hollow a concavity and leave a skin of a few voxels over it (the
+    mouth refilled as a narrow channel). Thinner than ``min_depth_voxels``, the skin is never
+    peeled by the thickness rule alone; given the hull, the carved hollow behind it counts as depth."""
+    cup, cams, greys, masks = cup_views
+    hf = hull_field(cams, masks, HullOptions(resolution=64))
+    inside = hf.values < 0
+    centres = hf.centres(np.argwhere(inside))
+    r = np.hypot(centres[:, 0], centres[:, 1])
+    vox = hf.voxel_mm
+    top = centres[:, 2].max()  # the hull's top layer, the block's top at z = 4
+    # The pocket (radius 3, floor at z = 1.5) hollowed out under a 3-voxel skin.
+    hollow = (r < 2.7) & (centres[:, 2] > 1.5 + vox) & (centres[:, 2] < top - 2.5 * vox)
+    skin = (r < 2.4) & (centres[:, 2] >= top - 2.5 * vox)
+    assert hollow.sum() > 500 and skin.sum() > 100
+    values = hf.values.copy()
+    g = np.argwhere(inside)[hollow]
+    values[g[:, 0], g[:, 1], g[:, 2]] = vox
+    carved = type(hf)(values, hf.origin, vox, hf.bounds, dict(hf.timings), dict(hf.cells))
+    views = [CarveView(c, gr, m) for c, gr, m in zip(cams, greys, masks)]
+    with_hull = photo_carve(carved, views, PhotoCarveOptions(rounds=2), hull_inside=inside)
+    without = photo_carve(carved, views, PhotoCarveOptions(rounds=2))
+    gone_with = (with_hull.field.values >= 0)[inside]
+    gone_without = (without.field.values >= 0)[inside]
+    assert gone_without[skin].mean() < 0.05, gone_without[skin].mean()
+    assert gone_with[skin].mean() > 0.3, gone_with[skin].mean()
+    # Nothing of the block is cut either way: the freed cells other than the hollow are not matter.
+    freed = gone_with & ~hollow
+    assert freed.sum() > 50 and cup.contains(centres[freed]).mean() < 0.02, (freed.sum(),
+                                                                             cup.contains(centres[freed]).mean())

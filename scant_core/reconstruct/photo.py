@@ -39,6 +39,10 @@ class PhotoOptions:
     patch: int = 5  # patch side in samples
     patch_px: float = 1.5  # sample spacing in the reference view, pixels
     views_per_vertex: int = 4  # reference + up to 3 others (measured: 3-5 score alike, fewer is faster)
+    # A depth scores the mean NCC of the best ``best_of`` other views with the reference (0: all of
+    # them). In a narrow gap (under a wing) some of the views that see the fat surface do not see the
+    # floor behind it, and their mismatch would veto the others' agreement.
+    best_of: int = 0
     min_cos: float = 0.3  # views more oblique than this do not vote
     min_ncc: float = 0.5  # best mean NCC a depth needs to count
     min_margin: float = 0.15  # ... and how far it must stand above the score at the current surface
@@ -112,6 +116,16 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     den = np.sqrt((a * a).sum(-1) * (b * b).sum(-1))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 1e-8, (a * b).sum(-1) / den, np.nan)
+
+
+def _combine(scores: np.ndarray, best_of: int = 0) -> np.ndarray:
+    """(n, others, depths) NCC to (n, depths): the mean over the views that saw a textured patch, or
+    over the best ``best_of`` of them at each depth; -1 where none did."""
+    if best_of and scores.shape[1] > best_of:
+        top = -np.sort(np.where(np.isnan(scores), np.inf, -scores), axis=1)[:, :best_of]  # NaN last
+        scores = np.where(np.isinf(top), np.nan, top)
+    n_ok = np.sum(~np.isnan(scores), axis=1)
+    return np.where(n_ok > 0, np.nansum(scores, axis=1) / np.maximum(n_ok, 1), -1.0)
 
 
 def _smooth_field(values: np.ndarray, weights: np.ndarray, neighbours, iterations: int) -> np.ndarray:
@@ -190,9 +204,7 @@ def refine_surface(vertices: np.ndarray, faces: np.ndarray, views: Sequence[Phot
                     u, v, _ = _project(views[j].camera, pts[sel])
                     samples[sel, k] = sample_bilinear(views[j].grey, u.ravel(), v.ravel()).reshape(u.shape)
             scores = _ncc(samples[:, :1], samples[:, 1:])  # (n, K-1, depths)
-            # Mean over the views that saw a textured patch; -1 where none did.
-            n_ok = np.sum(~np.isnan(scores), axis=1)
-            score = np.where(n_ok > 0, np.nansum(scores, axis=1) / np.maximum(n_ok, 1), -1.0)
+            score = _combine(scores, opt.best_of)
             j_best = np.argmax(score, axis=1)
             s_best = score[np.arange(len(idx)), j_best]
             j_zero = int(np.argmin(np.abs(depths)))

@@ -18,6 +18,10 @@ space carving (Kutulakos and Seitz), surface voxels are tested and peeled, a lay
 
 Thin parts are safe: a voxel is only removed where the matter behind it along the normal is at
 least ``min_depth_voxels`` thick (a tarsus is 2-3 voxels), so legs and antennae stay connected.
+Given the visual hull (``hull``), space free-space carving opened inside it counts as depth too
+(``peel_skins``): free-space carving often hollows the wedge under a wing but leaves a skin of a few
+voxels over the hollow (its mouth refilled as a narrow channel), which the thickness rule alone
+would never let go. A leg has the outside of the hull behind it, never carved space, so it stays.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ class PhotoCarveOptions:
     peak_steps: int = 2
     noise_sigmas: float = 4.0  # a reference patch needs a grey standard deviation of this many noise sigmas
     min_depth_voxels: int = 4  # matter behind the voxel along the normal, voxels, for it to be removable
+    peel_skins: bool = True  # with the hull given: carved space inside it counts as matter for that depth
     consensus: float = 0.3  # share of the tested surface voxels within 2 cells that must want to go too; 0: off
     close_voxels: int = 2  # freed channels narrower than about twice this are refilled (carve.py); 0: off
     chunk: int = 8192
@@ -140,11 +145,13 @@ def _scores(views, pts, normals, order, chosen_cos, depths, spacing, opt, min_sd
     return score, ref_sd > min_sd
 
 
-def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | None = None) -> CarveResult:
+def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | None = None,
+                hull_inside: np.ndarray | None = None) -> CarveResult:
     """Peel surface voxels the views disagree on where a deeper surface agrees (module docstring).
 
     ``views``: objects with ``camera``, ``grey`` (float 0..1, the camera's resolution) and ``mask``
-    (carve.CarveView)."""
+    (carve.CarveView). ``hull_inside``: the visual hull's cells (``values < 0`` before free-space
+    carving, the field's shape), for ``peel_skins``."""
     from scipy import ndimage
 
     opt = options or PhotoCarveOptions()
@@ -173,12 +180,16 @@ def photo_carve(hf: HullField, views: Sequence, options: PhotoCarveOptions | Non
         grad = np.stack(np.gradient(smooth), -1)[surf[:, 0], surf[:, 1], surf[:, 2]]
         normals = -grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-9)
         surf_pts = hf.centres(surf + lo)
-        # Matter behind the voxel along the inward normal: thin parts are never peeled.
+        # Matter behind the voxel along the inward normal: thin parts are never peeled. With the
+        # hull, space carved out of it counts too: a skin over a carved hollow may go.
+        depth_ok = sub
+        if opt.peel_skins and hull_inside is not None:
+            depth_ok = sub | hull_inside[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         thick = np.ones(len(surf), bool)
         for k in range(1, opt.min_depth_voxels + 1):
             q = np.rint(surf - normals * k).astype(np.int64)
             q = np.clip(q, 0, np.array(sub.shape) - 1)
-            thick &= sub[q[:, 0], q[:, 1], q[:, 2]]
+            thick &= depth_ok[q[:, 0], q[:, 1], q[:, 2]]
         cand = np.flatnonzero(thick)
         cos = _visibility(views, surf_pts[cand], normals[cand], hf.centres(shell + lo), voxel, opt)
         order = np.argsort(-cos, axis=1)[:, :opt.views_per_voxel]
