@@ -25,6 +25,7 @@ from scipy import ndimage
 from .autorig_voxels import (Branch, breakpoints, components, deepest_narrowing, extend_over_gaps,
                              knee_along_tibia, opening, plate_voxels, smooth_path, trace_limbs, tube_owner,
                              voxelise)
+from .autorig_surfaces import reassign_by_nearest_surface
 from .rig import Bone
 
 LEG_SEGMENTS = ("femur", "tibia", "tarsus")
@@ -100,6 +101,12 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
     ``pitch_mm``: the voxel size (default: the mesh's longest extent / 280). ``body_fraction``: the
     ball that defines the body, as a fraction of the body's thickest radius (thin parts are those it
     cannot enter)."""
+    return assign_parts(trace_skeleton(vertices, faces, pitch_mm, body_fraction), vertices, faces)
+
+
+def trace_skeleton(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = None,
+                   body_fraction: float = 0.3) -> "Skeleton":
+    """The first stage of :func:`auto_rig`: voxels, body frame, limbs and bones (no face labelled)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     if len(v) < 4 or len(f) < 4:
@@ -294,6 +301,45 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
                               parent if k == 0 else f"{b.name}_{segs[k - 1]}"))
 
     extrapolated = _complete_tips_by_symmetry(bones)
+    sk = Skeleton(solid=solid, origin=origin, h=h, r_body=r_body, body_voxels=bv, tb=tb, centre=centre,
+                  forward=forward, dorsal=dorsal, left=left, neck_t=neck_t, waist_t=waist_t, bones=bones,
+                  branches=branches, seg_radius=seg_radius, extrapolated=extrapolated)
+    return sk
+
+
+@dataclass
+class Skeleton:
+    """What the first stage of :func:`auto_rig` found (voxels, body frame, bones), before any face is
+    given a part: :func:`assign_parts` does that."""
+
+    solid: np.ndarray
+    origin: np.ndarray
+    h: float
+    r_body: float
+    body_voxels: np.ndarray  # (B, 3) voxel indices of the body
+    tb: np.ndarray  # (B,) the body voxels along the axis (mm from centre, head positive)
+    centre: np.ndarray
+    forward: np.ndarray
+    dorsal: np.ndarray
+    left: np.ndarray
+    neck_t: float
+    waist_t: float
+    bones: list[Bone]
+    branches: list[Branch]
+    seg_radius: dict[str, float]
+    extrapolated: list[str]
+
+    def mm(self, ijk):
+        return self.origin + np.asarray(ijk, float) * self.h
+
+
+def assign_parts(sk: Skeleton, vertices: np.ndarray, faces: np.ndarray) -> AutoRig:
+    """Every face's part and every vertex's bone for the bones of ``sk``."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    solid, origin, h, r_body, bv, tb = sk.solid, sk.origin, sk.h, sk.r_body, sk.body_voxels, sk.tb
+    centre, forward, dorsal, left, neck_t, waist_t = sk.centre, sk.forward, sk.dorsal, sk.left, sk.neck_t, sk.waist_t
+    bones, branches, seg_radius, extrapolated = sk.bones, sk.branches, sk.seg_radius, sk.extrapolated
+    mm = sk.mm
 
     # Every voxel's part: body by the neck and waist planes, branches by their nearest segment.
     part_names = list(BODY)
@@ -371,9 +417,21 @@ def auto_rig(vertices: np.ndarray, faces: np.ndarray, pitch_mm: float | None = N
         _, k = near_tree.query((p - origin) / h)
         return vox_part[tuple(labelled[k].T)]
 
-    face_part = lookup(v[f].mean(axis=1))
+    face_part, vertex_part = lookup(v[f].mean(axis=1)), lookup(v)
+    # Then each face and vertex to the part whose estimated true surface is nearest (limb tubes of
+    # their faces' radius, the body's cross-section ellipses away from the fins, the wings' height
+    # fields): a fin the reconstruction spans between a femur and the abdomen, or below the wings,
+    # is solid to the voxels above, and its faces had taken the body's part.
+    body_mask = np.zeros(solid.shape, bool)
+    body_mask[tuple(bv.T)] = True
+    edge = np.argwhere(body_mask & ~ndimage.binary_erosion(body_mask))
+    face_part, vertex_part = reassign_by_nearest_surface(
+        [v[f].mean(axis=1), v], [face_part, vertex_part], part_names=part_names,
+        limb_bones=[bn for bn in bones if bn.name in seg_radius], body_edge=mm(edge),
+        plates=[mm(b.voxels) for b in branches if b.kind == "plate"], centre=centre, forward=forward, left=left,
+        dorsal=dorsal, neck_t=neck_t, waist_t=waist_t, h=h, r_body=r_body)
     bone_index = {bn.name: i for i, bn in enumerate(bones)}
-    vertex_bone = np.array([bone_index[part_bone[part_names[p]]] for p in lookup(v)], np.int64)
+    vertex_bone = np.array([bone_index[part_bone[part_names[p]]] for p in vertex_part], np.int64)
     axis = {"origin": centre, "forward": forward, "dorsal": dorsal, "left": left,
             "length_mm": float(tb.max() - tb.min())}
     return AutoRig(bones, part_names, face_part.astype(np.int64), vertex_bone, part_bone, axis, branches, h,
