@@ -222,8 +222,12 @@ def mask_task(root: str, view: str, stacked: dict | None = None, force: bool = F
 
         return _digest([], cfg.masking.model_dump(mode="json"), images=[mask_source(paths, view)])
 
-    return _run(root, f"mask:{view}", inputs, lambda: mask_view(paths.root, cfg, view),
-                lambda: [paths.relative(paths.mask(view)), paths.relative(paths.cutout_png(view))], force, run_id)
+    def outputs():
+        # The silhouette where masking wrote one (the hull and poses read it): deleted, the task redoes.
+        grown = paths.mask_silhouette(view)
+        return [paths.relative(p) for p in (paths.mask(view), paths.cutout_png(view), grown) if p is not grown or p.is_file()]
+
+    return _run(root, f"mask:{view}", inputs, lambda: mask_view(paths.root, cfg, view), outputs, force, run_id)
 
 
 def metadata_task(root: str, view: str, masked: dict | None = None, force: bool = False, run_id: str = "") -> dict:

@@ -91,6 +91,17 @@ def test_batch_matches_process_and_a_second_run_does_nothing(raw_projects, tmp_p
     assert scant(args) == 0
     third = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert third["done"] == 4 + 4 and third["skipped"] == 28
+    # The mask's silhouette (what the hull and poses read) is one of the mask task's outputs: deleted,
+    # that view's mask is redone and written again, the same pixels.
+    b0 = ProjectPaths(batch[0])
+    view = sorted(p.stem for p in b0.edof_images())[0]
+    grown = b0.mask_silhouette(view)
+    before = read_image(grown)
+    grown.unlink()
+    assert scant(args) == 0
+    fourth = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # The mask task and the tags of the cut-out it rewrote; nothing else.
+    assert fourth["done"] == 2 and fourth["skipped"] == 34 and np.array_equal(read_image(grown), before)
 
 
 def test_killed_batch_resumes_and_does_every_view_once(raw_projects, tmp_path):
