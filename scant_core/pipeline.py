@@ -52,6 +52,9 @@ def stack_view(root: Path, config: ScanConfig, view: str, records: list[dict] | 
     write_image(paths.edof_image(view), result.edof)
     write_image(paths.depth_map(view), result.depth)
     rec = result.record()
+    for s in rec["slices"]:  # relative to the project, as the manifest names them: the folder can move
+        src = paths.root / files[s["index"]]
+        s["source"] = paths.relative(src) if src.is_relative_to(paths.root) else str(src)
     rec["view"] = view
     rec["slices_z_mm"] = [parse_slice_name(f.name) for f in files]
     write_json(paths.edof_record(view), rec)

@@ -75,6 +75,10 @@ def test_batch_matches_process_and_a_second_run_does_nothing(raw_projects, tmp_p
     for b, s in zip(map(ProjectPaths, batch), map(ProjectPaths, single)):
         for view in sorted(p.stem for p in s.edof_images()):
             assert np.array_equal(read_image(b.mask(view)), read_image(s.mask(view)))
+            # The stack record names its slices relative to the project (the folder can be moved).
+            slices = json.loads(b.edof_record(view).read_text())["slices"]
+            assert slices and all(not Path(x["source"]).is_absolute() and (b.root / x["source"]).is_file()
+                                  for x in slices)
             # The same pixels and the same camera metadata: the very same bytes.
             for f in (ProjectPaths.edof_image, ProjectPaths.cutout_png, ProjectPaths.cutout_jpg):
                 assert f(b, view).read_bytes() == f(s, view).read_bytes(), f(b, view)
