@@ -237,6 +237,13 @@ def test_animate_operators_poll_key_render_in_the_background_and_export(rigged, 
         assert animate.video_frame_count(mp4) == 3
         with Image.open(mp4.with_suffix(".gif")) as im:
             assert im.n_frames == 3 and im.size == (48, 32)
+            # The GIF lasts what the video does, to the hundredth of a second GIF delays are counted in.
+            delays = []
+            for k in range(im.n_frames):
+                im.seek(k)
+                delays.append(im.info["duration"])
+            fps = scene.render.fps / scene.render.fps_base
+            assert abs(sum(delays) - 3 * 1000 / fps) <= 5, (delays, fps)
         assert {o.name for o in bpy.data.objects} == objects_before  # camera and lights only in the copy
         assert (scene.frame_start, scene.frame_end) == (1, 7)
         glb = tmp_path / "walk.glb"

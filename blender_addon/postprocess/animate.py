@@ -324,14 +324,21 @@ def encode_mp4(frames: list[Path], out: Path, fps: float) -> Path:
 
 
 def write_gif(frames: list[Path], out: Path, fps: float) -> Path:
-    """PNG frames -> a looping GIF (Pillow), one frame per rendered frame."""
+    """PNG frames -> a looping GIF (Pillow), one frame per rendered frame.
+
+    GIF stores delays in hundredths of a second, so 24 fps (41.7 ms) cannot be one delay: each
+    frame gets the whole hundredths that keep the running time on the video's (40, 40, 50, ...),
+    so the loop lasts what the video does. Browsers treat delays under 20 ms as 100 ms, hence the
+    floor (above 50 fps the GIF runs slower than the video)."""
     from PIL import Image
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     ims = [Image.open(p).convert("RGB") for p in frames]
-    ims[0].save(out, save_all=True, append_images=ims[1:], duration=int(round(1000 / fps)), loop=0,
-                disposal=1)
+    ticks = [round(i * 100 / fps) for i in range(len(ims) + 1)]
+    delays = [max(10 * (b - a), 20) for a, b in zip(ticks, ticks[1:])]
+    ims[0].save(out, save_all=True, append_images=ims[1:], duration=delays if len(ims) > 1 else delays[0],
+                loop=0, disposal=1)
     for im in ims:
         im.close()
     return out
