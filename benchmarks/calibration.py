@@ -20,6 +20,7 @@ mesh F-score at 0.5 % of the length, volume, legs and antennae in one piece).
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import time
@@ -108,28 +109,31 @@ def main() -> None:
     cal = calibrate_project(board)
     t_cal = time.perf_counter() - t
     board_eval = evaluate_project(board)["calibration"]
-    rows = [run_variant(specimen, "ideal gimbal (anchor)", None, False),
-            run_variant(specimen, "self-calibrated", None, True),
-            run_variant(specimen, "calibrated (board)", cal, False),
-            run_variant(specimen, "calibrated + self-calibrated", cal, True)]
     print(f"board: {cal.views} views, {cal.slices} captures, {cal.corners} corners, {cal.reprojection_px:.3f} px RMS, "
           f"{t_cal:.0f} s; focal {board_eval['focal_error_pct']:+.2f} %, principal point "
           f"{board_eval['principal_point_error_px']:.1f} px, X axis {board_eval['x_axis_error_deg']:.3f} deg, "
-          f"Y axis {board_eval['y_axis_error_deg']:.3f} deg, rail {board_eval['rail_error_deg']:.3f} deg")
+          f"Y axis {board_eval['y_axis_error_deg']:.3f} deg, rail {board_eval['rail_error_deg']:.3f} deg", flush=True)
     print()
     print("| poses | centre error max (%) | vs anchor | rotation error max (deg) | F at 0.5 % | volume | "
           "legs, antennae whole | reprojection | poses s | all s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    anchor = rows[0]["eval"]["cameras"]["centre_error_pct_max"]
-    for r in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
+    # The anchor first: each row is printed (and saved beside the scans) as it is done, so a run cut
+    # short keeps what it finished.
+    variants = [("ideal gimbal (anchor)", None, False), ("self-calibrated", None, True),
+                ("calibrated (board)", cal, False), ("calibrated + self-calibrated", cal, True)]
+    anchor = None
+    for name, calibration, self_cal in variants:
+        r = run_variant(specimen, name, calibration, self_cal)
+        (work / f"row-{name.split(' ')[0]}{'-self' if self_cal and calibration else ''}.json").write_text(
+            json.dumps(r, default=str, indent=1))
         c, m = r["eval"]["cameras"], r["eval"].get("mesh", {})
+        anchor = anchor or c["centre_error_pct_max"]
         apps = m.get("appendages") or {}
         whole = sum(a["connected"] for a in apps.values())
         print(f"| {r['name']} | {c['centre_error_pct_max']:.3f} | {c['centre_error_pct_max'] / anchor:.2f}x | "
               f"{c['rotation_error_deg_max']:.3f} | {m.get('f_score', float('nan')):.3f} | "
               f"{m.get('volume_error', float('nan')):+.1%} | {whole} of {len(apps)} | {r['note']} | "
-              f"{r['poses_s']:.0f} | {r['s']:.0f} |")
-
+              f"{r['poses_s']:.0f} | {r['s']:.0f} |", flush=True)
 
 if __name__ == "__main__":
     import bpy  # noqa: F401  (before pymeshlab and pycolmap: platform-notes)

@@ -152,8 +152,10 @@ def test_the_export_writes_the_image_list_and_the_masks_under_colmaps_names(proj
     assert names == sorted((p.name for p in paths.edof_images()), key=str.encode) and len(names) == 24
     masks = paths.colmap_dir / COLMAP_MASKS
     assert sorted(p.name for p in masks.iterdir()) == sorted(f"{n}.png" for n in names)
-    for n in names:  # COLMAP looks for <image name>.png; the bytes are scant's mask
-        assert (masks / f"{n}.png").read_bytes() == paths.mask(Path(n).stem).read_bytes()
+    for n in names:  # COLMAP looks for <image name>.png; the bytes are the mask's silhouette (the superset
+        # the hull and the poses read, as cameras.json lists it), which masking writes beside the mask.
+        grown = paths.mask_silhouette(Path(n).stem)
+        assert grown.is_file() and (masks / f"{n}.png").read_bytes() == grown.read_bytes()
 
 
 def _colmap(*args: str, cwd: Path) -> None:
