@@ -313,14 +313,20 @@ def evaluate_project(root, tau_fraction: float = 0.005) -> dict:
             frame = out["cameras"]["truth_to_estimate"]
             v = v @ np.array(frame["R"]).T + np.array(frame["t"])
         truth = trimesh.Trimesh(v, f, process=False)
-        pred = trimesh.load(model, process=False, force="mesh")
-        pred = trimesh.Trimesh(pred.vertices, pred.faces, process=True)  # merge the UV-seam copies
+        loaded = trimesh.load(model, process=False, force="mesh")
+        merged = trimesh.Trimesh(loaded.vertices, loaded.faces, process=True)  # copies at one position joined
+        # Closed as written? The clean-up splits a vertex where two sheets of the surface touch (a
+        # pinch); merging those copies back makes edges with four faces, and a closed, consistently
+        # oriented model was scored open (no volume). Connectivity stays the merged mesh's.
+        pred = trimesh.Trimesh(loaded.vertices, loaded.faces, process=False)
+        if not (pred.is_watertight and pred.is_winding_consistent):
+            pred = merged
         info = json.loads(paths.gt_specimen.read_text())
         length = float(info.get("length_mm") or truth.extents.max())
         out["mesh"] = mesh_scores(pred, truth, tau_fraction * length, truth_labels=labels, label_names=names)
         out["mesh"]["specimen_length_mm"] = length
         out["mesh"]["watertight"] = bool(pred.is_watertight)
-        apps = appendage_scores(pred, v, f, labels, names, out["mesh"]["tau_mm"], info.get("joints"))
+        apps = appendage_scores(merged, v, f, labels, names, out["mesh"]["tau_mm"], info.get("joints"))
         out["mesh"]["appendages"] = apps
         out["mesh"]["appendages_connected"] = all(a["connected"] for a in apps.values()) if apps else None
         if info.get("kind") == "gauge_blocks":

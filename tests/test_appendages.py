@@ -76,3 +76,20 @@ def test_cleanup_removes_the_floating_pin_fragment_and_keeps_the_legs(scene):
     off = clean_mesh(model.vertices, model.faces, CleanupOptions(taubin_steps=0, target_faces=0,
                                                                  pin_fragment_radius_mm=0))
     assert len(trimesh.Trimesh(off.vertices, off.faces).split(only_watertight=False)) == 3
+
+
+def test_clean_up_mends_a_patch_whose_faces_run_against_their_neighbours():
+    # A closed sphere with the fan round one vertex flipped: each edge of the fan's rim is then
+    # traversed twice the same way (what a hole filled across a self-touching rim left on the demo).
+    from scant_core.reconstruct.cleanup import _misoriented
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=2.0)
+    f = np.array(s.faces)
+    fan = np.flatnonzero((f == 0).any(axis=1))
+    f[fan] = f[fan][:, ::-1]
+    assert _misoriented(f).sum() >= len(fan) and not trimesh.Trimesh(s.vertices, f, process=False).is_winding_consistent
+    c = clean_mesh(s.vertices, f, CleanupOptions(taubin_steps=0, target_faces=0, pin_fragment_radius_mm=0))
+    out = trimesh.Trimesh(c.vertices, c.faces, process=False)
+    assert c.watertight and out.is_winding_consistent and not _misoriented(c.faces).any()
+    assert out.volume == pytest.approx(s.volume, rel=0.005)  # the patch replaced, outward facing
+    assert any(st["step"].startswith("remove misoriented patches") for st in c.steps)

@@ -82,9 +82,29 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
     repaired = False
     for attempt in range(6):
         topo = ms.get_topological_measures()
+        twisted = _misoriented(ms.current_mesh().face_matrix())
         if topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0 \
-                and topo["boundary_edges"] == 0:
+                and topo["boundary_edges"] == 0 and not twisted.any():
             break
+        if twisted.any():
+            # A patch whose faces run against their neighbours (a hole filled across a rim that
+            # touched itself): no flip orients it, so it goes with a ring round it and the hole is
+            # closed again below. On the demo: 74 faces at 12 spots, and the model's winding was
+            # inconsistent (trimesh's is_volume false).
+            m = ms.current_mesh()
+            v_, f_ = m.vertex_matrix(), m.face_matrix()
+            ring = np.zeros(len(v_), bool)
+            ring[f_[twisted].ravel()] = True
+            drop = ring[f_].any(axis=1)
+            ms.clear()
+            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v_, face_matrix=f_[~drop]))
+            steps.append({"step": f"remove misoriented patches ({attempt + 1})", "faces_before": len(f_),
+                          "faces_after": int((~drop).sum())})
+            step(f"remove unreferenced vertices ({attempt + 1})", ms.meshing_remove_unreferenced_vertices)
+            step(f"close holes ({attempt + 1})", ms.meshing_close_holes, maxholesize=opt.max_hole_edges,
+                 newfaceselected=False, selfintersection=False)
+            repaired = True
+            continue
         if attempt and topo["boundary_edges"]:
             ms.compute_selection_from_mesh_border()
             ms.apply_selection_dilatation()
@@ -119,6 +139,19 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
         f = f[:, ::-1].copy()
         tm = trimesh.Trimesh(v, f, process=False)
     return CleanupResult(v, f, steps, bool(tm.is_watertight), time.perf_counter() - t0)
+
+
+def _misoriented(f: np.ndarray) -> np.ndarray:
+    """Faces that traverse an edge in the same direction as another face does (a consistently
+    oriented closed surface traverses each edge once each way)."""
+    f = np.asarray(f, np.int64)
+    if not len(f):
+        return np.zeros(0, bool)
+    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = d[:, 0] * (int(f.max()) + 1) + d[:, 1]
+    _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
+    twice = count[inv] > 1
+    return twice.reshape(3, -1).any(axis=0)
 
 
 def _not_pin_fragments(v: np.ndarray, f: np.ndarray, radius_mm: float, fraction: float) -> np.ndarray:
