@@ -57,6 +57,7 @@ class ReconstructOptions:
         return cls(hull=HullOptions(resolution=rc.resolution, dilate_px=rc.mask_dilate_px),
                    carve=CarveOptions() if rc.free_space_carving else None,
                    photo=PhotoOptions(rounds=rc.photo_rounds) if rc.photo_rounds else None,
+                   photo_carve=PhotoCarveOptions(rounds=rc.photo_carve_rounds),
                    cleanup=CleanupOptions(target_faces=rc.faces), texture_px=rc.texture_px,
                    working_downsample=getattr(rc, "working_downsample", "auto"))
 
