@@ -71,3 +71,13 @@ def test_a_skin_over_a_carved_hollow_is_peeled_only_when_the_hull_is_known(cup_v
     freed = gone_with & ~hollow
     assert freed.sum() > 50 and cup.contains(centres[freed]).mean() < 0.02, (freed.sum(),
                                                                              cup.contains(centres[freed]).mean())
+
+
+def test_scan_yaml_turns_photo_carving_on():
+    from scant_core.config import ScanConfig
+    from scant_core.reconstruct.model import ReconstructOptions
+
+    cfg = ScanConfig()
+    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 0  # off by default
+    cfg.reconstruction.photo_carve_rounds = 4
+    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 4
