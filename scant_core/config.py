@@ -189,6 +189,9 @@ class ScanRanges(_Model):
     z: LinearRange = LinearRange(min_mm=-64.0, max_mm=-36.0, step_mm=2.8)
     settle_s: Annotated[float, Field(ge=0, le=60)] = Field(
         0.5, description="Wait after each move before the capture, for the gimbal's vibration to die down.")
+    stagger_y: bool = Field(
+        False, description="Turn each X row's yaws on by a share of the Y step (row k of n by k/n steps): "
+        "three rows of eight yaws then look from 24 directions round the specimen instead of 8.")
 
 
 # --------------------------------------------------------------------------- processing options
@@ -346,7 +349,11 @@ class ScanConfig(_Model):
 
     # Views in scan order: X outer, Y inner; Y keeps its sign and unit in names.
     def views(self) -> list[tuple[float, float]]:
-        return [(x, y) for x in self.scan.x.values() for y in self.scan.y.values(wrap_full_turn=True)]
+        xs, ys = self.scan.x.values(), self.scan.y.values(wrap_full_turn=True)
+        if not self.scan.stagger_y or len(xs) < 2 or len(ys) == len(self.scan.y.values()):  # a full turn only
+            return [(x, y) for x in xs for y in ys]
+        step = self.scan.y.step_deg / len(xs)
+        return [(x, round((y + k * step) % 360.0, 6)) for k, x in enumerate(xs) for y in ys]
 
     def slices(self) -> list[float]:
         return self.scan.z.values()

@@ -78,6 +78,11 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
     yi = {y: i for i, y in enumerate(ys)}
     full_turn = len(ys) > 2 and (ys[-1] - ys[0] + (ys[1] - ys[0])) >= 359.0
     grid = [(xi[round(v.x_deg, 3)], yi[round(v.y_deg % 360.0, 3)]) for v in result.views]
+    rows = {}
+    for gx, gy in grid:
+        rows.setdefault(gx, set()).add(gy)
+    if len({frozenset(r) for r in rows.values()}) > 1:  # rows with yaws of their own (scan.stagger_y)
+        return _pairs_by_angle(result, options, [xs[gx] for gx, _ in grid], [ys[gy] for _, gy in grid])
     pairs = []
     for a in range(len(grid)):
         for b in range(a + 1, len(grid)):
@@ -86,6 +91,31 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
             if full_turn:
                 dy = min(dy, len(ys) - dy)
             if (dx, dy) != (0, 0) and dx <= options.neighbour_x_steps and dy <= options.neighbour_y_steps:
+                pairs.append((a, b))
+    return pairs
+
+
+def _pairs_by_angle(result: PoseResult, options: RefineOptions, x: list[float], y: list[float]) -> list[tuple[int, int]]:
+    """Neighbours where the rows have yaws of their own: up to ``neighbour_x_steps`` rows apart and
+    within ``neighbour_y_steps`` of a row's own Y step in yaw (a full turn wraps round). Staggered
+    rows of 45 degrees: each view pairs with the two beside it in its row and two in each row next
+    to it (15 and 30 degrees round)."""
+    x, y = np.asarray(x), np.asarray(y)
+    rows = sorted(set(x.tolist()))
+    row_of = {r: i for i, r in enumerate(rows)}
+    steps = []
+    for r in rows:
+        ry = np.sort(y[x == r])
+        if len(ry) > 1:
+            steps.append(float(np.min(np.diff(np.r_[ry, ry[0] + 360.0]))))
+    y_step = min(steps) if steps else 360.0
+    pairs = []
+    for a in range(len(x)):
+        for b in range(a + 1, len(x)):
+            dx = abs(row_of[x[a]] - row_of[x[b]])
+            dy = abs(y[a] - y[b]) % 360.0
+            dy = min(dy, 360.0 - dy)
+            if (dx or dy > 1e-6) and dx <= options.neighbour_x_steps and dy <= options.neighbour_y_steps * y_step + 1e-6:
                 pairs.append((a, b))
     return pairs
 

@@ -252,3 +252,34 @@ def test_cross_section_errors_are_one_line_each(tmp_path):
         f"{path}: scan.z.min_mm: -200 is outside hardware.z soft limits (allowed range [-112.5, 0] mm)",
         f"{path}: scan.z.max_mm: 5 is outside hardware.z soft limits (allowed range [-112.5, 0] mm)",
     ]
+
+
+def test_staggered_rows_look_from_every_yaw_and_pair_with_their_neighbours():
+    from types import SimpleNamespace
+
+    from scant_core.refine import RefineOptions, neighbour_pairs
+
+    cfg = ScanConfig()
+    plain = cfg.views()
+    cfg.scan.stagger_y = True
+    views = cfg.views()
+    # Three rows of eight yaws, each row turned on by a third of the 45-degree step: 24 yaws.
+    assert len(views) == len(plain) == 24 and len({y for _, y in views}) == 24
+    assert sorted({y for _, y in views}) == [15.0 * k for k in range(24)]
+    assert [x for x, _ in views] == [x for x, _ in plain]
+    cfg.scan.y.max_deg = 180.0  # not a full turn: nothing to stagger
+    assert cfg.views() == [(x, y) for x in cfg.scan.x.values() for y in cfg.scan.y.values()]
+
+    def pairs_of(vs):
+        result = SimpleNamespace(views=[SimpleNamespace(x_deg=x, y_deg=y) for x, y in vs])
+        return {(vs[a], vs[b]) for a, b in neighbour_pairs(result, RefineOptions())}
+
+    # The plain grid: each view with the 8 round it (row and diagonals: 24 pairs in the rows, 48
+    # between them); staggered: 2 in its row
+    # (45 degrees on) and 2 in each row beside it (15 and 30 degrees round).
+    assert len(pairs_of(plain)) == 3 * 8 + 2 * 8 * 3 and ((-30.0, 0.0), (-30.0, 45.0)) in pairs_of(plain)
+    staggered = pairs_of(views)
+    assert ((-30.0, 0.0), (-30.0, 45.0)) in staggered and ((-30.0, 0.0), (0.0, 15.0)) in staggered
+    assert ((-30.0, 0.0), (0.0, 330.0)) in staggered and ((-30.0, 0.0), (0.0, 60.0)) not in staggered
+    assert ((-30.0, 0.0), (30.0, 30.0)) not in staggered  # two rows apart
+    assert len(staggered) == 3 * 8 + 2 * 8 * 2
