@@ -280,8 +280,8 @@ class ReconstructionOptions(_Model):
     photo_rounds: Annotated[int, Field(ge=0, le=10)] = Field(
         4, description="Photo-consistency rounds after the hull (0: the visual hull only).")
     photo_carve_rounds: Annotated[int, Field(ge=0, le=20)] = Field(
-        0, description="Photo-consistency carving of the carved volume's surface voxels, layers (0: off; "
-        "4 gained F 0.016 on the seed-0 demo, docs/reconstruction.md).")
+        4, description="Photo-consistency carving of the carved volume's surface voxels, layers (0: off; "
+        "4 gained F 0.016-0.017 on the demo's seeds 0 and 5, docs/reconstruction.md).")
     faces: Annotated[int, Field(ge=1000, le=2_000_000)] = Field(
         60_000, description="Faces of the final mesh (decimated); the UV atlas time grows with it.")
     texture_px: Annotated[int, Field(ge=256, le=16384)] = Field(2048, description="Texture atlas side.")

@@ -73,11 +73,11 @@ def test_a_skin_over_a_carved_hollow_is_peeled_only_when_the_hull_is_known(cup_v
                                                                              cup.contains(centres[freed]).mean())
 
 
-def test_scan_yaml_turns_photo_carving_on():
+def test_scan_yaml_turns_photo_carving_off():
     from scant_core.config import ScanConfig
     from scant_core.reconstruct.model import ReconstructOptions
 
     cfg = ScanConfig()
-    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 0  # off by default
-    cfg.reconstruction.photo_carve_rounds = 4
-    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 4
+    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 4 == ReconstructOptions().photo_carve.rounds
+    cfg.reconstruction.photo_carve_rounds = 0  # off
+    assert ReconstructOptions.from_config(cfg).photo_carve.rounds == 0

@@ -38,7 +38,8 @@ class ReconstructOptions:
     cleanup: CleanupOptions = field(default_factory=CleanupOptions)
     carve: CarveOptions | None = field(default_factory=CarveOptions)  # None: no free-space carving
     # Photo-consistency carving of the carved field's surface voxels (photo_carve.py); rounds 0: off.
-    photo_carve: PhotoCarveOptions | None = field(default_factory=PhotoCarveOptions)
+    # 4 rounds by default since 2026-12-22: final F +0.016 / +0.017 on the demo's seeds 0 and 5.
+    photo_carve: PhotoCarveOptions | None = field(default_factory=lambda: PhotoCarveOptions(rounds=4))
     photo: PhotoOptions | None = field(default_factory=PhotoOptions)  # None: the visual hull only
     final: CleanupOptions = field(default_factory=lambda: CleanupOptions(taubin_steps=4, target_faces=0))
     texture_px: int = 2048
