@@ -82,13 +82,18 @@ def run_variant(root: Path, name: str, calibration, self_cal: bool) -> dict:
             poses, note = estimate_poses(root), ""
         export_poses(root, poses)
         t_poses = time.perf_counter() - t
-        reconstruct_project(root)
+        shutil.rmtree(paths.model_dir, ignore_errors=True)  # never score the previous variant's model
+        try:
+            reconstruct_project(root)
+        except Exception as exc:  # noqa: BLE001 - a variant's failure is a result (the cameras still score)
+            note = f"{note} reconstruction failed: {str(exc).splitlines()[0]}".strip()
         ev = evaluate_project(root)
     finally:
         paths.config.write_text(original)
     keep = root.parent / f"model-{name.replace(' ', '_')}"
     shutil.rmtree(keep, ignore_errors=True)
-    shutil.copytree(paths.model_dir, keep)
+    if paths.model_dir.is_dir():
+        shutil.copytree(paths.model_dir, keep)
     return {"name": name, "eval": ev, "note": note, "poses_s": t_poses, "s": time.perf_counter() - t}
 
 
@@ -117,23 +122,35 @@ def main() -> None:
     print("| poses | centre error max (%) | vs anchor | rotation error max (deg) | F at 0.5 % | volume | "
           "legs, antennae whole | reprojection | poses s | all s |")
     print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
-    # The anchor first: each row is printed (and saved beside the scans) as it is done, so a run cut
-    # short keeps what it finished.
-    variants = [("ideal gimbal (anchor)", None, False), ("self-calibrated", None, True),
-                ("calibrated (board)", cal, False), ("calibrated + self-calibrated", cal, True)]
-    anchor = None
+    # Each row is printed (and saved beside the scans) as it is done, so a run cut short keeps what
+    # it finished; the anchor last, as the least informative, and the ratio column once it is known.
+    variants = [("calibrated (board)", cal, False), ("self-calibrated", None, True),
+                ("calibrated + self-calibrated", cal, True), ("ideal gimbal (anchor)", None, False)]
+    rows = []
     for name, calibration, self_cal in variants:
         r = run_variant(specimen, name, calibration, self_cal)
         (work / f"row-{name.split(' ')[0]}{'-self' if self_cal and calibration else ''}.json").write_text(
             json.dumps(r, default=str, indent=1))
-        c, m = r["eval"]["cameras"], r["eval"].get("mesh", {})
-        anchor = anchor or c["centre_error_pct_max"]
-        apps = m.get("appendages") or {}
-        whole = sum(a["connected"] for a in apps.values())
-        print(f"| {r['name']} | {c['centre_error_pct_max']:.3f} | {c['centre_error_pct_max'] / anchor:.2f}x | "
-              f"{c['rotation_error_deg_max']:.3f} | {m.get('f_score', float('nan')):.3f} | "
-              f"{m.get('volume_error', float('nan')):+.1%} | {whole} of {len(apps)} | {r['note']} | "
-              f"{r['poses_s']:.0f} | {r['s']:.0f} |", flush=True)
+        rows.append(r)
+        print(_row(r, None), flush=True)
+    print()
+    anchor = rows[-1]["eval"]["cameras"]["centre_error_pct_max"]
+    print("| poses | centre error max (%) | vs anchor | rotation error max (deg) | F at 0.5 % | volume | "
+          "legs, antennae whole | reprojection | poses s | all s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows[-1:] + rows[:-1]:
+        print(_row(r, anchor))
+
+
+def _row(r: dict, anchor: float | None) -> str:
+    c, m = r["eval"]["cameras"], r["eval"].get("mesh", {})
+    apps = m.get("appendages") or {}
+    whole = sum(a["connected"] for a in apps.values())
+    ratio = f"{c['centre_error_pct_max'] / anchor:.2f}x" if anchor else ""
+    return (f"| {r['name']} | {c['centre_error_pct_max']:.3f} | {ratio} | "
+            f"{c['rotation_error_deg_max']:.3f} | {m.get('f_score', float('nan')):.3f} | "
+            f"{m.get('volume_error', float('nan')):+.1%} | {whole} of {len(apps)} | {r['note']} | "
+            f"{r['poses_s']:.0f} | {r['s']:.0f} |")
 
 if __name__ == "__main__":
     import bpy  # noqa: F401  (before pymeshlab and pycolmap: platform-notes)
