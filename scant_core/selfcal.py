@@ -153,7 +153,10 @@ def _triangulate(P: np.ndarray, obs_point, obs_image, xn: np.ndarray, npts: int)
 
 
 # Not seen by one slice per view at a macro lens's field of view: held at the prior unless asked for.
-SELFCAL_FIXED = ("k3", "rail_a_deg", "rail_b_deg")
+# And the two gauge freedoms `scant calibrate` holds too (calibrate.GAUGE_FIXED: the pin's height at
+# the X axis, the X axis's turn about the vertical): no image tells them, and left to the weak prior
+# the 72-view, 2 MP scan drifted 2.9 mm along the pin (every camera 2.8 mm off, F 0.04).
+SELFCAL_FIXED = ("k3", "rail_a_deg", "rail_b_deg", "pin_z_mm", "x_axis_b_deg")
 
 
 def prior_sigmas(size: tuple[int, int], given: dict | None = None) -> np.ndarray:
