@@ -166,6 +166,9 @@ def test_self_calibration_from_the_specimens_images_closes_most_of_the_gap(reali
     m = sc["model"]
     assert abs(m["pin_y_mm"] - t.pin_offset_mm[0]) < 0.2
     assert abs(m["x_axis_a_deg"] - t.x_axis_tilt_deg[0]) < 0.3
+    # The gauge freedoms stay at the (nominal) prior: no image tells them, and left free the 72-view
+    # scan drifted 2.9 mm along the pin (every camera centre 2.8 mm off).
+    assert m["pin_z_mm"] == 0.0 and m["x_axis_b_deg"] == 0.0
 
 
 def test_reconstruction_undistorts_images_and_masks_of_distorted_cameras():
