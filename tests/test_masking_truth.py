@@ -65,8 +65,8 @@ def test_mask_at_half_coverage_within_the_any_ray_silhouette_and_off_its_depth(s
     assert np.array_equal(half, np.isfinite(half_depth)) and np.array_equal(half, half_label >= 0)
 
 
-def test_the_estimate_casts_no_more_rays_than_two_by_two_everywhere(scene, monkeypatch):
-    sc, cam = scene
+def _count_rays(sc, monkeypatch) -> list[int]:
+    """The rays each of the scene's casts traces, appended as it runs."""
     rays = []
     cast = sc._cast
 
@@ -76,6 +76,12 @@ def test_the_estimate_casts_no_more_rays_than_two_by_two_everywhere(scene, monke
         return dirs, hit
 
     monkeypatch.setattr(sc, "_cast", counting)
+    return rays
+
+
+def test_the_estimate_casts_no_more_rays_than_two_by_two_everywhere(scene, monkeypatch):
+    sc, cam = scene
+    rays = _count_rays(sc, monkeypatch)
     sc.coverage(cam, samples=2)
     old = sum(rays)
     rays.clear()
@@ -109,15 +115,7 @@ def test_one_cast_gives_both_truths_the_silhouette_of_two_by_two_rays_and_the_ha
     new rays than the old 2 x 2 silhouette alone cast."""
     sc, cam = scene
     tr = sc.trace(cam)
-    rays = []
-    cast = sc._cast
-
-    def counting(cam, rows, cols, box=None):
-        dirs, hit = cast(cam, rows, cols, box)
-        rays.append(len(dirs))
-        return dirs, hit
-
-    monkeypatch.setattr(sc, "_cast", counting)
+    rays = _count_rays(sc, monkeypatch)
     truth = sc.ground_truth(tr, level=0.5)
     new_rays = sum(rays)
     rays.clear()
