@@ -225,7 +225,8 @@ def mask_task(root: str, view: str, stacked: dict | None = None, force: bool = F
     def outputs():
         # The silhouette where masking wrote one (the hull and poses read it): deleted, the task redoes.
         grown = paths.mask_silhouette(view)
-        return [paths.relative(p) for p in (paths.mask(view), paths.cutout_png(view), grown) if p is not grown or p.is_file()]
+        made = [paths.mask(view), paths.cutout_png(view)] + ([grown] if grown.is_file() else [])
+        return [paths.relative(p) for p in made]
 
     return _run(root, f"mask:{view}", inputs, lambda: mask_view(paths.root, cfg, view), outputs, force, run_id)
 

@@ -82,7 +82,7 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
     for gx, gy in grid:
         rows.setdefault(gx, set()).add(gy)
     if len({frozenset(r) for r in rows.values()}) > 1:  # rows with yaws of their own (scan.stagger_y)
-        return _pairs_by_angle(result, options, [xs[gx] for gx, _ in grid], [ys[gy] for _, gy in grid])
+        return _pairs_by_angle(options, [xs[gx] for gx, _ in grid], [ys[gy] for _, gy in grid])
     pairs = []
     for a in range(len(grid)):
         for b in range(a + 1, len(grid)):
@@ -95,7 +95,7 @@ def neighbour_pairs(result: PoseResult, options: RefineOptions) -> list[tuple[in
     return pairs
 
 
-def _pairs_by_angle(result: PoseResult, options: RefineOptions, x: list[float], y: list[float]) -> list[tuple[int, int]]:
+def _pairs_by_angle(options: RefineOptions, x: list[float], y: list[float]) -> list[tuple[int, int]]:
     """Neighbours where the rows have yaws of their own: up to ``neighbour_x_steps`` rows apart and
     within ``neighbour_y_steps`` of a row's own Y step in yaw (a full turn wraps round). Staggered
     rows of 45 degrees: each view pairs with the two beside it in its row and two in each row next

@@ -88,8 +88,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanupOptions 
             break
         if twisted.any():
             # A patch whose faces run against their neighbours (a hole filled across a rim that
-            # touched itself): no flip orients it, so it goes with a ring round it and the hole is
-            # closed again below. On the demo: 74 faces at 12 spots, and the model's winding was
+            # touched itself): no flip orients it, so it goes with a ring round it and the hole it
+            # leaves is closed at once. On the demo: 74 faces at 12 spots, and the model's winding was
             # inconsistent (trimesh's is_volume false).
             m = ms.current_mesh()
             v_, f_ = m.vertex_matrix(), m.face_matrix()
