@@ -233,6 +233,47 @@ def test_views_blend_smoothly_across_their_overlap():
     assert abs(frac[np.abs(az[band] - 45) < 3].mean() - 0.5) < 0.1  # symmetric views: an even mix at 45 deg
 
 
+def test_a_mesh_xatlas_cannot_pack_still_gets_its_texture():
+    """A sphere bristling with slivers (3 mm long, 5 um wide: the fins a broken reconstruction has)
+    does not fit xatlas's atlas; the grid fallback gives every face its own texels and the right colours."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    rng = np.random.default_rng(0)
+    n = 300
+    a = rng.normal(size=(n, 3))
+    a *= 5.0 / np.linalg.norm(a, axis=1, keepdims=True)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    e = np.cross(d, a)
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    k = len(sphere.vertices) + np.arange(n)
+    v = np.concatenate([sphere.vertices, a, a + 2.0 * d, a + 0.005 * e])
+    f = np.concatenate([sphere.faces, np.stack([k, k + n, k + 2 * n], axis=1)])
+    red = np.zeros((240, 320, 3), np.uint8)
+    red[..., 0] = 200
+    blue = np.zeros((240, 320, 3), np.uint8)
+    blue[..., 2] = 200
+    views = [TextureView(_look_at((60, 0, 0)), red, None, "red"),
+             TextureView(_look_at((0, 60, 0)), blue, None, "blue")]
+    tm = bake_texture(v, f, views, TextureOptions(size=256, views_per_texel=2, fit_tries=2))
+    assert tm.stats["atlas"] == "grid" and "xatlas could not pack" in tm.stats["atlas_fallback"]
+    np.testing.assert_allclose(tm.vertices[tm.faces], v[f])  # same triangles, same order
+    uv_px = np.stack([tm.uv[:, 0] * 256, (1 - tm.uv[:, 1]) * 256], axis=1)
+    _, face, _ = rasterize_atlas(uv_px, tm.faces, 256)
+    assert np.bincount(face, minlength=len(f)).min() >= 3  # every face owns texels: no cell overlaps another
+    centre = sphere.triangles_center
+    col = sample_texture(tm.texture, tm.uv[tm.faces[:len(sphere.faces)]].mean(axis=1))
+    az = np.degrees(np.arctan2(centre[:, 1], centre[:, 0]))
+    equator = np.abs(centre[:, 2]) < 2.0
+    only_red = equator & (az > -60) & (az < -10)
+    only_blue = equator & (az > 100) & (az < 150)
+    assert only_red.sum() > 20 and only_blue.sum() > 20
+    assert col[only_red, 0].min() > 190 and col[only_red, 2].max() < 10
+    assert col[only_blue, 2].min() > 190 and col[only_blue, 0].max() < 10
+    # Too many faces for even one cell of 4 texels each: a clear error naming the way out.
+    with pytest.raises(ValueError, match="raise TextureOptions.size or decimate"):
+        bake_texture(v, f, views, TextureOptions(size=64, fit_tries=1))
+
+
 def test_unwrap_splits_vertices_and_keeps_faces():
     box = trimesh.creation.box(extents=(4.0, 2.0, 1.0))
     v, f, uv = unwrap(box.vertices, box.faces, TextureOptions(size=128))

@@ -170,7 +170,9 @@ def reconstruct_project(root: Path, options: ReconstructOptions | None = None,
     timings["total"] = time.perf_counter() - t0
     record.update(faces=len(faces), vertices=len(verts), watertight=watertight,
                   texture={"size": options.texture_px, "coverage": textured.coverage, "views": len(sources),
-                           "depth_map_downsample": factor},
+                           "depth_map_downsample": factor, "atlas": textured.stats.get("atlas"),
+                           **({"atlas_fallback": textured.stats["atlas_fallback"]}
+                              if "atlas_fallback" in textured.stats else {})},
                   units="mm", timings_s={k: round(v, 2) for k, v in timings.items()},
                   options=json.loads(json.dumps(asdict(options), default=str)))
     written["record"] = write_json(paths.reconstruction_json, record)

@@ -5,9 +5,13 @@ barycentric coordinates."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from .texture_types import TextureOptions
+
+log = logging.getLogger(__name__)
 
 
 def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -56,18 +60,44 @@ def _unwrap(vertices: np.ndarray, faces: np.ndarray, options: TextureOptions
             break
         tpu *= 0.92
     else:
-        raise ValueError(f"xatlas could not pack the mesh into one {size} x {size} atlas "
-                         f"in {options.fit_tries} tries; raise TextureOptions.size or decimate the mesh")
+        return _grid_unwrap(faces, size, f"xatlas could not pack the mesh into one {size} x {size} atlas "
+                                         f"in {options.fit_tries} tries")
     vmap, new_faces, uv = atlas[0]
     vmap = vmap.astype(np.int64)
     new_faces = new_faces.astype(np.int64)
     if new_faces.shape != faces.shape or not np.array_equal(vmap[new_faces], faces):
-        raise ValueError("xatlas changed the face list (degenerate or duplicate faces?); clean the mesh first")
+        return _grid_unwrap(faces, size, "xatlas changed the face list (degenerate or duplicate faces)")
     uv_px = uv.astype(np.float64) * np.array([atlas.width, atlas.height], np.float64)
-    info = {"atlas_texels_per_mm": tpu, "atlas_charts": int(atlas.chart_count),
+    info = {"atlas": "xatlas", "atlas_texels_per_mm": tpu, "atlas_charts": int(atlas.chart_count),
             "atlas_utilization": float(np.ravel(atlas.utilization)[0]),
             "atlas_tries": attempt + 1}
     return vmap, new_faces, uv_px, info
+
+
+def _grid_unwrap(faces: np.ndarray, size: int, reason: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The atlas when xatlas fails (a badly broken mesh: slivers, fins, pinched fans): every face
+    its own right triangle, two to a square cell of one grid over the atlas, so the model is still
+    written with a texture (coarser, seams at every edge) instead of the reconstruction failing at
+    its last step with the geometry lost."""
+    n_faces = len(faces)
+    cells = int(np.ceil(np.sqrt((n_faces + 1) // 2)))
+    s = size / cells  # texels per cell side
+    if s < 4.0:
+        raise ValueError(f"{reason}, and {n_faces} faces leave {s:.1f} texels per cell of the fallback "
+                         f"grid atlas; raise TextureOptions.size or decimate the mesh")
+    log.warning("%s: every face gets its own cell of a grid atlas (%.1f texels per cell)", reason, s)
+    m, g = 0.5, 1.0  # margin from the cell's edges and the gap between its two triangles, texels
+    lo, hi = m, s - m
+    first = np.array([[lo, lo], [hi - g, lo], [lo, hi - g]])
+    second = np.array([[hi, lo + g], [hi, hi], [lo + g, hi]])
+    k = np.arange(n_faces)
+    cell = k // 2
+    origin = np.stack([(cell % cells) * s, (cell // cells) * s], axis=1)  # x, y of the cell's corner
+    corner = np.where((k % 2 == 0)[:, None, None], first[None], second[None])
+    uv_px = (origin[:, None, :] + corner).reshape(-1, 2)
+    info = {"atlas": "grid", "atlas_fallback": reason, "atlas_texels_per_cell": round(s, 2),
+            "atlas_charts": n_faces, "atlas_tries": 0}
+    return faces.reshape(-1).astype(np.int64), np.arange(3 * n_faces, dtype=np.int64).reshape(-1, 3), uv_px, info
 
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, options: TextureOptions | None = None
