@@ -203,6 +203,13 @@ def test_specimen_segments_and_seeds():
     assert every == set(range(len(a.label_names)))
     nowings = make_arthropod(wings=False)
     assert not any(n.startswith("wing") for n in nowings.label_names)
+    # Each wing on its own side (left is +Y), spread outwards, and the two apart: they once crossed
+    # over each other and met on the midline, so "wing_left" lay on the right.
+    for seed in (0, 1, 5):
+        sp = make_arthropod(seed=seed)
+        y = {w: sp.vertices[np.unique(sp.faces[sp.labels == sp.label_of(w)])][:, 1] for w in ("wing_left", "wing_right")}
+        assert y["wing_left"].min() > 0 and y["wing_right"].max() < 0, seed
+        assert y["wing_left"].max() > 1.5 * sp.vertices[np.unique(sp.faces[sp.labels == sp.label_of("abdomen")])][:, 1].max()
     # Size: head to abdomen tip is the requested length (within the seed's jitter).
     body = np.isin(a.labels, [a.label_of(n) for n in ("head", "thorax", "abdomen")])
     xs = a.vertices[np.unique(a.faces[body])][:, 0]

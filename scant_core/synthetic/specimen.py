@@ -306,8 +306,11 @@ def make_arthropod(length_mm: float = 20.0, seed: int = 0, wings: bool = True) -
         for side, sgn in (("left", 1.0), ("right", -1.0)):
             wing = _slab(outline, 0.03)
             tf = trimesh.transformations
-            rot = tf.rotation_matrix(np.radians(sgn * 18.0), [0, 0, 1])  # spread sideways
-            tilt = tf.rotation_matrix(np.radians(-sgn * 12.0), [1, 0, 0])  # tip up at the sides
+            # The wing runs back (-X) from its root: turned towards its own side (+Y on the left),
+            # spread sideways, its outer edge up. (Until 2026-12-22 both signs were flipped: each wing
+            # crossed over to the other side and the two passed through each other on the midline.)
+            rot = tf.rotation_matrix(np.radians(-sgn * 18.0), [0, 0, 1])  # spread sideways
+            tilt = tf.rotation_matrix(np.radians(sgn * 12.0), [1, 0, 0])  # tip up at the sides
             wing.apply_transform(tilt @ rot)
             wing.apply_translation([0.02 * s, sgn * 0.35 * thorax_r[1], thorax_r[2] * 0.92])
             parts.append((f"wing_{side}", wing))
