@@ -50,6 +50,13 @@ class RefineOptions:
     loss_scale_px: float = 1.0  # Huber threshold of the reprojection residuals
     timeout_s: float = 1800.0
     passes: int = 2  # adjustment rounds; each after the first re-triangulates from the refined poses
+    # Features are taken this far (a share of the image width) inside the mask. At the outline a SIFT
+    # descriptor straddles the occluding contour, which is a different 3D curve in every view: such
+    # tracks are consistent enough to triangulate but pull the adjustment. On the tests' 512 px scan
+    # they were 80 of 215 points and biased the X offset by -0.04 deg (0.003 without them); on the
+    # realistic demo's self-calibration (1024 px) the rotations went 1.25 -> 0.66 deg, reprojection
+    # 0.33 -> 0.19 px (docs/reconstruction.md, *Features off the outline*).
+    mask_erode_fraction: float = 1.0 / 128.0
 
 
 @dataclass
@@ -129,6 +136,7 @@ def _run_worker(root: Path, result: PoseResult, pairs, options: RefineOptions, w
     job = {"workdir": str(work), "output": str(work / "tracks.npz"), "max_features": options.max_features,
            "camera": result.views[0].camera.to_dict(), "pairs": [[names[a], names[b]] for a, b in pairs],
            "triangulate_only": triangulate_only, "tracks": tracks,
+           "mask_erode_px": max(int(round(options.mask_erode_fraction * result.views[0].camera.width)), 0),
            "images": [{"name": n, "image": str(root / v.image), "mask": str(root / v.mask), "R": v.camera.R.tolist(),
                        "t": v.camera.t.tolist()} for n, v in zip(names, result.views)]}
     (work / "job.json").write_text(json.dumps(job))

@@ -71,7 +71,11 @@ def run(job: dict) -> dict:
         mask = cv2.imread(im["mask"], cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise SystemExit(f"{im['mask']}: unreadable mask")
-        cv2.imwrite(str(mask_dir / f"{im['name']}.png"), np.where(mask > 127, 255, 0).astype(np.uint8))
+        keep = np.where(mask > 127, 255, 0).astype(np.uint8)
+        k = int(job.get("mask_erode_px", 0))
+        if k > 0:  # no features on the outline: there a descriptor straddles the occluding contour
+            keep = cv2.erode(keep, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
+        cv2.imwrite(str(mask_dir / f"{im['name']}.png"), keep)
         names.append(im["name"])
     model, params = colmap_camera_model(job["camera"])
     reader = pycolmap.ImageReaderOptions()

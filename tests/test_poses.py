@@ -242,10 +242,13 @@ def test_refinement_recovers_a_perturbed_x_offset_and_camera_distance(small_scan
     # while a stacking bug stretched the end slices' contrast (bogus exposure gains), 0.203 %
     # since. Most of it is the refined distance scale, 0.19 % short either way; on a 9-slice
     # scan of the same specimen it is 0.5 % short, so the refinement's scale is what needs work.
+    # Rotations: 0.037-0.053 deg while features on the outline were used (their tracks follow the
+    # occluding contour, a different curve in every view, and biased the X offset); 0.003-0.008 since
+    # the features are taken inside the mask eroded by 1/128 of the width (2026-12-22).
     assert after["centre_error_pct_max"] < 0.25, (info.record(), after)
-    assert after["rotation_error_deg_max"] < 0.05
+    assert after["rotation_error_deg_max"] < 0.02
     assert info.reprojection_after_px < 0.5 < info.reprojection_before_px
-    assert info.points > 200 and info.scale_points > 100
+    assert info.points > 100 and info.scale_points > 100  # 215 points with the outline's, 131 without
 
 
 def test_scant_poses_refine_writes_the_refinement_and_refined_cameras(small_scan, tmp_path):
@@ -256,7 +259,9 @@ def test_scant_poses_refine_writes_the_refinement_and_refined_cameras(small_scan
     assert rec["reprojection_after_px"] <= rec["reprojection_before_px"] * 1.01  # robust loss, not RMS
     # Unperturbed geometry: the corrections are small, and the exported cameras carry them.
     c = rec["correction"]
-    assert abs(c["x_offset_deg"]) < 0.05 and abs(c["distance_scale"] - 1) < 0.002
+    # Measured: X offset -0.04 to -0.05 deg with the outline's features, -0.006 to +0.008 without;
+    # the distance 0.18 % short with them, 0.22 % without (fewer features for the focus depths).
+    assert abs(c["x_offset_deg"]) < 0.02 and abs(c["distance_scale"] - 1) < 0.0025
     cams = json.loads(ProjectPaths(dst).cameras_json.read_text())
     assert cams["correction"] == c
 

@@ -46,7 +46,9 @@ def test_hull_contains_the_specimen_and_fits_it_closely(small_scan, inputs, trut
 
     hull = visual_hull([v.camera for v in poses.views], masks, HullOptions(resolution=256))
     c = clean_mesh(hull.vertices, hull.faces, CleanupOptions(taubin_steps=0, target_faces=0))
-    h = trimesh.Trimesh(c.vertices, c.faces)
+    # As written: the clean-up splits a pinched vertex into copies, one per sheet, so every edge has
+    # two faces; merging them by position (trimesh's default processing) would join the sheets again.
+    h = trimesh.Trimesh(c.vertices, c.faces, process=False)
     assert h.is_watertight
     # A visual hull is a superset: true surface points (away from the pin the frame cuts) lie inside.
     pin = names.index("pin")
