@@ -264,12 +264,53 @@ def self_calibrate(config: ScanConfig, views: list[tuple[float, float, float]], 
     return out
 
 
-def self_calibrate_project(root: Path, max_features: int = 4000):
+def focus_distance_scale(root: Path, result, tracks: dict, max_px: float = 3.0) -> tuple[float, int]:
+    """How much farther the camera is than the poses say, from the focus stacks (``refine.py``'s
+    step 3): each track triangulated from the poses, its depth against the metric depth at which
+    its raw slices are sharpest, robustly averaged. Returns (scale, features used); (1.0, n) with
+    fewer than 50 features (no raw focus stacks, or too little texture)."""
+    from .refine import _focus_depths, _reprojection, _undistorted, triangulate
+
+    R = np.stack([v.camera.R for v in result.views])
+    t = np.stack([v.camera.t for v in result.views])
+    K = result.views[0].camera.K
+    obs_point, obs_image = tracks["obs_point"], tracks["obs_image"]
+    xy = _undistorted(tracks, result)["obs_xy"]
+    X = triangulate(R, t, K, obs_point, obs_image, xy, int(obs_point.max()) + 1)
+    res = _reprojection(R, t, K, X, obs_point, obs_image, xy)
+    res = np.hypot(res[: len(res) // 2], res[len(res) // 2:])
+    z_cam = np.einsum("nij,nj->ni", R[obs_image], X[obs_point])[:, 2] + t[obs_image, 2]
+    focus = _focus_depths(root, result.config, result, obs_image, tracks["obs_xy"])
+    ok = np.isfinite(focus) & (z_cam > 0) & (res < max_px)  # mismatches the adjustment dropped stay out
+    if ok.sum() < 50:
+        return 1.0, int(ok.sum())
+    ratio = focus[ok] / z_cam[ok]
+    med = np.median(ratio)
+    inl = np.abs(ratio - med) < 3 * max(np.median(np.abs(ratio - med)) * 1.4826, 1e-9)
+    f, z = focus[ok][inl], z_cam[ok][inl]
+    return float(np.sum(f * z) / np.sum(z * z)), int(inl.sum())
+
+
+def scaled(model: GimbalModel, config: ScanConfig, scale: float) -> tuple[GimbalModel, tuple[float, float]]:
+    """The same scanner ``scale`` times larger about the rotation centre (what images cannot tell
+    apart): the model's lengths and the camera's distance at the reference slice times ``scale``;
+    the rail's steps (a lead screw, metric) as they are. Returns the model and the pupil distance
+    (at_z0_mm, per_z_mm) for :meth:`GimbalModel.camera`."""
+    pd = config.hardware.geometry.pupil_distance
+    z_ref = reference_slice(config)
+    d_ref = pd.at(z_ref) * scale
+    lengths = {n: getattr(model, n) * scale for n in ("pin_y_mm", "pin_z_mm", "shift_x_mm", "shift_z_mm")}
+    return replace(model, **lengths), (d_ref - pd.per_z_mm * z_ref, pd.per_z_mm)
+
+
+def self_calibrate_project(root: Path, max_features: int = 4000, distance_from_focus: bool = False):
     """(poses from the self-calibrated model, what was estimated) for a processed project.
 
     Tracks come from pycolmap's verified matches between gimbal neighbours (``refine.py``'s worker,
     in its own process), joined without any pose, so a prior that is centimetres off still gives
-    them all.
+    them all. ``distance_from_focus``: the camera distance too (images alone cannot fix the scale),
+    from where the tracks are sharpest in the raw focus stacks (:func:`focus_distance_scale`); the
+    record's ``distance_scale`` and ``pupil_distance_mm`` say what was applied.
     """
     import tempfile
 
@@ -293,11 +334,24 @@ def self_calibrate_project(root: Path, max_features: int = 4000):
                             prior_sigma=geometry.model.sigma)
     else:
         sc = self_calibrate(result.config, views, size, tracks)
-    write_json(ProjectPaths(root).selfcal_json, sc.record())
+    record = sc.record()
     if sc.accepted:
         result.views = [replace(v, camera=sc.model.camera(result.config, *v.mechanics, size)) for v in result.views]
+        if distance_from_focus:
+            scale, n = focus_distance_scale(root, result, tracks)
+            record.update(distance_scale=scale, distance_scale_features=n)
+            if n < 50:
+                result.warnings.append(f"camera distance not refined: {n} features with a focus depth (needs the "
+                                       "raw focus stacks in raw/)")
+            else:
+                model, pupil = scaled(sc.model, result.config, scale)
+                sc.model = model
+                record.update(model=asdict(model), pupil_distance_mm={"at_z0_mm": pupil[0], "per_z_mm": pupil[1]})
+                result.views = [replace(v, camera=model.camera(result.config, *v.mechanics, size, pupil=pupil))
+                                for v in result.views]
     else:
         result.warnings.append(f"self-calibration: {sc.reason}")
+    write_json(ProjectPaths(root).selfcal_json, record)
     return result, sc
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scant_core.config import ScanConfig
-from scant_core.geometry import distort, gimbal_camera, undistort
+from scant_core.geometry import distort, gimbal_camera, reference_slice, undistort
 from scant_core.synthetic.imperfections import ScannerImperfections
 
 
@@ -223,3 +223,45 @@ def test_the_estimators_model_spans_the_truths_where_they_share_parameters():
             assert np.allclose(a.dist, b.dist)
     z = reference_slice(cfg)
     assert GimbalModel().camera(cfg, 10, 30, z).center == pytest.approx(gimbal_camera(cfg, 10, 30, z).center)
+
+
+def test_self_calibration_takes_the_camera_distance_from_the_focus_stacks(realistic_scan, tmp_path):
+    """Images alone cannot fix the scale: with the configured camera distance 2 mm long, the
+    self-calibrated cameras are all 2 mm too far (1.6 %). `--self-calibrate --refine` takes the
+    distance from where the features are sharpest in the raw stacks (the rail is metric)."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from scant_core.config import load_config, save_config
+    from scant_core.evaluate import camera_errors
+    from scant_core.poses import load_cameras_json
+    from scant_core.project import ProjectPaths
+
+    src, _ = realistic_scan
+    root = tmp_path / "p"
+    shutil.copytree(src, root, ignore=shutil.ignore_patterns("model", "cutouts"))
+    paths = ProjectPaths(root)
+    cfg = load_config(paths.config)
+    pd = cfg.hardware.geometry.pupil_distance
+    z_ref = reference_slice(cfg)
+    d_true = pd.at(z_ref)
+    pd.at_z0_mm += 2.0
+    save_config(cfg, paths.config)
+    truth, scanner = load_cameras_json(paths.gt_cameras), json.loads(paths.gt_scanner.read_text())
+    scant = Path(sys.executable).with_name("scant")
+    errors = {}
+    for flags in ((), ("--refine",)):
+        done = subprocess.run([str(scant), "poses", str(root), "--self-calibrate", *flags], capture_output=True,
+                              text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        errors[flags] = camera_errors(load_cameras_json(paths.cameras_json), truth, scanner)["centre_error_pct_max"]
+    sc = json.loads(paths.selfcal_json.read_text())
+    # Measured: 1.66 % without the focus stacks, 0.10 % with them (scale 0.9834 against 0.9839 true,
+    # from 783 features; 3 slices a view).
+    assert errors[()] > 1.2
+    assert errors[("--refine",)] < 0.4, errors
+    assert sc["distance_scale"] == pytest.approx(d_true / (d_true + 2.0), abs=0.004)
+    assert sc["distance_scale_features"] > 500
+    assert sc["pupil_distance_mm"]["per_z_mm"] == pd.per_z_mm  # the lead screw's steps are not rescaled

@@ -39,7 +39,7 @@ def cmd_poses(args) -> int:
 
             with console.status("self-calibrating: SIFT in the masks, gimbal-neighbour matches, the full scanner "
                                 "model adjusted"):
-                result, sc = self_calibrate_project(root)
+                result, sc = self_calibrate_project(root, distance_from_focus=args.refine)
             m = sc.model
             console.print(f"self-calibrated from {sc.points} tracks ({sc.observations} observations): reprojection "
                           f"{sc.reprojection_before_px:.2f} -> {sc.reprojection_after_px:.2f} px; focal length "
@@ -47,6 +47,11 @@ def cmd_poses(args) -> int:
                           f"offset {m.pin_y_mm:+.3f}, {m.pin_z_mm:+.3f} mm, X axis tilt {m.x_axis_a_deg:+.2f}, "
                           f"{m.x_axis_b_deg:+.2f} deg ({ProjectPaths(root).relative(ProjectPaths(root).selfcal_json)})",
                           highlight=False)
+            if args.refine:
+                rec = json.loads(ProjectPaths(root).selfcal_json.read_text())
+                if "distance_scale" in rec:
+                    console.print(f"camera distance x{rec['distance_scale']:.4f} from {rec['distance_scale_features']} "
+                                  "features' focus depths", highlight=False)
             info = sc
         elif args.refine:
             from ..refine import RefineOptions, refine_poses, write_refinement
@@ -241,7 +246,8 @@ def add_parsers(sub) -> None:
                     help="estimate the full scanner model (principal point, distortion, the axes' offsets and "
                     "tilts, the camera's pointing) from the specimen's images; writes cameras/selfcal.json")
     po.add_argument("--refine", action="store_true", help="estimate the X offset, camera distance and focal length "
-                    "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json")
+                    "from the images (pycolmap SIFT + adjustment); writes cameras/refinement.json. With "
+                    "--self-calibrate: the camera distance from the focus stacks on top of the self-calibration")
     po.add_argument("--refine-focal", action="store_true", help="with --refine, estimate the focal length too "
                     "(weakly determined at narrow fields of view; see docs/reconstruction.md)")
     po.add_argument("--json", action="store_true", help="print the result as one JSON line")
