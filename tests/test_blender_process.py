@@ -25,6 +25,7 @@ def test_missing_stages_are_what_the_project_lacks(unprocessed, tmp_path):
 
     assert [c[0] for c in missing_stages(unprocessed)] == ["poses", "reconstruct"]
     assert missing_stages(unprocessed, "self-calibrate")[0][-1] == "--self-calibrate"
+    assert missing_stages(unprocessed, "self-calibrate-distance")[0][2:] == ["--self-calibrate", "--refine"]
     ProjectPaths(unprocessed).mask(next(iter(sorted(p.stem for p in ProjectPaths(unprocessed).edof_images())))).unlink()
     assert [c[0] for c in missing_stages(unprocessed)] == ["process", "poses", "reconstruct"]
     with pytest.raises(ValueError, match="not a scan project"):

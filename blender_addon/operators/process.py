@@ -17,6 +17,8 @@ from ..postprocess import process, scene
 POSES = bpy.props.EnumProperty(name="Poses", items=[
     ("refine", "Refined", "the scanner geometry, refined from the images (scant poses --refine)"),
     ("self-calibrate", "Self-calibrated", "the full scanner model from the images (--self-calibrate)"),
+    ("self-calibrate-distance", "Self-calibrated, distance from focus",
+     "the full scanner model from the images, its scale from the focus stacks (--self-calibrate --refine)"),
     ("none", "As calibrated", "the scanner geometry as scan.yaml has it")], default="refine")
 IMPORT_MODEL = bpy.props.BoolProperty(name="Import the model", default=True)
 

@@ -38,7 +38,8 @@ def missing_stages(project: Path, refine: str = "refine") -> list[list[str]]:
     if any(not paths.mask(v).exists() for v in views):
         cmds.append(["process", str(paths.root), "--no-report"])
     if cmds or not paths.cameras_json.exists():
-        extra = {"refine": ["--refine"], "self-calibrate": ["--self-calibrate"], "none": []}[refine]
+        extra = {"refine": ["--refine"], "self-calibrate": ["--self-calibrate"],
+                 "self-calibrate-distance": ["--self-calibrate", "--refine"], "none": []}[refine]
         cmds.append(["poses", str(paths.root), *extra])
     if cmds or not paths.model_file("obj").exists():
         cmds.append(["reconstruct", str(paths.root)])
