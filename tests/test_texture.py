@@ -255,7 +255,7 @@ def test_a_mesh_xatlas_cannot_pack_still_gets_its_texture():
     views = [TextureView(_look_at((60, 0, 0)), red, None, "red"),
              TextureView(_look_at((0, 60, 0)), blue, None, "blue")]
     tm = bake_texture(v, f, views, TextureOptions(size=256, views_per_texel=2, fit_tries=2))
-    assert tm.stats["atlas"] == "grid" and "xatlas could not pack" in tm.stats["atlas_fallback"]
+    assert tm.stats["atlas"] == "grid" and tm.stats["atlas_fallback"].startswith("xatlas")
     np.testing.assert_allclose(tm.vertices[tm.faces], v[f])  # same triangles, same order
     uv_px = np.stack([tm.uv[:, 0] * 256, (1 - tm.uv[:, 1]) * 256], axis=1)
     _, face, _ = rasterize_atlas(uv_px, tm.faces, 256)

@@ -47,7 +47,8 @@ def _unwrap(vertices: np.ndarray, faces: np.ndarray, options: TextureOptions
     tpu = float(np.sqrt(fill * size * size / area))
     pos32 = np.ascontiguousarray(vertices, np.float32)
     idx32 = np.ascontiguousarray(faces, np.uint32)
-    for attempt in range(max(1, int(options.fit_tries))):
+    tries = max(1, int(options.fit_tries))
+    for attempt in range(tries):
         atlas = xatlas.Atlas()
         atlas.add_mesh(pos32, idx32)
         pack = xatlas.PackOptions()
@@ -58,6 +59,12 @@ def _unwrap(vertices: np.ndarray, faces: np.ndarray, options: TextureOptions
         atlas.generate(xatlas.ChartOptions(), pack)
         if atlas.atlas_count == 1 and atlas.width <= size and atlas.height <= size:
             break
+        # Each try packs 0.92^2 of the area; n atlases need at least ln(n) / ln(1 / 0.8464) more tries
+        # (more: the charts' padding does not shrink). When even that is more than the tries left, the
+        # rest would only cost time (the ideal-gimbal 72-view model spent 19 minutes in 8 of them).
+        if np.log(max(atlas.atlas_count, 1)) / -np.log(0.92 ** 2) > tries - attempt - 1:
+            return _grid_unwrap(faces, size, f"xatlas needed {atlas.atlas_count} atlases of {size} x {size} "
+                                             f"(try {attempt + 1} of {tries}): too many to fit one in the tries left")
         tpu *= 0.92
     else:
         return _grid_unwrap(faces, size, f"xatlas could not pack the mesh into one {size} x {size} atlas "
