@@ -34,6 +34,10 @@ class ReconstructionError(ValueError):
 class HullOptions:
     resolution: int = 384  # finest cells along the box's longest side, rounded up to coarse_cells * 2^k (512)
     dilate_px: int = 1
+    # At the working resolution (working.py), grow the masks by at least ceil(voxel px - 1): a leg two
+    # pixels wide then spans over two voxels, so the grid's samples do not break it. The 72-view 2 MP
+    # scan (2.7 px a voxel, 2 px): 3 -> 7 of 8 legs and antennae whole, F 0.949 -> 0.944.
+    dilate_to_voxel: bool = True
     coarse_cells: int = 16  # cells along the side of the first (bounding) grid
     min_framed: float = 0.75  # fraction of the views that must frame a cell for it to be kept
 

@@ -257,11 +257,17 @@ def load_working(views: Sequence[ViewFiles], hull: HullOptions, downsample: int 
         t_probe = time.perf_counter() - t0
         size = reduced_size(cams[0].width, cams[0].height, factor)
         record.update(downsample=factor, size_px=list(size))
+        dilate = hull.dilate_px
+        if hull.dilate_to_voxel and downsample == "auto":
+            dilate = max(dilate, int(np.ceil(vpx / factor - 1.0 - 1e-9)))
+            if dilate != hull.dilate_px:
+                probe_sils.clear()  # made with the configured dilation
+        record["dilate_px"] = dilate
         say(f"silhouettes of {len(views)} views at {size[0]} x {size[1]} (1/{factor})")
         sdf_s = 0.0
 
         def work(i):  # a silhouette the probe made at this resolution is kept, not made again
-            return _prepare(views[i], factor, hull.dilate_px, greys and i in in_match, probe_masks.pop(i, None),
+            return _prepare(views[i], factor, dilate, greys and i in in_match, probe_masks.pop(i, None),
                             i not in probe_sils)
 
         sils: list[Silhouette] = [None] * len(views)  # type: ignore[list-item]
