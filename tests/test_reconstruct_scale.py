@@ -135,10 +135,8 @@ def test_a_large_project_is_reconstructed_at_the_working_resolution(projects, sm
     assert w["downsample"] == int(w["voxel_px_full"] // 3) >= 2
     f = w["downsample"]
     assert w["size_px"] == [round(SMALL[0] * k / f), round(SMALL[1] * k / f)]
-    # The masks grown so that a part two working pixels wide spans two voxels (3 px or more a voxel
-    # here, so at least 2 px); the small project's 1.7 px a voxel keeps the configured 1.
-    assert w["dilate_px"] == int(np.ceil(w["voxel_px_full"] / f - 1.0)) >= 2
-    assert rs.record["working"]["dilate_px"] == 1
+    # The masks' growth in working pixels: the configured 1 (HullOptions.dilate_to_voxel is off).
+    assert w["dilate_px"] == rs.record["working"]["dilate_px"] == 1
     # Only working pixels are held: the distance fields and greys are those of the reduced frames.
     assert w["grey_mb"] == pytest.approx(len(cams) * np.prod(w["size_px"]) * 4 / 2**20, abs=0.06)
     assert w["distance_field_mb"] <= len(cams) * np.prod(w["size_px"]) * 4 / 2**20

@@ -36,8 +36,9 @@ class HullOptions:
     dilate_px: int = 1
     # At the working resolution (working.py), grow the masks by at least ceil(voxel px - 1): a leg two
     # pixels wide then spans over two voxels, so the grid's samples do not break it. The 72-view 2 MP
-    # scan (2.7 px a voxel, 2 px): 3 -> 7 of 8 legs and antennae whole, F 0.949 -> 0.944.
-    dilate_to_voxel: bool = True
+    # scan (2.7 px a voxel, 2 px): 3 -> 7 of 8 legs and antennae whole, F 0.949 -> 0.946. Off by default:
+    # on the 8-view quick demo the fatter hull left a piece hanging 2.9 mm below the body after pin removal.
+    dilate_to_voxel: bool = False
     coarse_cells: int = 16  # cells along the side of the first (bounding) grid
     min_framed: float = 0.75  # fraction of the views that must frame a cell for it to be kept
 
