@@ -188,7 +188,9 @@ def _calibration_against_truth(paths, config) -> dict | None:
     if paths.selfcal_json.exists():
         sc = json.loads(paths.selfcal_json.read_text())
         if sc.get("accepted"):
-            return {"source": "cameras/selfcal.json", **calibration_errors(GimbalModel(**sc["model"]), None, truth, config)}
+            pd = sc.get("pupil_distance_mm")  # where the distance came from the focus stacks (--refine)
+            pupil = None if pd is None else (pd["at_z0_mm"], pd["per_z_mm"])
+            return {"source": "cameras/selfcal.json", **calibration_errors(GimbalModel(**sc["model"]), pupil, truth, config)}
     return None
 
 
