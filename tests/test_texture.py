@@ -200,15 +200,19 @@ def _look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), size=(320, 240), f
     return PinholeCamera(K=K, R=R, t=-R @ eye, width=size[0], height=size[1])
 
 
-def test_views_blend_smoothly_across_their_overlap():
-    """Two flat-coloured views of a sphere: one colour where one sees it, a gradual mix where both do."""
-    sphere = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+def _red_and_blue_views() -> list[TextureView]:
+    """Two flat-coloured views of the origin: red from +x, blue from +y."""
     red = np.zeros((240, 320, 3), np.uint8)
     red[..., 0] = 200
     blue = np.zeros((240, 320, 3), np.uint8)
     blue[..., 2] = 200
-    views = [TextureView(_look_at((60, 0, 0)), red, None, "red"),
-             TextureView(_look_at((0, 60, 0)), blue, None, "blue")]
+    return [TextureView(_look_at((60, 0, 0)), red, None, "red"), TextureView(_look_at((0, 60, 0)), blue, None, "blue")]
+
+
+def test_views_blend_smoothly_across_their_overlap():
+    """Two flat-coloured views of a sphere: one colour where one sees it, a gradual mix where both do."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    views = _red_and_blue_views()
     tm = bake_texture(sphere.vertices, sphere.faces, views, TextureOptions(size=256, views_per_texel=2))
     assert tm.coverage > 0.6  # each view sees a little under half the sphere; together ~0.7
     uv_px = np.stack([tm.uv[:, 0] * 256, (1 - tm.uv[:, 1]) * 256], axis=1)
@@ -248,12 +252,7 @@ def test_a_mesh_xatlas_cannot_pack_still_gets_its_texture():
     k = len(sphere.vertices) + np.arange(n)
     v = np.concatenate([sphere.vertices, a, a + 2.0 * d, a + 0.005 * e])
     f = np.concatenate([sphere.faces, np.stack([k, k + n, k + 2 * n], axis=1)])
-    red = np.zeros((240, 320, 3), np.uint8)
-    red[..., 0] = 200
-    blue = np.zeros((240, 320, 3), np.uint8)
-    blue[..., 2] = 200
-    views = [TextureView(_look_at((60, 0, 0)), red, None, "red"),
-             TextureView(_look_at((0, 60, 0)), blue, None, "blue")]
+    views = _red_and_blue_views()
     tm = bake_texture(v, f, views, TextureOptions(size=256, views_per_texel=2, fit_tries=2))
     assert tm.stats["atlas"] == "grid" and tm.stats["atlas_fallback"].startswith("xatlas")
     np.testing.assert_allclose(tm.vertices[tm.faces], v[f])  # same triangles, same order
