@@ -262,6 +262,16 @@ def _focus_depths(root: Path, config: ScanConfig, result: PoseResult, obs_image,
     return depth
 
 
+def depth_ratio(focus: np.ndarray, z_cam: np.ndarray) -> tuple[float, int]:
+    """The scale that takes triangulated depths to focus depths: least squares over the features whose
+    ratio lies within 3 robust deviations of the median. Returns (scale, features used)."""
+    ratio = focus / z_cam
+    med = np.median(ratio)
+    inl = np.abs(ratio - med) < 3 * max(np.median(np.abs(ratio - med)) * 1.4826, 1e-9)
+    f, z = focus[inl], z_cam[inl]
+    return float(np.sum(f * z) / np.sum(z * z)), int(inl.sum())
+
+
 def _undistorted(tracks: dict, result: PoseResult) -> dict:
     """The tracks with their pixel coordinates undistorted through the (calibrated) lens, for the pinhole
     adjustment; the raw ones stay for sampling the focus stacks. Without distortion, the tracks as they are."""
@@ -333,12 +343,7 @@ def refine_poses(root: Path, options: RefineOptions | None = None,
         ok &= res < 3 * opt.loss_scale_px
         n_scale = int(ok.sum())
         if n_scale >= 50:
-            ratio = focus[ok] / z_cam[ok]
-            med = np.median(ratio)
-            mad = np.median(np.abs(ratio - med)) * 1.4826
-            inl = np.abs(ratio - med) < 3 * max(mad, 1e-9)
-            dist_scale = float(np.sum(focus[ok][inl] * z_cam[ok][inl]) / np.sum(z_cam[ok][inl] ** 2))
-            n_scale = int(inl.sum())
+            dist_scale, n_scale = depth_ratio(focus[ok], z_cam[ok])
         else:
             warnings.append(f"camera distance not refined: {n_scale} features with a focus depth (needs the "
                             "raw focus stacks in raw/)")

@@ -269,7 +269,7 @@ def focus_distance_scale(root: Path, result, tracks: dict, max_px: float = 3.0) 
     step 3): each track triangulated from the poses, its depth against the metric depth at which
     its raw slices are sharpest, robustly averaged. Returns (scale, features used); (1.0, n) with
     fewer than 50 features (no raw focus stacks, or too little texture)."""
-    from .refine import _focus_depths, _reprojection, _undistorted, triangulate
+    from .refine import _focus_depths, _reprojection, _undistorted, depth_ratio, triangulate
 
     R = np.stack([v.camera.R for v in result.views])
     t = np.stack([v.camera.t for v in result.views])
@@ -284,11 +284,7 @@ def focus_distance_scale(root: Path, result, tracks: dict, max_px: float = 3.0) 
     ok = np.isfinite(focus) & (z_cam > 0) & (res < max_px)  # mismatches the adjustment dropped stay out
     if ok.sum() < 50:
         return 1.0, int(ok.sum())
-    ratio = focus[ok] / z_cam[ok]
-    med = np.median(ratio)
-    inl = np.abs(ratio - med) < 3 * max(np.median(np.abs(ratio - med)) * 1.4826, 1e-9)
-    f, z = focus[ok][inl], z_cam[ok][inl]
-    return float(np.sum(f * z) / np.sum(z * z)), int(inl.sum())
+    return depth_ratio(focus[ok], z_cam[ok])
 
 
 def scaled(model: GimbalModel, config: ScanConfig, scale: float) -> tuple[GimbalModel, tuple[float, float]]:
