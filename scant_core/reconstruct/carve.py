@@ -46,6 +46,7 @@ class CarveOptions:
     window: int = 5  # NCC window side, working pixels
     neighbours: int = 4  # nearest views by optical-axis angle
     max_angle_deg: float = 40.0  # farther neighbours do not vote
+    score_views: int = 2  # a depth's score: the mean of its best this many neighbours' NCC
     min_ncc: float = 0.7  # best score a pixel needs to carve
     min_gain: float = 0.15  # ... above its score at the hull surface
     min_peak: float = 0.05  # ... and above every offset more than peak_steps from its own
@@ -176,7 +177,7 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
                                borderMode=cv2.BORDER_REPLICATE)
             scores.append(_ncc_map(ref, ref_mu, ref_sd, warped, valid, k))
         s = np.sort(np.stack(scores), axis=0)
-        curve[n] = s[-2:].mean(0) if len(s) >= 2 else s[-1]
+        curve[n] = s[-opt.score_views:].mean(0)
     j_best = np.argmax(curve, axis=0)
     best = np.take_along_axis(curve, j_best[None], 0)[0]
     # How far the peak stands above every offset more than ``peak_steps`` away from it: a broad
