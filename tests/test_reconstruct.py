@@ -126,10 +126,12 @@ def cup_views():
     return cup, cams, greys, masks
 
 
-# score_views 1: a depth scored by its best neighbour alone (benchmarks/carve_oracle.py's experiments)
-# must keep the matter too.
-@pytest.mark.parametrize("score_views", [2, 1], ids=["best-two", "best-one"])
-def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matter(cup_views, score_views):
+# The default refines the sweep's depth field with windows on its own shape; the sweep alone, and a
+# depth scored by its best neighbour alone (benchmarks/carve_oracle.py's experiments), must keep the
+# matter too.
+@pytest.mark.parametrize("variant", [{}, {"refine_iterations": 0}, {"score_views": 1}],
+                         ids=["default", "sweep-only", "best-one"])
+def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matter(cup_views, variant):
     from scant_core.evaluate import surface_distances
     from scant_core.reconstruct.carve import CarveOptions, CarveView, carve_free_space
     from scant_core.reconstruct.hull import field_to_mesh, hull_field
@@ -139,7 +141,7 @@ def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matt
     # The default search (8 % of the box) suits an insect's concavities; this pocket is 2.5 mm
     # deep, and deeper along an oblique ray.
     carved = carve_free_space(hf, [CarveView(c, g, m) for c, g, m in zip(cams, greys, masks)],
-                              CarveOptions(search_mm=6.0, score_views=score_views))
+                              CarveOptions(search_mm=6.0, **variant))
     inside = hf.values < 0
     gone = inside & (carved.field.values >= 0)
     centres = hf.centres(np.argwhere(inside))
