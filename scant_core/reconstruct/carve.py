@@ -11,7 +11,10 @@ between the camera and that floor is empty space. So, per view:
    each pixel's ray) scores every offset by the normalised cross-correlation
    of a small window with the same window resampled from the nearest gimbal
    neighbours (mean of the best two, so one occluded neighbour does not veto);
-3. where the best offset is clearly better than the hull surface itself and
+3. the sweep lays each window on the hull's surface moved back, the wrong shape
+   for a floor behind a web, so the depth field is refined with windows on its
+   own shape (``refine_iterations``) where a pixel's whole window is specimen;
+4. where the best offset is clearly better than the hull surface itself and
    the match is confident, the pixel's ray is free up to that depth less a
    margin.
 
