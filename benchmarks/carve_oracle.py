@@ -72,7 +72,8 @@ def install(mode: str, truth, verbose: bool = False) -> list:
         one = np.ones_like(delta)
         if mode == "truth":
             return {"box": box, "hull_z": np.nan_to_num(hz), "delta": delta, "score": one, "at_hull": 0 * one,
-                    "peak": one, "smooth": one > 0, "specimen": w.mask[y0:y1, x0:x1] & hit}
+                    "peak": one, "smooth": one > 0, "specimen": w.mask[y0:y1, x0:x1] & hit,
+                    "nbrs": carve._neighbours(i, works, opt)}
         dm = sweep(i, works, mesh, deltas, opt)
         if dm is None or tuple(dm["box"]) != box:
             return dm

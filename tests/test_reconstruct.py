@@ -126,11 +126,13 @@ def cup_views():
     return cup, cams, greys, masks
 
 
-# The default refines the sweep's depth field with windows on its own shape; the sweep alone, and a
-# depth scored by its best neighbour alone (benchmarks/carve_oracle.py's experiments), must keep the
-# matter too.
-@pytest.mark.parametrize("variant", [{}, {"refine_iterations": 0}, {"score_views": 1}],
-                         ids=["default", "sweep-only", "best-one"])
+# The default refines the sweep's depth field with windows on its own shape and carves only what a
+# neighbour's own depth map agrees on (the cross-check, with best-one scores at 0.5); the sweep
+# alone, and the stricter photometric tests without the cross-check (the default before it), must
+# keep the matter too.
+@pytest.mark.parametrize("variant", [{}, {"refine_iterations": 0},
+                                     {"cross_check": False, "score_views": 2, "min_ncc": 0.7}],
+                         ids=["default", "sweep-only", "no-cross-check"])
 def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matter(cup_views, variant):
     from scant_core.evaluate import surface_distances
     from scant_core.reconstruct.carve import CarveOptions, CarveView, carve_free_space
@@ -160,6 +162,39 @@ def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matt
     v_carved = trimesh.Trimesh(*field_to_mesh(carved.field)).volume
     assert v_carved - cup.volume < 0.8 * (v_hull - cup.volume)
     assert carved.rounds[0]["carved_cells"] == int(gone.sum())
+
+
+def test_cross_check_supports_a_depth_a_neighbour_agrees_on_and_not_one_it_does_not(cup_views):
+    """The geometric cross-check: a pixel's matched surface is supported where a neighbour's own
+    map puts its surface at the same 3D point, and not where the pixel's depth is a few steps off."""
+    from scant_core.reconstruct.carve import CarveOptions, CarveView, _cross_support, _DepthMap, _Work
+
+    cup, cams, greys, masks = cup_views
+    i, j = 8, 9  # one ring (pitch -10), 45 degrees apart in yaw
+    works = [_Work(CarveView(c, g, m), 1.0) for c, g, m in zip(cams, greys, masks)]
+    maps = {}
+    for k in (i, j):
+        w = works[k]
+        vv, uu = np.nonzero(w.mask)
+        d = w.rays(uu.astype(float), vv.astype(float))
+        loc, ray, _ = cup.ray.intersects_location(np.repeat(w.center[None], len(uu), 0),
+                                                   d / np.linalg.norm(d, axis=1, keepdims=True), multiple_hits=False)
+        z = np.full(w.mask.shape, np.nan, np.float32)
+        z[vv[ray], uu[ray]] = (loc - w.center) @ w.axis
+        hit = ~np.isnan(z)
+        # The "hull" 1 mm in front of the true surface, matched 1 mm behind it: the true surface.
+        hull = np.where(hit, z - 1.0, 0).astype(np.float32)
+        delta = np.full(z.shape, 1.0, np.float16)
+        maps[k] = _DepthMap((0, z.shape[0], 0, z.shape[1]), hull, delta, hit, hit.copy(), [j if k == i else i])
+    step = CarveOptions().step_voxels * 0.05
+    support = _cross_support(i, works, maps, 2 * step)
+    seen = maps[i].ok
+    assert seen.sum() > 10000
+    assert (support[seen] >= 1).mean() > 0.8, (support[seen] >= 1).mean()
+    # The same pixels matched 5 steps too deep: the neighbour sees no surface there.
+    maps[i].delta[:] = 1.0 + 5 * step
+    off = _cross_support(i, works, maps, 2 * step)
+    assert (off[seen] >= 1).mean() < 0.05, (off[seen] >= 1).mean()
 
 
 def test_photo_consistency_moves_the_hull_towards_the_truth(small_scan, inputs, truth):

@@ -10,13 +10,14 @@ between the camera and that floor is empty space. So, per view:
 2. a plane sweep *behind* the hull surface (offsets 0 .. ``search_mm`` along
    each pixel's ray) scores every offset by the normalised cross-correlation
    of a small window with the same window resampled from the nearest gimbal
-   neighbours (mean of the best two, so one occluded neighbour does not veto);
+   neighbours (the best one's, so occluded neighbours do not veto);
 3. the sweep lays each window on the hull's surface moved back, the wrong shape
    for a floor behind a web, so the depth field is refined with windows on its
    own shape (``refine_iterations``) where a pixel's whole window is specimen;
 4. where the best offset is clearly better than the hull surface itself and
-   the match is confident, the pixel's ray is free up to that depth less a
-   margin.
+   the match is confident, and a neighbour's own depth map agrees on the point
+   it names (the geometric cross-check), the pixel's ray is free up to that
+   depth less a margin.
 
 A hull cell is then carved when at least ``min_votes`` views see through it.
 Several views must agree because one view's mismatch (repetitive texture, a
@@ -49,12 +50,14 @@ class CarveOptions:
     window: int = 5  # NCC window side, working pixels
     neighbours: int = 4  # nearest views by optical-axis angle
     max_angle_deg: float = 40.0  # farther neighbours do not vote
-    score_views: int = 2  # a depth's score: the mean of its best this many neighbours' NCC
+    # A depth's score: the mean of its best this many neighbours' NCC. 1 since the cross-check (below)
+    # stands in for the second view (2 was the mean of the best two, so one occluded neighbour could not veto).
+    score_views: int = 1
     # Rounds of refining the depth field with windows on its own shape (0: off). 2 on the demo, seed 0 with
     # spread and with crossed wings: F 0.789 -> 0.804 and 0.795 -> 0.812, volume +8.0 -> +3.6 % and +5.8 -> +2.9 %.
     refine_iterations: int = 2
     refine_steps: int = 3  # offsets each round tries either side, in sweep steps
-    min_ncc: float = 0.7  # best score a pixel needs to carve
+    min_ncc: float = 0.5  # best score a pixel needs to carve (0.7 before the cross-check)
     min_gain: float = 0.15  # ... above its score at the hull surface
     min_peak: float = 0.05  # ... and above every offset more than peak_steps from its own
     peak_steps: int = 3
@@ -66,6 +69,16 @@ class CarveOptions:
     # of handles that cost faces and accuracy once decimation keeps the topology (cleanup.py). 0: off.
     close_voxels: int = 2
     workers: int = 2
+    # Geometric cross-check (COLMAP's geometric consistency): a pixel carves only where at least
+    # ``cross_support`` neighbours' own depth maps put their matched surface within
+    # ``cross_tol_steps`` sweep steps of the same 3D point. Two views that each chose a depth
+    # independently and agree on it are evidence a single score is not, so the photometric tests
+    # can be looser where it runs (``score_views``, ``min_ncc``).
+    # On the demo (seed 0) with best-one scores at 0.5: F 0.804 -> 0.833 (spread wings), 0.812 -> 0.828
+    # (crossed), all legs whole; without the cross-check loose tests cut legs (crossed: 5/8 whole at 0.6).
+    cross_check: bool = True
+    cross_tol_steps: float = 2.0
+    cross_support: int = 1
 
 
 @dataclass
@@ -133,6 +146,13 @@ def _ncc_map(ref: np.ndarray, ref_mu: np.ndarray, ref_sd: np.ndarray, warped: np
     return np.where(ok, ncc, -1.0).astype(np.float32)
 
 
+def _neighbours(i: int, works: list[_Work], opt: CarveOptions) -> list[int]:
+    """View i's nearest views by optical-axis angle, up to ``neighbours`` within ``max_angle_deg``."""
+    ang = np.degrees(np.arccos(np.clip([works[j].axis @ works[i].axis for j in range(len(works))], -1, 1)))
+    ang[i] = np.inf
+    return [int(j) for j in np.argsort(ang)[:opt.neighbours] if ang[j] <= opt.max_angle_deg]
+
+
 def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt: CarveOptions) -> dict | None:
     """Per specimen pixel of view i: hull depth, best offset behind it, its score and the hull's score."""
     w = works[i]
@@ -166,10 +186,7 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
     k = opt.window
     ref_mu = _box_mean(ref, k)
     ref_sd = np.sqrt(np.maximum(_box_mean(ref * ref, k) - ref_mu * ref_mu, 0.0))
-    # Neighbours by optical-axis angle.
-    ang = np.degrees(np.arccos(np.clip([works[j].axis @ w.axis for j in range(len(works))], -1, 1)))
-    ang[i] = np.inf
-    nbrs = [j for j in np.argsort(ang)[:opt.neighbours] if ang[j] <= opt.max_angle_deg]
+    nbrs = _neighbours(i, works, opt)
     if not nbrs:
         return None
     def score_at(depth: np.ndarray) -> np.ndarray:
@@ -222,7 +239,7 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
         rival = np.where(better, refined - opt.min_peak, rival)  # a refined pixel passes the peak test
         smooth = smooth | better
     return {"box": (y0, y1, x0, x1), "hull_z": hull_z, "delta": delta, "score": best,
-            "at_hull": curve[0], "peak": best - rival, "smooth": smooth, "specimen": w.mask[y0:y1, x0:x1] & hit}
+            "at_hull": curve[0], "peak": best - rival, "smooth": smooth, "specimen": w.mask[y0:y1, x0:x1] & hit, "nbrs": nbrs}
 
 
 def _enclosed_pockets(occupied: np.ndarray) -> np.ndarray:
@@ -250,6 +267,68 @@ def _narrow_channels(occupied: np.ndarray, carved: np.ndarray, voxels: int) -> n
     return carved[refill]
 
 
+@dataclass
+class _DepthMap:
+    """One view's result at the working resolution, on its specimen's box: the hull's depth, the
+    matched offset behind it (float16: offsets are a few mm), the pixels whose match passes the
+    photometric tests (``matched``) and those that would carve (``ok``)."""
+
+    box: tuple[int, int, int, int]
+    hull_z: np.ndarray
+    delta: np.ndarray
+    matched: np.ndarray
+    ok: np.ndarray
+    nbrs: list[int]
+
+    def surface_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The matched surface's camera depth at pixel indices (u, v); NaN off the box or unmatched."""
+        y0, y1, x0, x1 = self.box
+        ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+        inb = (ui >= x0) & (ui < x1) & (vi >= y0) & (vi < y1)
+        out = np.full(len(u), np.nan, np.float32)
+        r, c = vi[inb] - y0, ui[inb] - x0
+        out[inb] = np.where(self.matched[r, c], self.hull_z[r, c] + self.delta[r, c].astype(np.float32), np.nan)
+        return out
+
+
+def _cross_support(i: int, works: list[_Work], maps: dict[int, _DepthMap], tol: float) -> np.ndarray:
+    """Per pixel of view i's box: how many neighbours' matched surfaces lie within ``tol`` (mm of
+    camera depth) of the point view i's own match names. Only its ``ok`` pixels are counted."""
+    dm, w = maps[i], works[i]
+    y0, _, x0, _ = dm.box
+    support = np.zeros(dm.ok.shape, np.int16)
+    rr, cc = np.nonzero(dm.ok)
+    if not len(rr):
+        return support
+    rays = w.rays((cc + x0).astype(np.float64), (rr + y0).astype(np.float64))
+    pts = w.center + rays * (dm.hull_z[rr, cc] + dm.delta[rr, cc].astype(np.float32))[:, None]
+    count = np.zeros(len(rr), np.int16)
+    for j in dm.nbrs:
+        if j in maps:
+            u, v, z = works[j].project(pts)
+            with np.errstate(invalid="ignore"):
+                count += np.abs(maps[j].surface_at(u, v) - z) <= tol
+    support[rr, cc] = count
+    return support
+
+
+def _vote(w: _Work, dm: _DepthMap, ok: np.ndarray, centres: np.ndarray, votes: np.ndarray, voxel: float,
+          margin: float) -> None:
+    """One vote for every hull cell centre view ``w`` sees in front of an ``ok`` pixel's matched
+    surface (less the margin)."""
+    y0, y1, x0, x1 = dm.box
+    u, v, z = w.project(centres)
+    ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inb = (ui >= x0) & (ui < x1) & (vi >= y0) & (vi < y1)
+    idx = np.flatnonzero(inb)
+    r, c = vi[idx] - y0, ui[idx] - x0
+    sel = ok[r, c]
+    idx, r, c = idx[sel], r[sel], c[sel]
+    zh = dm.hull_z[r, c]
+    free = (z[idx] > zh - voxel) & (z[idx] < zh + dm.delta[r, c].astype(np.float32) - margin)
+    votes[idx[free]] += 1
+
+
 def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOptions | None = None) -> CarveResult:
     """Carve hull cells that at least ``min_votes`` views see through (module docstring)."""
     import trimesh
@@ -275,28 +354,32 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
         confident_px = 0
         t = time.perf_counter()
         pool = ThreadPoolExecutor(max(1, opt.workers))  # OpenCV and NumPy release the GIL here
-        # Depth maps are consumed as they come (each is tens of MB at 2 MP), not all kept.
+        # Without the cross-check, depth maps are consumed as they come (each is tens of MB at 2 MP).
         pending = [pool.submit(_depth_behind_hull, i, works, mesh, deltas, opt) for i in range(len(works))]
+        kept: dict[int, _DepthMap] = {}  # with it, every view's map until all are in
         for i, w in enumerate(works):
             dm = pending[i].result()
             pending[i] = None
             if dm is None:
                 continue
-            y0, y1, x0, x1 = dm["box"]
             matched = (dm["specimen"] & (dm["score"] >= opt.min_ncc) & (dm["peak"] >= opt.min_peak)
                        & dm["smooth"])
             ok = matched & (dm["score"] - dm["at_hull"] >= opt.min_gain) & (dm["delta"] > margin + voxel)
+            depth_map = _DepthMap(dm["box"], dm["hull_z"].astype(np.float32), dm["delta"].astype(np.float16),
+                                  matched, ok, dm["nbrs"])
+            del dm
+            if opt.cross_check:
+                kept[i] = depth_map
+                continue
             confident_px += int(ok.sum())
-            u, v, z = w.project(centres)
-            ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
-            inb = (ui >= x0) & (ui < x1) & (vi >= y0) & (vi < y1)
-            idx = np.flatnonzero(inb)
-            r, c = vi[idx] - y0, ui[idx] - x0
-            sel = ok[r, c]
-            idx, r, c = idx[sel], r[sel], c[sel]
-            zh = dm["hull_z"][r, c]
-            free = (z[idx] > zh - voxel) & (z[idx] < zh + dm["delta"][r, c] - margin)
-            votes[idx[free]] += 1
+            _vote(w, depth_map, ok, centres, votes, voxel, margin)
+        if opt.cross_check:
+            tol = opt.cross_tol_steps * opt.step_voxels * voxel
+            for i, depth_map in kept.items():
+                ok = depth_map.ok & (_cross_support(i, works, kept, tol) >= opt.cross_support)
+                confident_px += int(ok.sum())
+                _vote(works[i], depth_map, ok, centres, votes, voxel, margin)
+            kept.clear()
         pool.shutdown()
         t_depth = time.perf_counter() - t
         carve = votes >= opt.min_votes
