@@ -131,8 +131,9 @@ def cup_views():
 # alone, and the stricter photometric tests without the cross-check (the default before it), must
 # keep the matter too.
 @pytest.mark.parametrize("variant", [{}, {"refine_iterations": 0},
-                                     {"cross_check": False, "score_views": 2, "min_ncc": 0.7}],
-                         ids=["default", "sweep-only", "no-cross-check"])
+                                     {"cross_check": False, "score_views": 2, "min_ncc": 0.7},
+                                     {"inner_votes": 2}],
+                         ids=["default", "sweep-only", "no-cross-check", "two-votes-when-smooth"])
 def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matter(cup_views, variant):
     from scant_core.evaluate import surface_distances
     from scant_core.reconstruct.carve import CarveOptions, CarveView, carve_free_space
@@ -152,11 +153,13 @@ def test_free_space_carving_opens_what_silhouettes_cannot_see_and_keeps_the_matt
     r = np.hypot(centres[:, 0], centres[:, 1])
     in_pocket = (r < 2.8) & (centres[:, 2] > 1.5 + 2 * hf.voxel_mm) & (centres[:, 2] < 4.0)
     assert in_pocket.sum() > 1000 and was_carved[in_pocket].mean() > 0.5, was_carved[in_pocket].mean()
-    # ... and almost nothing of the block: what was carved is empty in truth, at most a voxel
-    # short of the true surface.
+    # ... and almost nothing of the block: what was carved is empty in truth, at most a voxel and a
+    # half short of the true surface. (With two votes from a window on one smooth stretch of the hull
+    # the pocket opens 95 -> 98.5 %, and 1.4 % of the carved cells, against 0.2 %, lie inside the
+    # block, all within 1.4 voxels of its surface.)
     cut = centres[was_carved]
     real = cup.contains(cut)
-    assert real.mean() < 0.01, real.mean()
+    assert real.mean() < (0.02 if variant.get("inner_votes", 1) > 1 else 0.01), real.mean()
     assert np.all(surface_distances(cut[real], cup) < 1.5 * hf.voxel_mm)
     v_hull = trimesh.Trimesh(*field_to_mesh(hf)).volume
     v_carved = trimesh.Trimesh(*field_to_mesh(carved.field)).volume
@@ -185,7 +188,7 @@ def test_cross_check_supports_a_depth_a_neighbour_agrees_on_and_not_one_it_does_
         # The "hull" 1 mm in front of the true surface, matched 1 mm behind it: the true surface.
         hull = np.where(hit, z - 1.0, 0).astype(np.float32)
         delta = np.full(z.shape, 1.0, np.float16)
-        maps[k] = _DepthMap((0, z.shape[0], 0, z.shape[1]), hull, delta, hit, hit.copy(), [j if k == i else i])
+        maps[k] = _DepthMap((0, z.shape[0], 0, z.shape[1]), hull, delta, hit, hit.copy(), [j if k == i else i], hit)
     step = CarveOptions().step_voxels * 0.05
     support = _cross_support(i, works, maps, 2 * step)
     seen = maps[i].ok
@@ -195,6 +198,19 @@ def test_cross_check_supports_a_depth_a_neighbour_agrees_on_and_not_one_it_does_
     maps[i].delta[:] = 1.0 + 5 * step
     off = _cross_support(i, works, maps, 2 * step)
     assert (off[seen] >= 1).mean() < 0.05, (off[seen] >= 1).mean()
+
+
+def test_plane_residual_is_zero_on_a_slope_and_marks_a_depth_jump():
+    """A window on a tilted plane is one smooth stretch (two votes); a leg in front of the body is a
+    depth jump in the window (one vote)."""
+    from scant_core.reconstruct.carve import _plane_residual
+
+    y, x = np.mgrid[0:40, 0:40].astype(float)
+    slope = 3.0 + 0.7 * x - 0.2 * y
+    assert _plane_residual(slope, 5)[2:-2, 2:-2].max() < 1e-6
+    jump = slope + np.where(x >= 20, 1.0, 0.0)
+    r = _plane_residual(jump, 5)
+    assert np.all(r[2:-2, 18:22] > 0.2) and r[2:-2, 2:16].max() < 1e-6 and r[2:-2, 24:-2].max() < 1e-6
 
 
 def test_photo_consistency_moves_the_hull_towards_the_truth(small_scan, inputs, truth):

@@ -79,6 +79,15 @@ class CarveOptions:
     cross_check: bool = True
     cross_tol_steps: float = 2.0
     cross_support: int = 1
+    # Votes a carving pixel casts where its whole window lies on the specimen and on one smooth stretch
+    # of the hull (the hull's depths over the window within ``planar_voxels`` RMS of a plane), so that
+    # one confirmed view carves there. Elsewhere one vote: a leg in front of the body puts a depth jump
+    # in the window, and a window mostly on the body behind it would carve the leg. 2 lifts the demo's
+    # F 0.833 -> 0.846 and the 72-view scan's 0.954 -> 0.958, but leaves 4 of 8 legs whole there
+    # against 7: not the default.
+    inner_votes: int = 1
+    # The two demos' F: 0.5 voxel 0.844 / 0.838, 1.0 voxel 0.846 / 0.844, no plane test 0.854 / 0.854 but a leg cut.
+    planar_voxels: float = 1.0
 
 
 @dataclass
@@ -146,6 +155,21 @@ def _ncc_map(ref: np.ndarray, ref_mu: np.ndarray, ref_sd: np.ndarray, warped: np
     return np.where(ok, ncc, -1.0).astype(np.float32)
 
 
+def _plane_residual(z: np.ndarray, k: int) -> np.ndarray:
+    """RMS of ``z`` about its least-squares plane over every k x k window (k odd). Over a symmetric
+    window the plane's slopes decouple: b = sum(x z) / sum(x^2), likewise in y."""
+    z = z.astype(np.float64)
+    off = np.arange(k, dtype=np.float64) - (k - 1) / 2
+    kx = np.tile(off, (k, 1))
+    sxx = float((kx * kx).sum())
+    mean = cv2.boxFilter(z, cv2.CV_64F, (k, k), normalize=True, borderType=cv2.BORDER_REFLECT)
+    mean2 = cv2.boxFilter(z * z, cv2.CV_64F, (k, k), normalize=True, borderType=cv2.BORDER_REFLECT)
+    # filter2D correlates: with the offsets as kernel, the sum of x z (y z) over each window.
+    bx = cv2.filter2D(z, cv2.CV_64F, kx, borderType=cv2.BORDER_REFLECT) / sxx
+    by = cv2.filter2D(z, cv2.CV_64F, np.ascontiguousarray(kx.T), borderType=cv2.BORDER_REFLECT) / sxx
+    return np.sqrt(np.maximum(mean2 - mean * mean - (bx * bx + by * by) * sxx / (k * k), 0.0))
+
+
 def _neighbours(i: int, works: list[_Work], opt: CarveOptions) -> list[int]:
     """View i's nearest views by optical-axis angle, up to ``neighbours`` within ``max_angle_deg``."""
     ang = np.degrees(np.arccos(np.clip([works[j].axis @ works[i].axis for j in range(len(works))], -1, 1)))
@@ -203,6 +227,9 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
         s = np.sort(np.stack(scores), axis=0)
         return s[-opt.score_views:].mean(0)
 
+    voxel = float(deltas[1] - deltas[0]) / opt.step_voxels if len(deltas) > 1 else 1.0
+    inner = cv2.erode((w.mask[y0:y1, x0:x1] & hit).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    flat = inner & (_plane_residual(hull_z, k) <= opt.planar_voxels * voxel)
     curve = np.empty((len(deltas),) + hull_z.shape, np.float32)
     for n, delta in enumerate(deltas):
         curve[n] = score_at(hull_z + delta)
@@ -229,9 +256,8 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
             field_d = cv2.medianBlur(field_d, 5)
         refined = score_at(hull_z + field_d)
         calm = np.abs(field_d - cv2.medianBlur(field_d, 5)) <= opt.smooth_steps * step
-        # Only where the whole window lies on the specimen: a leg a few pixels wide has its window
-        # mostly on what lies behind it, and a field drawn there carves the leg away.
-        inner = cv2.erode((w.mask[y0:y1, x0:x1] & hit).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        # Only where the whole window lies on the specimen (``inner``): a leg a few pixels wide has its
+        # window mostly on what lies behind it, and a field drawn there carves the leg away.
         better = (inner & (refined >= opt.min_ncc) & calm
                   & (refined > np.where(smooth & (best - rival >= opt.min_peak), best, -1)))
         delta = np.where(better, field_d, delta).astype(np.float32)
@@ -239,7 +265,8 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
         rival = np.where(better, refined - opt.min_peak, rival)  # a refined pixel passes the peak test
         smooth = smooth | better
     return {"box": (y0, y1, x0, x1), "hull_z": hull_z, "delta": delta, "score": best,
-            "at_hull": curve[0], "peak": best - rival, "smooth": smooth, "specimen": w.mask[y0:y1, x0:x1] & hit, "nbrs": nbrs}
+            "at_hull": curve[0], "peak": best - rival, "smooth": smooth, "specimen": w.mask[y0:y1, x0:x1] & hit,
+            "nbrs": nbrs, "flat": flat}
 
 
 def _enclosed_pockets(occupied: np.ndarray) -> np.ndarray:
@@ -271,7 +298,8 @@ def _narrow_channels(occupied: np.ndarray, carved: np.ndarray, voxels: int) -> n
 class _DepthMap:
     """One view's result at the working resolution, on its specimen's box: the hull's depth, the
     matched offset behind it (float16: offsets are a few mm), the pixels whose match passes the
-    photometric tests (``matched``) and those that would carve (``ok``)."""
+    photometric tests (``matched``), those that would carve (``ok``) and those whose window lies on one
+    smooth stretch of the specimen's hull (``flat``: ``inner_votes`` votes)."""
 
     box: tuple[int, int, int, int]
     hull_z: np.ndarray
@@ -279,6 +307,7 @@ class _DepthMap:
     matched: np.ndarray
     ok: np.ndarray
     nbrs: list[int]
+    flat: np.ndarray
 
     def surface_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The matched surface's camera depth at pixel indices (u, v); NaN off the box or unmatched."""
@@ -313,9 +342,10 @@ def _cross_support(i: int, works: list[_Work], maps: dict[int, _DepthMap], tol: 
 
 
 def _vote(w: _Work, dm: _DepthMap, ok: np.ndarray, centres: np.ndarray, votes: np.ndarray, voxel: float,
-          margin: float) -> None:
-    """One vote for every hull cell centre view ``w`` sees in front of an ``ok`` pixel's matched
-    surface (less the margin)."""
+          margin: float, flat_votes: int) -> None:
+    """Votes for every hull cell centre view ``w`` sees in front of an ``ok`` pixel's matched surface
+    (less the margin): one, or ``flat_votes`` where the pixel is ``flat``. A cell projects to one
+    pixel, so each view adds to a cell once."""
     y0, y1, x0, x1 = dm.box
     u, v, z = w.project(centres)
     ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
@@ -326,7 +356,8 @@ def _vote(w: _Work, dm: _DepthMap, ok: np.ndarray, centres: np.ndarray, votes: n
     idx, r, c = idx[sel], r[sel], c[sel]
     zh = dm.hull_z[r, c]
     free = (z[idx] > zh - voxel) & (z[idx] < zh + dm.delta[r, c].astype(np.float32) - margin)
-    votes[idx[free]] += 1
+    idx, r, c = idx[free], r[free], c[free]
+    votes[idx] += np.where(dm.flat[r, c], flat_votes, 1).astype(votes.dtype)
 
 
 def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOptions | None = None) -> CarveResult:
@@ -366,19 +397,19 @@ def carve_free_space(hf: HullField, views: Sequence[CarveView], options: CarveOp
                        & dm["smooth"])
             ok = matched & (dm["score"] - dm["at_hull"] >= opt.min_gain) & (dm["delta"] > margin + voxel)
             depth_map = _DepthMap(dm["box"], dm["hull_z"].astype(np.float32), dm["delta"].astype(np.float16),
-                                  matched, ok, dm["nbrs"])
+                                  matched, ok, dm["nbrs"], dm["flat"])
             del dm
             if opt.cross_check:
                 kept[i] = depth_map
                 continue
             confident_px += int(ok.sum())
-            _vote(w, depth_map, ok, centres, votes, voxel, margin)
+            _vote(w, depth_map, ok, centres, votes, voxel, margin, opt.inner_votes)
         if opt.cross_check:
             tol = opt.cross_tol_steps * opt.step_voxels * voxel
             for i, depth_map in kept.items():
                 ok = depth_map.ok & (_cross_support(i, works, kept, tol) >= opt.cross_support)
                 confident_px += int(ok.sum())
-                _vote(works[i], depth_map, ok, centres, votes, voxel, margin)
+                _vote(works[i], depth_map, ok, centres, votes, voxel, margin, opt.inner_votes)
             kept.clear()
         pool.shutdown()
         t_depth = time.perf_counter() - t
