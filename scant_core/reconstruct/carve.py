@@ -229,7 +229,8 @@ def _depth_behind_hull(i: int, works: list[_Work], mesh, deltas: np.ndarray, opt
 
     voxel = float(deltas[1] - deltas[0]) / opt.step_voxels if len(deltas) > 1 else 1.0
     inner = cv2.erode((w.mask[y0:y1, x0:x1] & hit).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-    flat = inner & (_plane_residual(hull_z, k) <= opt.planar_voxels * voxel)
+    flat = (inner & (_plane_residual(hull_z, k) <= opt.planar_voxels * voxel) if opt.inner_votes != 1
+            else np.zeros_like(inner))
     curve = np.empty((len(deltas),) + hull_z.shape, np.float32)
     for n, delta in enumerate(deltas):
         curve[n] = score_at(hull_z + delta)
