@@ -5,8 +5,10 @@ the carving's margin plus two voxels behind the visual hull (free space the carv
 and scores a window of the view against each carving neighbour at the true depth of the pixel,
 with the window laid three ways: on the hull's surface moved back along the rays (as the sweep lays
 it), fronto-parallel (one depth for the whole window), and on the true surface. Prints, per view
-and shape, the share with NCC >= the carving's ``min_ncc`` with at least one neighbour, with the
-mean of the best two (today's score), and per neighbour. The truth is read on purpose.
+and shape, the share with NCC >= ``--min-ncc`` (0.7: the carving's threshold when the figures in
+docs/reconstruction.md were measured; 0.5 since its cross-check) with at least one neighbour, with
+the mean of the best two (the score before the cross-check), and per neighbour. The truth is read on
+purpose.
 
     .venv/bin/python benchmarks/carve_windows.py PROJECT --views 0,2,8,16 [--inputs project]
 """
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
     from carve_oracle import _true_delta
     from scant_core.config import load_config
     from scant_core.project import ProjectPaths
-    from scant_core.reconstruct.carve import CarveView, _Work
+    from scant_core.reconstruct.carve import CarveView, _neighbours, _Work
     from scant_core.reconstruct.hull import Silhouette, field_to_mesh, hull_field_from
     from scant_core.reconstruct.model import ReconstructOptions
     from scant_core.reconstruct.working import grey
@@ -46,6 +48,7 @@ def main(argv=None) -> int:
     ap.add_argument("--views", default="0,2,8,16", help="view indices (cameras.json order)")
     ap.add_argument("--inputs", default="project", help="project, true-cameras or truth")
     ap.add_argument("--samples", type=int, default=3000, help="free pixels per view")
+    ap.add_argument("--min-ncc", type=float, default=0.7, help="the score threshold the shares count")
     args = ap.parse_args(argv)
     paths = ProjectPaths(args.project)
     opt = ReconstructOptions.from_config(load_config(paths.config))
@@ -69,12 +72,10 @@ def main(argv=None) -> int:
         t = _true_delta(w, mesh, truth, deltas)
         if t is None:
             continue
-        (y0, y1, x0, x1), hz, td = t
+        (y0, y1, x0, x1), hz, td, _ = t
         spec = ~np.isnan(hz) & w.mask[y0:y1, x0:x1]
         free = spec & (td > margin + 2 * voxel) & (td < deltas[-1])
-        ang = np.degrees(np.arccos(np.clip([works[j].axis @ w.axis for j in range(len(works))], -1, 1)))
-        ang[i] = np.inf
-        nbrs = [j for j in np.argsort(ang)[:co.neighbours] if ang[j] <= co.max_angle_deg]
+        nbrs = _neighbours(i, works, co)
         fy, fx = np.nonzero(free)
         if not len(fy) or not nbrs:
             print(f"view {i}: {len(fy)} free pixels, neighbours {nbrs}: nothing to score")
@@ -103,9 +104,10 @@ def main(argv=None) -> int:
                 sc.append(_ncc(ref, g))
             sc = np.array(sc)
             two = np.sort(sc, 0)[-2:].mean(0)
-            print(f"   {name:16s} best neighbour >= {co.min_ncc}: {np.mean(sc.max(0) >= co.min_ncc):.2f}   "
-                  f"mean of best two: {np.mean(two >= co.min_ncc):.2f}   per neighbour: "
-                  f"{np.round(np.mean(sc >= co.min_ncc, axis=1), 2).tolist()}")
+            t = args.min_ncc
+            print(f"   {name:16s} best neighbour >= {t}: {np.mean(sc.max(0) >= t):.2f}   "
+                  f"mean of best two: {np.mean(two >= t):.2f}   per neighbour: "
+                  f"{np.round(np.mean(sc >= t, axis=1), 2).tolist()}")
     return 0
 
 
